@@ -1,0 +1,108 @@
+"""``mtp-sumo``: thin argument parsing over importable functions.
+
+Every user error (bad scenario, missing file, no display) is one line on stderr
+and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mtp_sumo.config import ConfigError, Controller, load_scenario
+from mtp_sumo.network import GeometryError, NetworkError
+from mtp_sumo.sim.session import DisplayError
+
+
+class UsageError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from mtp_sumo.experiments.run import run_scenario, summarise
+    from mtp_sumo.sim.session import check_display
+
+    scenario = load_scenario(args.scenario)
+    if args.gui:
+        check_display()
+    controller = args.controller or scenario.ego.controller.value
+    trials = args.trials if args.trials is not None else scenario.trials
+    seed = args.seed if args.seed is not None else scenario.simulation.seed
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{controller}"
+    results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet)
+    print(summarise(results).line(controller))
+    print(f"wrote {out / 'results.csv'}, {out / 'trajectories.parquet'}, {out / 'collisions.csv'}")
+    return 0
+
+
+def _cmd_network_build(args: argparse.Namespace) -> int:
+    from mtp_sumo.network.build import NETWORKS_DIR, build_network
+
+    out = build_network(Path(args.sources) if args.sources else NETWORKS_DIR, args.name,
+                        Path(args.out) if args.out else None)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_network_info(args: argparse.Namespace) -> int:
+    from mtp_sumo.network import resolve_intersection
+
+    intersection = resolve_intersection(Path(args.net) if args.net else None, args.junction)
+    print(f"net {intersection.net_file} junction {intersection.junction_id} centre "
+          f"({intersection.centre[0]:.2f}, {intersection.centre[1]:.2f})")
+    for arm in intersection.arms:
+        print(f"  arm {arm.index} {arm.name:5s}  in {arm.in_edge}  out {arm.out_edge}")
+    for (o, d), m in intersection.movements.items():
+        print(f"  movement {intersection.arms[o].name}->{intersection.arms[d].name} ({m.turn}): "
+              f"{m.length_m:.1f} m, junction {m.stop_line_s:.1f}-{m.exit_s:.1f} m")
+    print(f"  conflict zones: {len(intersection.conflicts) // 2} unordered pairs of movements")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mtp-sumo", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run trials of a scenario in SUMO")
+    run.add_argument("scenario", help="scenario YAML, e.g. scenarios/three_agent_hard.yaml")
+    run.add_argument("--controller", choices=[c.value for c in Controller],
+                     help="ego controller (default: the scenario's ego.controller)")
+    run.add_argument("--trials", type=int, help="number of trials (default: the scenario's)")
+    run.add_argument("--seed", type=int, help="run seed; trial k's seed derives from it and k")
+    run.add_argument("--out", help="output folder (default runs/NAME-CONTROLLER)")
+    run.add_argument("--gui", action="store_true", help="show the trials in sumo-gui (needs a display)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=_cmd_run)
+
+    net = sub.add_parser("network", help="build or inspect networks")
+    net_sub = net.add_subparsers(dest="network_command", required=True)
+    build = net_sub.add_parser("build", help="rebuild networks/cross.net.xml from its sources")
+    build.add_argument("--sources", help="folder with NAME.nod.xml, NAME.edg.xml, NAME.con.xml")
+    build.add_argument("--name", default="cross")
+    build.add_argument("--out", help="output .net.xml (default: beside the sources)")
+    build.set_defaults(func=_cmd_network_build)
+    info = net_sub.add_parser("info", help="arms, movements and conflicts of a junction")
+    info.add_argument("net", nargs="?", help="a .net.xml (default: the bundled one)")
+    info.add_argument("--junction", default="C")
+    info.set_defaults(func=_cmd_network_info)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"mtp-sumo: error: {exc}", file=sys.stderr)
+    except (GeometryError, NetworkError, DisplayError, UsageError) as exc:
+        print(f"mtp-sumo: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("mtp-sumo: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,277 @@
+"""Typed, validated scenario configuration.
+
+A scenario YAML is parsed into frozen pydantic models; every problem becomes one
+:class:`ConfigError` whose message names the field (``agents.1.profile``) and the
+problem. Units are in the field names: ``_s`` seconds, ``_m`` metres, ``_mps``
+m/s, ``_mps2`` m/s^2, ``_kmh`` km/h.
+
+A "range" field takes either one number or ``[low, high]``; per vehicle a value
+is drawn uniformly from it with the trial's seed.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from mtp_sumo.network.geometry import ARM_NAMES
+
+
+class ConfigError(ValueError):
+    """A bad configuration: ``field`` is the dotted path, ``problem`` what is wrong."""
+
+    def __init__(self, field: str, problem: str):
+        self.field = field
+        self.problem = problem
+        super().__init__(f"{field}: {problem}" if field else problem)
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+def _as_range(value: Any) -> tuple[float, float]:
+    if isinstance(value, bool):
+        raise ValueError("expected a number or [low, high]")
+    if isinstance(value, (int, float)):
+        return (float(value), float(value))
+    if isinstance(value, (list, tuple)) and len(value) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        lo, hi = float(value[0]), float(value[1])
+        if lo > hi:
+            raise ValueError(f"low {lo:g} is above high {hi:g}")
+        return (lo, hi)
+    raise ValueError("expected a number or [low, high]")
+
+
+def range_field(ge: float | None = None, le: float | None = None):
+    """A validator turning a number or [lo, hi] into (lo, hi) with bounds ge <= lo, hi <= le."""
+
+    def check(value: Any) -> tuple[float, float]:
+        lo, hi = _as_range(value)
+        if ge is not None and lo < ge:
+            raise ValueError(f"{lo:g} is below the minimum {ge:g}")
+        if le is not None and hi > le:
+            raise ValueError(f"{hi:g} is above the maximum {le:g}")
+        return (lo, hi)
+
+    return check
+
+
+class Controller(str, Enum):
+    autopilot = "autopilot"  #: the ego keeps its SUMO driver model (the paper's homogeneous baseline)
+    mpc = "mpc"  #: reactive MPC over the ego's speed profile, others at constant velocity
+
+
+class ControlMode(str, Enum):
+    route = "route"  #: speed along the route (setSpeed, speedMode 32)
+    kinematic = "kinematic"  #: kinematic bicycle placed with moveToXY
+
+
+class DriverRegime(str, Enum):
+    coordinated = "coordinated"  #: central priority on conflict-zone time windows (datasets)
+    decentralized = "decentralized"  #: each driver yields by its own gap acceptance (evaluation)
+
+
+class DriverProfile(_Frozen):
+    """A distribution of driver parameters; each vehicle draws its own values."""
+
+    target_speed_kmh: tuple[float, float]
+    accel_mps2: tuple[float, float] = (2.0, 3.0)
+    decel_mps2: tuple[float, float] = (4.0, 5.0)
+    gap_acceptance_s: tuple[float, float] = (1.5, 2.5)
+    reaction_time_s: tuple[float, float] = (0.5, 1.0)
+    ignore_conflict_prob: float = Field(0.0, ge=0.0, le=1.0)
+
+    _speed = field_validator("target_speed_kmh", mode="before")(range_field(ge=1.0, le=150.0))
+    _accel = field_validator("accel_mps2", mode="before")(range_field(ge=0.1, le=10.0))
+    _decel = field_validator("decel_mps2", mode="before")(range_field(ge=0.5, le=12.0))
+    _gap = field_validator("gap_acceptance_s", mode="before")(range_field(ge=0.0, le=20.0))
+    _react = field_validator("reaction_time_s", mode="before")(range_field(ge=0.0, le=5.0))
+
+
+#: The paper's three CARLA behaviours as distributions. Target speeds follow the paper
+#: (cautious U[10,25], normal U[20,40], aggressive U[30,45] km/h); the rest are ours.
+DEFAULT_PROFILES: dict[str, DriverProfile] = {
+    "cautious": DriverProfile(target_speed_kmh=(10.0, 25.0), accel_mps2=(1.0, 2.0), decel_mps2=(3.5, 4.5),
+                              gap_acceptance_s=(2.5, 3.5), reaction_time_s=(0.8, 1.2), ignore_conflict_prob=0.0),
+    "normal": DriverProfile(target_speed_kmh=(20.0, 40.0), accel_mps2=(2.0, 3.0), decel_mps2=(4.0, 5.0),
+                            gap_acceptance_s=(1.0, 2.0), reaction_time_s=(0.6, 1.0), ignore_conflict_prob=0.3),
+    "aggressive": DriverProfile(target_speed_kmh=(30.0, 45.0), accel_mps2=(3.0, 4.0), decel_mps2=(4.5, 6.0),
+                                gap_acceptance_s=(0.3, 0.8), reaction_time_s=(0.4, 0.7), ignore_conflict_prob=0.8),
+}
+
+def _check_arm(value: str) -> str:
+    if value not in ARM_NAMES:
+        raise ValueError(f"unknown arm {value!r} (expected one of {', '.join(ARM_NAMES)})")
+    return value
+
+
+class NetworkConfig(_Frozen):
+    net_file: Path | None = None  #: None: the bundled networks/cross.net.xml; relative to the scenario file
+    junction: str = "C"
+
+
+class SimulationConfig(_Frozen):
+    step_s: float = Field(0.1, gt=0.0, le=1.0)
+    time_limit_s: float = Field(30.0, gt=0.0, le=3600.0)
+    seed: int = Field(0, ge=0, lt=2**31)
+
+
+class DriversConfig(_Frozen):
+    regime: DriverRegime = DriverRegime.decentralized
+
+
+class EgoConfig(_Frozen):
+    arm: str = "south"
+    destination: str = "north"
+    start_distance_m: tuple[float, float] = (50.0, 50.0)
+    profile: Union[str, tuple[str, ...]] = "normal"
+    controller: Controller = Controller.mpc
+    control_mode: ControlMode = ControlMode.route
+    takeover_radius_m: float = Field(25.0, gt=0.0, le=200.0)
+    arrival_distance_m: float = Field(40.0, gt=0.0, le=500.0)  #: past the centre, on the exit arm
+
+    _arm = field_validator("arm", "destination")(_check_arm)
+    _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
+
+    @model_validator(mode="after")
+    def _distinct(self) -> "EgoConfig":
+        if self.arm == self.destination:
+            raise ValueError("destination: equals the origin arm")
+        if self.arrival_distance_m < self.takeover_radius_m:
+            raise ValueError("arrival_distance_m: must be at least takeover_radius_m")
+        return self
+
+
+class AgentConfig(_Frozen):
+    arm: str
+    destination: str
+    profile: Union[str, tuple[str, ...]] = "normal"  #: one name, or a list drawn from uniformly per trial
+    start_distance_m: tuple[float, float] = (50.0, 50.0)
+    depart_time_s: tuple[float, float] = (0.0, 0.0)
+
+    _arm = field_validator("arm", "destination")(_check_arm)
+    _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
+    _depart = field_validator("depart_time_s", mode="before")(range_field(ge=0.0, le=3600.0))
+
+    @model_validator(mode="after")
+    def _distinct(self) -> "AgentConfig":
+        if self.arm == self.destination:
+            raise ValueError("destination: equals the origin arm")
+        return self
+
+
+class Scenario(_Frozen):
+    name: str = "scenario"
+    network: NetworkConfig = NetworkConfig()
+    simulation: SimulationConfig = SimulationConfig()
+    drivers: DriversConfig = DriversConfig()
+    trials: int = Field(20, ge=1, le=100000)
+    ego: EgoConfig = EgoConfig()
+    agents: tuple[AgentConfig, ...] = ()
+    profiles: dict[str, DriverProfile] = Field(default_factory=dict)  #: merged over DEFAULT_PROFILES
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> "Scenario":
+        if len(self.agents) + 1 > len(ARM_NAMES):
+            raise ValueError(f"agents: {len(self.agents)} agents plus the ego exceed the junction's "
+                             f"{len(ARM_NAMES)} arms")
+        used = {self.ego.arm: "ego"}
+        for i, agent in enumerate(self.agents):
+            if agent.arm in used:
+                raise ValueError(f"agents.{i}.arm: arm {agent.arm!r} is already used by {used[agent.arm]}")
+            used[agent.arm] = f"agents.{i}"
+        known = {**DEFAULT_PROFILES, **self.profiles}
+        for where, profile in [("ego", self.ego.profile)] + [(f"agents.{i}", a.profile)
+                                                             for i, a in enumerate(self.agents)]:
+            for name in (profile,) if isinstance(profile, str) else profile:
+                if name not in known:
+                    raise ValueError(f"{where}.profile: unknown driver profile {name!r} "
+                                     f"(known: {', '.join(sorted(known))})")
+        return self
+
+    def profile(self, name: str) -> DriverProfile:
+        return {**DEFAULT_PROFILES, **self.profiles}[name]
+
+
+def _format_validation_error(err: ValidationError) -> ConfigError:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif first["type"] == "missing":
+        msg = "required key is missing"
+    msg = msg.removeprefix("Value error, ")
+    # Cross-field checks report "field: problem" inside the message; lift the field out.
+    if ": " in msg and msg.split(": ", 1)[0].replace(".", "").replace("_", "").isalnum():
+        inner, msg = msg.split(": ", 1)
+        loc = f"{loc}.{inner}" if loc else inner
+    return ConfigError(loc, msg)
+
+
+def parse_scenario(data: Any, base_dir: Path | None = None) -> Scenario:
+    """Validate a scenario mapping; relative network paths resolve against ``base_dir``."""
+    if not isinstance(data, dict):
+        raise ConfigError("", "a scenario must be a YAML mapping")
+    try:
+        scenario = Scenario.model_validate(data)
+    except ValidationError as err:
+        raise _format_validation_error(err) from None
+    net = scenario.network.net_file
+    if net is not None and not net.is_absolute() and base_dir is not None:
+        scenario = scenario.model_copy(update={"network": scenario.network.model_copy(
+            update={"net_file": (base_dir / net).resolve()})})
+    return scenario
+
+
+def load_scenario(path: Path | str) -> Scenario:
+    """Read and validate a scenario YAML file, including that its network and junction exist."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("", f"scenario file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark else ""
+        raise ConfigError("", f"{path.name} is not valid YAML{where}") from None
+    scenario = parse_scenario(data, base_dir=path.parent)
+    check_network(scenario)
+    return scenario
+
+
+def check_network(scenario: Scenario) -> None:
+    """Raise ConfigError if the scenario's network file or junction does not exist or lacks a movement."""
+    from mtp_sumo.network.geometry import GeometryError
+    from mtp_sumo.network import resolve_intersection
+
+    net = scenario.network.net_file
+    if net is not None and not Path(net).is_file():
+        raise ConfigError("network.net_file", f"file not found: {net}")
+    try:
+        intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
+    except GeometryError as exc:
+        field = "network.junction" if "junction" in str(exc) else "network.net_file"
+        raise ConfigError(field, str(exc)) from None
+    except ValueError as exc:  # NetworkError
+        raise ConfigError("network.net_file", str(exc)) from None
+    vehicles = [("ego", scenario.ego.arm, scenario.ego.destination, scenario.ego.start_distance_m)] + [
+        (f"agents.{i}", a.arm, a.destination, a.start_distance_m) for i, a in enumerate(scenario.agents)]
+    for where, arm, dest, start in vehicles:
+        try:
+            movement = intersection.movement(arm, dest)
+            movement.s_at_distance_before_centre(start[1])
+        except GeometryError as exc:
+            field = f"{where}.destination" if "no movement" in str(exc) else f"{where}.start_distance_m"
+            raise ConfigError(field, str(exc)) from None
+    try:
+        ego_move = intersection.movement(scenario.ego.arm, scenario.ego.destination)
+        ego_move.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
+    except GeometryError as exc:
+        raise ConfigError("ego.arrival_distance_m", str(exc)) from None

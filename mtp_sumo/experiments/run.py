@@ -1,0 +1,143 @@
+"""``mtp-sumo run``: trials of one scenario with one controller, written to a folder.
+
+Outputs in ``out_dir``:
+
+* ``results.csv``: one row per trial (trial, seed, controller, collided, time_to_destination_s,
+  min_distance_m, ...), floats at fixed precision so the same seed gives identical bytes;
+* ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
+* ``collisions.csv``: every collision event with its time, pair and source (sumo / geometric).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from mtp_sumo.config import Scenario
+from mtp_sumo.network import resolve_intersection
+from mtp_sumo.rollout import TrialResult, run_trial
+from mtp_sumo.sim.session import SumoError, SumoSession
+from mtp_sumo.trial import sample_trial
+
+RESULT_COLUMNS = ["trial", "seed", "controller", "collided", "collided_sumo", "collided_geometric", "arrived",
+                  "time_to_destination_s", "min_distance_m", "takeover_time_s", "handback_time_s",
+                  "background_collisions", "planning_p50_ms", "planning_p95_ms", "error"]
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    trials: int
+    errors: int
+    collision_rate: float  #: fraction of trials (without errors) in which the ego collided
+    time_mean_s: float
+    time_std_s: float
+    background_collision_trials: int
+
+    def line(self, controller: str) -> str:
+        return (f"{controller}: {self.trials} trials, ego collisions {100 * self.collision_rate:.1f}%, "
+                f"time to destination {self.time_mean_s:.2f} ± {self.time_std_s:.2f} s, "
+                f"background collisions in {self.background_collision_trials} trials"
+                + (f", {self.errors} failed" if self.errors else ""))
+
+
+def _result_row(r: TrialResult) -> dict:
+    rt = np.asarray(r.planning_runtimes_s) * 1e3
+    return {
+        "trial": r.trial, "seed": r.seed, "controller": r.controller, "collided": int(r.collided),
+        "collided_sumo": int(r.collided_sumo), "collided_geometric": int(r.collided_geometric),
+        "arrived": int(r.arrived), "time_to_destination_s": r.time_to_destination_s,
+        "min_distance_m": r.min_distance_m if math.isfinite(r.min_distance_m) else math.nan,
+        "takeover_time_s": r.takeover_time_s, "handback_time_s": r.handback_time_s,
+        "background_collisions": r.background_collisions,
+        "planning_p50_ms": float(np.percentile(rt, 50)) if rt.size else math.nan,
+        "planning_p95_ms": float(np.percentile(rt, 95)) if rt.size else math.nan,
+        "error": r.error,
+    }
+
+
+def summarise(results: pd.DataFrame) -> RunSummary:
+    ok = results[results["error"].fillna("") == ""]
+    times = ok["time_to_destination_s"].to_numpy(float)
+    return RunSummary(
+        trials=len(results), errors=len(results) - len(ok),
+        collision_rate=float(ok["collided"].mean()) if len(ok) else math.nan,
+        time_mean_s=float(times.mean()) if len(times) else math.nan,
+        time_std_s=float(times.std(ddof=1)) if len(times) > 1 else 0.0,
+        background_collision_trials=int((ok["background_collisions"] > 0).sum()))
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, out_dir: Path | None,
+                 gui: bool = False, progress: bool = True, echo=print, trial_hook=None) -> pd.DataFrame:
+    """Run ``trials`` paired trials; returns the results table (and writes it if ``out_dir``).
+
+    Trial k uses the seed derived from (seed, k), the same for every controller. A SUMO error
+    in one trial is recorded in that trial's ``error`` column and the next trials still run.
+    ``trial_hook(session, trial)`` runs before each trial (used by tests to inject faults).
+    """
+    intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
+    session = SumoSession(intersection, scenario.simulation.step_s, gui=gui, gui_delay_ms=50 if gui else 0)
+    rows, traj_frames, collision_rows = [], [], []
+    bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",
+               disable=not progress or trials < 2, leave=False)
+    try:
+        for k in bar:
+            spec = sample_trial(scenario, intersection, k, run_seed=seed)
+            try:
+                if trial_hook is not None:
+                    trial_hook(session, k)
+                result = run_trial(session, scenario, intersection, spec, controller, record=out_dir is not None)
+            except (SumoError, *session.errors) as exc:
+                session.abandon()
+                message = " ".join(str(exc).split()) or type(exc).__name__
+                result = TrialResult(trial=k, seed=spec.seed, controller=controller, error=message)
+            rows.append(_result_row(result))
+            if result.trajectory:
+                frame = pd.DataFrame(result.trajectory, columns=[
+                    "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"])
+                frame.insert(0, "trial", k)
+                traj_frames.append(frame)
+            collision_rows += [{"trial": k, "time_s": e.time_s, "a": e.a, "b": e.b, "source": e.source,
+                                "involves_ego": int(e.involves_ego)} for e in result.collisions]
+            tqdm.write(_trial_line(result)) if progress and trials >= 2 else echo(_trial_line(result))
+    finally:
+        bar.close()
+        session.close()
+    results = pd.DataFrame(rows, columns=RESULT_COLUMNS)
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        _atomic_write(out_dir / "results.csv",
+                      lambda p: results.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
+        collisions = pd.DataFrame(collision_rows, columns=["trial", "time_s", "a", "b", "source", "involves_ego"])
+        _atomic_write(out_dir / "collisions.csv",
+                      lambda p: collisions.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
+        traj = (pd.concat(traj_frames, ignore_index=True) if traj_frames else pd.DataFrame(
+            columns=["trial", "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]))
+        _atomic_write(out_dir / "trajectories.parquet", lambda p: traj.to_parquet(p, index=False))
+    return results
+
+
+def _trial_line(r: TrialResult) -> str:
+    if r.error:
+        return f"trial {r.trial:3d} seed {r.seed:10d}  ERROR: {r.error}"
+    status = "COLLISION" if r.collided else ("arrived" if r.arrived else "timeout")
+    return (f"trial {r.trial:3d} seed {r.seed:10d}  {status:9s}  time {r.time_to_destination_s:5.1f} s  "
+            f"min distance {r.min_distance_m:5.1f} m")

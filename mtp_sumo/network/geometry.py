@@ -1,0 +1,292 @@
+"""Intersection geometry from sumolib: centre, arms, movements (paths) and conflict zones.
+
+Arm order (the order of the destination one-hot the model uses): the junction's
+four two-way arms sorted counterclockwise by the direction in which they leave the
+centre, starting from the arm closest to due south (-90 deg). On the bundled net
+that is ``0 south, 1 east, 2 north, 3 west``; on a user's net the names are those
+of the same slots (the first arm counterclockwise from south is called "south").
+
+All lengths are metres, angles radians (counterclockwise from +x) unless named
+``*_deg``. A movement's path is the approach lane, the internal lane(s) and the
+exit lane joined into one polyline parameterised by arc length ``s``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+ARM_NAMES: tuple[str, ...] = ("south", "east", "north", "west")
+#: Lateral distance (m) between two paths' centrelines under which cars on them can touch.
+CONFLICT_DISTANCE_M = 2.6
+#: Sampling step (m) used to find conflict zones.
+_SAMPLE_M = 0.25
+
+
+class GeometryError(ValueError):
+    """The junction does not have the shape the harness needs; the message is one line."""
+
+
+def arm_index(name_or_index: str | int) -> int:
+    if isinstance(name_or_index, int):
+        return name_or_index
+    return ARM_NAMES.index(name_or_index)
+
+
+@dataclass(frozen=True)
+class Arm:
+    index: int
+    name: str
+    angle_rad: float  #: direction from the centre out along the arm
+    in_edge: str  #: edge that enters the junction from this arm
+    out_edge: str  #: edge that leaves the junction along this arm
+
+
+@dataclass(frozen=True, eq=False)
+class Movement:
+    """One origin-arm to destination-arm path through the junction."""
+
+    origin: int
+    destination: int
+    turn: str  #: "right", "straight" or "left"
+    edges: tuple[str, str]  #: route: approach edge, exit edge
+    lanes: tuple[str, ...]  #: approach lane, internal lane(s), exit lane
+    lane_offsets_m: dict[str, float]  #: arc length at which each lane starts
+    xy: np.ndarray  #: (P, 2) polyline vertices
+    s: np.ndarray  #: (P,) arc length of each vertex, s[0] = 0
+    stop_line_s: float  #: arc length where the junction (first internal lane) begins
+    exit_s: float  #: arc length where the exit lane begins
+    centre_s: float  #: arc length of the point nearest the junction centre
+    centre: tuple[float, float] = field(repr=False, default=(0.0, 0.0))
+
+    @property
+    def key(self) -> tuple[int, int]:
+        return (self.origin, self.destination)
+
+    @property
+    def length_m(self) -> float:
+        return float(self.s[-1])
+
+    def position(self, s: np.ndarray | float) -> np.ndarray:
+        """Points at arc length ``s`` (any shape) -> shape ``s.shape + (2,)``; clamped to the path."""
+        s = np.asarray(s, dtype=float)
+        return np.stack([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])], axis=-1)
+
+    def heading(self, s: np.ndarray | float) -> np.ndarray:
+        """Heading (rad, counterclockwise from +x) of the segment containing ``s``."""
+        s = np.asarray(s, dtype=float)
+        seg = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
+        d = self.xy[seg + 1] - self.xy[seg]
+        return np.arctan2(d[..., 1], d[..., 0])
+
+    def s_at_distance_before_centre(self, distance_m: float) -> float:
+        """Arc length on the approach at which the path is ``distance_m`` from the centre."""
+        ss = np.linspace(0.0, self.centre_s, 2000)
+        d = np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
+        if distance_m > d[0]:
+            raise GeometryError(
+                f"start distance {distance_m:.1f} m exceeds the approach length ({d[0]:.1f} m from the centre)")
+        return float(np.interp(-distance_m, -d, ss))  # d decreases along ss
+
+    def s_at_distance_after_centre(self, distance_m: float) -> float:
+        """Arc length on the exit at which the path is ``distance_m`` from the centre."""
+        ss = np.linspace(self.centre_s, self.length_m, 2000)
+        d = np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
+        if distance_m > d[-1]:
+            raise GeometryError(
+                f"distance {distance_m:.1f} m exceeds the exit arm ({d[-1]:.1f} m from the centre)")
+        return float(np.interp(distance_m, d, ss))
+
+
+@dataclass(frozen=True)
+class ConflictZone:
+    """Where movement ``a`` and movement ``b`` come within CONFLICT_DISTANCE_M of each other.
+
+    ``a_in_s``/``a_out_s`` bound the zone along a's path, ``b_in_s``/``b_out_s`` along b's.
+    ``kind`` is "cross" (paths cross) or "merge" (same exit lane).
+    """
+
+    a: tuple[int, int]
+    b: tuple[int, int]
+    a_in_s: float
+    a_out_s: float
+    b_in_s: float
+    b_out_s: float
+    kind: str
+
+    def swapped(self) -> "ConflictZone":
+        return ConflictZone(self.b, self.a, self.b_in_s, self.b_out_s, self.a_in_s, self.a_out_s, self.kind)
+
+
+@dataclass(frozen=True, eq=False)
+class Intersection:
+    net_file: Path
+    junction_id: str
+    centre: tuple[float, float]
+    arms: tuple[Arm, ...]
+    movements: dict[tuple[int, int], Movement]
+    conflicts: dict[tuple[tuple[int, int], tuple[int, int]], ConflictZone]
+
+    def movement(self, origin: int | str, destination: int | str) -> Movement:
+        key = (arm_index(origin), arm_index(destination))
+        if key not in self.movements:
+            raise GeometryError(f"no movement from arm {key[0]} to arm {key[1]} at junction {self.junction_id}")
+        return self.movements[key]
+
+    def conflict(self, a: tuple[int, int], b: tuple[int, int]) -> ConflictZone | None:
+        return self.conflicts.get((a, b))
+
+    def arm_of_edge(self, edge_id: str) -> int | None:
+        for arm in self.arms:
+            if edge_id in (arm.in_edge, arm.out_edge):
+                return arm.index
+        return None
+
+
+def _angle_of(points: np.ndarray, centre: np.ndarray) -> float:
+    d = points - centre
+    return math.atan2(d[1], d[0])
+
+
+def _turn_name(origin_angle: float, destination_angle: float) -> str:
+    # Heading in = opposite of origin arm direction; heading out = destination arm direction.
+    heading_in = origin_angle + math.pi
+    delta = (destination_angle - heading_in + math.pi) % (2 * math.pi) - math.pi
+    if abs(delta) < math.radians(45):
+        return "straight"
+    return "left" if delta > 0 else "right"
+
+
+def _lane_chain(net, conn) -> list[str]:
+    """Approach lane, internal lanes (following chained internal junctions), exit lane."""
+    lanes = [conn.getFromLane().getID()]
+    via = conn.getViaLaneID()
+    seen = 0
+    while via and seen < 5:
+        lanes.append(via)
+        nxt = [c for c in net.getLane(via).getOutgoing() if c.getToLane() is not None]
+        internal = [c.getToLane().getID() for c in nxt if c.getToLane().getID().startswith(":")]
+        via = internal[0] if internal else ""
+        seen += 1
+    lanes.append(conn.getToLane().getID())
+    return lanes
+
+
+def _build_path(net, lanes: list[str]) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """Join the lanes' shapes into one polyline; returns (xy (P,2), s (P,), lane start offsets)."""
+    pts: list[tuple[float, float]] = []
+    offsets: dict[str, float] = {}
+    s_total = 0.0
+    for lane_id in lanes:
+        shape = [(float(p[0]), float(p[1])) for p in net.getLane(lane_id).getShape()]
+        if pts:
+            gap = math.dist(pts[-1], shape[0])
+            s_total += gap
+            if gap < 1e-6:
+                shape = shape[1:]
+        offsets[lane_id] = s_total
+        if not pts:
+            pts.append(shape[0])
+            shape = shape[1:]
+        for p in shape:
+            s_total += math.dist(pts[-1], p)
+            pts.append(p)
+    xy = np.asarray(pts, dtype=float)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    return xy, s, offsets
+
+
+def _conflict_zone(ma: Movement, mb: Movement) -> ConflictZone | None:
+    if ma.origin == mb.origin:
+        return None  # same approach lane: car-following handles it
+    lo_a, hi_a = ma.stop_line_s - 1.0, min(ma.exit_s + 8.0, ma.length_m)
+    lo_b, hi_b = mb.stop_line_s - 1.0, min(mb.exit_s + 8.0, mb.length_m)
+    sa = np.arange(lo_a, hi_a, _SAMPLE_M)
+    sb = np.arange(lo_b, hi_b, _SAMPLE_M)
+    pa, pb = ma.position(sa), mb.position(sb)
+    dist = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
+    close = dist < CONFLICT_DISTANCE_M
+    if not close.any():
+        return None
+    ia = np.flatnonzero(close.any(axis=1))
+    ib = np.flatnonzero(close.any(axis=0))
+    kind = "merge" if ma.destination == mb.destination else "cross"
+    return ConflictZone(ma.key, mb.key, float(sa[ia[0]]), float(sa[ia[-1]]), float(sb[ib[0]]),
+                        float(sb[ib[-1]]), kind)
+
+
+@lru_cache(maxsize=16)
+def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection:
+    import sumolib
+
+    net = sumolib.net.readNet(net_file, withInternal=True)
+    if not net.hasNode(junction_id):
+        raise GeometryError(f"junction {junction_id!r} not found in {Path(net_file).name}")
+    node = net.getNode(junction_id)
+    centre = np.asarray(node.getCoord()[:2], dtype=float)
+    incoming = [e for e in node.getIncoming() if e.getFunction() != "internal"]
+    outgoing = [e for e in node.getOutgoing() if e.getFunction() != "internal"]
+    in_angles = {e.getID(): _angle_of(np.asarray(e.getShape()[0][:2]), centre) for e in incoming}
+    out_angles = {e.getID(): _angle_of(np.asarray(e.getShape()[-1][:2]), centre) for e in outgoing}
+    if len(incoming) != 4 or len(outgoing) != 4:
+        raise GeometryError(
+            f"junction {junction_id!r} has {len(incoming)} incoming and {len(outgoing)} outgoing edges; "
+            "need four two-way arms")
+    arms_raw = []
+    used_out: set[str] = set()
+    for in_id, a_in in in_angles.items():
+        best = min((o for o in out_angles if o not in used_out),
+                   key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
+        used_out.add(best)
+        mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
+        arms_raw.append((mean, in_id, best))
+    # 1e-6 rad tolerance so that an arm pointing due south (-pi/2) sorts first despite rounding.
+    arms_raw.sort(key=lambda t: (t[0] + math.pi / 2 + 1e-6) % (2 * math.pi))
+    arms = tuple(Arm(i, ARM_NAMES[i], a, in_id, out_id) for i, (a, in_id, out_id) in enumerate(arms_raw))
+
+    movements: dict[tuple[int, int], Movement] = {}
+    for o in arms:
+        in_edge = net.getEdge(o.in_edge)
+        for d in arms:
+            if d.index == o.index:
+                continue
+            conns = in_edge.getOutgoing().get(net.getEdge(d.out_edge), [])
+            if not conns:
+                continue
+            turn = _turn_name(o.angle_rad, d.angle_rad)
+            conns = sorted(conns, key=lambda c: (c.getFromLane().getIndex(), c.getToLane().getIndex()))
+            conn = conns[-1] if turn == "left" else conns[0]
+            lanes = _lane_chain(net, conn)
+            xy, s, offsets = _build_path(net, lanes)
+            approach_len = net.getLane(lanes[0]).getLength()
+            exit_start = offsets[lanes[-1]]
+            ss = np.linspace(0, s[-1], 4000)
+            pts = np.stack([np.interp(ss, s, xy[:, 0]), np.interp(ss, s, xy[:, 1])], axis=1)
+            centre_s = float(ss[np.argmin(np.linalg.norm(pts - centre, axis=1))])
+            movements[(o.index, d.index)] = Movement(
+                origin=o.index, destination=d.index, turn=turn, edges=(o.in_edge, d.out_edge),
+                lanes=tuple(lanes), lane_offsets_m=offsets, xy=xy, s=s,
+                stop_line_s=float(min(approach_len, offsets[lanes[1]] if len(lanes) > 2 else approach_len)),
+                exit_s=float(exit_start), centre_s=centre_s, centre=(float(centre[0]), float(centre[1])))
+    conflicts = {}
+    for ka, ma in movements.items():
+        for kb, mb in movements.items():
+            if ka < kb:
+                zone = _conflict_zone(ma, mb)
+                if zone is not None:
+                    conflicts[(ka, kb)] = zone
+                    conflicts[(kb, ka)] = zone.swapped()
+    return Intersection(Path(net_file), junction_id, (float(centre[0]), float(centre[1])), arms, movements,
+                        conflicts)
+
+
+def load_intersection(net_file: Path | str, junction_id: str) -> Intersection:
+    """Read the junction's geometry (cached per file version)."""
+    path = Path(net_file).resolve()
+    if not path.is_file():
+        raise GeometryError(f"network file not found: {net_file}")
+    return _load_cached(str(path), path.stat().st_mtime_ns, junction_id)

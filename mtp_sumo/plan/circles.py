@@ -1,0 +1,27 @@
+"""The paper's three-circle car footprint, vectorised: shared by MPC and (later) MTPnav's J_col."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M
+
+#: circle centres at -L/3, 0, +L/3 along the heading; radius covers the box's thirds
+CIRCLE_OFFSETS_M = np.array([-CAR_LENGTH_M / 3.0, 0.0, CAR_LENGTH_M / 3.0])
+CIRCLE_RADIUS_M = math.hypot(CAR_LENGTH_M / 6.0, CAR_WIDTH_M / 2.0)
+
+
+def circle_centres(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """xy (..., 2), heading (...) -> (..., 3, 2) circle centres."""
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (..., 2)
+    return xy[..., None, :] + CIRCLE_OFFSETS_M[:, None] * direction[..., None, :]
+
+
+def circle_collisions(a: np.ndarray, b: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+    """a (..., 3, 2), b (..., 3, 2) broadcastable -> (...) True where any circle pair overlaps."""
+    d = a[..., :, None, :] - b[..., None, :, :]  # (..., 3, 3, 2)
+    dist2 = (d * d).sum(axis=-1)
+    limit = 2.0 * CIRCLE_RADIUS_M + margin_m
+    return (dist2 < limit * limit).any(axis=(-1, -2))

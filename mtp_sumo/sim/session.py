@@ -1,0 +1,242 @@
+"""A SUMO session: the only code that talks to libsumo (or traci for sumo-gui).
+
+libsumo holds one simulation per process; a session starts SUMO once and
+``load``s it again for each trial. Vehicle state comes from subscriptions, and
+SUMO's junction collisions are read only on the steps where SUMO reports some.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import traci.constants as tc
+
+from mtp_sumo.network import Intersection
+from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_sumo_angle
+from mtp_sumo.trial import VehicleSpec
+
+BASE_VTYPE = "mtp_car"
+_SUBSCRIBED = [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_DISTANCE, tc.VAR_LANE_ID]
+#: speedMode: 31 = all checks on (SUMO's default); 32 = every check off, setSpeed is exact.
+SPEED_MODE_DEFAULT = 31
+SPEED_MODE_EXACT = 32
+
+
+class SumoError(RuntimeError):
+    """SUMO failed during a trial (wraps TraCIException / FatalTraCIError)."""
+
+
+class DisplayError(RuntimeError):
+    """sumo-gui was asked for without a display."""
+
+
+def _vtype_xml() -> str:
+    return (
+        '<additional>\n'
+        f'    <vType id="{BASE_VTYPE}" vClass="passenger" length="{CAR_LENGTH_M}" width="{CAR_WIDTH_M}" '
+        'minGap="2.0" carFollowModel="Krauss" sigma="0" speedDev="0" speedFactor="1" tau="1.0" '
+        'accel="2.6" decel="4.5" emergencyDecel="9.0" impatience="0" '
+        'jmIgnoreJunctionFoeProb="1" jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100"/>\n'
+        '</additional>\n')
+
+
+@dataclass(frozen=True)
+class SumoCollision:
+    collider: str
+    victim: str
+    kind: str  #: SUMO's collision type, e.g. "junction", "collision", "frontal"
+
+
+def check_display() -> None:
+    """Raise DisplayError unless a display is available (sumo-gui kills a process without one)."""
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        raise DisplayError("--gui needs a display: DISPLAY is not set (run under xvfb-run -a, or drop --gui)")
+
+
+class SumoSession:
+    """Runs trials of one intersection in one SUMO instance.
+
+    ``gui=True`` drives sumo-gui over traci; otherwise libsumo in-process.
+    """
+
+    def __init__(self, intersection: Intersection, step_s: float = 0.1, gui: bool = False,
+                 gui_delay_ms: int = 0):
+        self.intersection = intersection
+        self.step_s = step_s
+        self.gui = gui
+        self.gui_delay_ms = gui_delay_ms
+        if gui:
+            check_display()
+            import traci as backend
+        else:
+            import libsumo as backend
+        self.sumo = backend
+        self._tmp = Path(tempfile.mkdtemp(prefix="mtp_sumo_"))
+        self._vtype_file = self._tmp / "vtypes.add.xml"
+        self._vtype_file.write_text(_vtype_xml())
+        self._running = False
+        self._specs: dict[str, VehicleSpec] = {}
+        self._length: dict[str, float] = {}
+        self._controlled_by: dict[str, str] = {}
+        self._speed_cmd: dict[str, float] = {}
+        self.time_s = 0.0
+
+    # ----------------------------------------------------------------- lifecycle
+    def _args(self, seed: int) -> list[str]:
+        return [
+            "-n", str(self.intersection.net_file), "-a", str(self._vtype_file),
+            "--step-length", f"{self.step_s}", "--seed", str(seed), "--begin", "0",
+            "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+            "--collision.action", "warn", "--time-to-teleport", "-1", "--no-step-log", "true",
+            "--no-warnings", "true", "--xml-validation", "never", "--duration-log.disable", "true",
+        ]
+
+    def reset(self, seed: int) -> None:
+        """Start SUMO (first call) or reload it for a new trial with ``seed``."""
+        args = self._args(seed)
+        try:
+            if self._running:
+                self.sumo.load(args)
+            else:
+                if self.gui:
+                    binary = shutil.which("sumo-gui") or "sumo-gui"
+                    extra = ["--start", "--quit-on-end", "--delay", str(self.gui_delay_ms)]
+                    self.sumo.start([binary, *args, *extra])
+                else:
+                    self.sumo.start(["sumo", *args])
+                self._running = True
+            for (o, d), movement in self.intersection.movements.items():
+                self.sumo.route.add(f"r_{o}_{d}", list(movement.edges))
+            self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
+        except self._errors() as exc:
+            self._running = False
+            raise SumoError(str(exc)) from exc
+        self._specs.clear()
+        self._length.clear()
+        self._controlled_by.clear()
+        self._speed_cmd.clear()
+        self.time_s = 0.0
+
+    def close(self) -> None:
+        if self._running:
+            try:
+                self.sumo.close()
+            except Exception:  # noqa: BLE001 - closing a broken connection must not mask the real error
+                pass
+            self._running = False
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def abandon(self) -> None:
+        """After a SUMO error: drop the instance so the next reset starts afresh."""
+        if self._running:
+            try:
+                self.sumo.close()
+            except Exception:  # noqa: BLE001
+                pass
+        self._running = False
+
+    def _errors(self) -> tuple[type[BaseException], ...]:
+        import traci.exceptions
+
+        errs: list[type[BaseException]] = [traci.exceptions.TraCIException, traci.exceptions.FatalTraCIError]
+        if hasattr(self.sumo, "TraCIException"):
+            errs.append(self.sumo.TraCIException)
+        if hasattr(self.sumo, "FatalTraCIError"):
+            errs.append(self.sumo.FatalTraCIError)
+        return tuple(errs)
+
+    @property
+    def errors(self) -> tuple[type[BaseException], ...]:
+        return self._errors()
+
+    # ----------------------------------------------------------------- vehicles
+    def add_vehicle(self, spec: VehicleSpec) -> None:
+        """Insert a vehicle with its own vType copy carrying its drawn parameters."""
+        p = spec.params
+        vtype = f"vt_{spec.vehicle_id}"
+        v = self.sumo.vehicletype
+        v.copy(BASE_VTYPE, vtype)
+        v.setMaxSpeed(vtype, p.target_speed_mps)
+        v.setAccel(vtype, p.accel_mps2)
+        v.setDecel(vtype, p.decel_mps2)
+        v.setEmergencyDecel(vtype, max(9.0, p.decel_mps2))
+        v.setTau(vtype, max(0.3, p.reaction_time_s))
+        movement = self.intersection.movements[spec.movement]
+        lane_index = movement.lanes[0].rsplit("_", 1)[1]
+        depart = "now" if spec.depart_time_s <= self.time_s + 1e-9 else f"{spec.depart_time_s:.3f}"
+        self.sumo.vehicle.add(
+            spec.vehicle_id, f"r_{spec.movement[0]}_{spec.movement[1]}", typeID=vtype, depart=depart,
+            departLane=lane_index, departPos=f"{spec.start_s:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
+        self._specs[spec.vehicle_id] = spec
+        self._length[spec.vehicle_id] = CAR_LENGTH_M
+        self._controlled_by[spec.vehicle_id] = "driver"
+
+    def step(self) -> None:
+        self.sumo.simulationStep()
+        self.time_s = self.sumo.simulation.getTime()
+        sim = self.sumo.simulation.getSubscriptionResults()
+        for vid in sim.get(tc.VAR_DEPARTED_VEHICLES_IDS, ()):
+            self.sumo.vehicle.subscribe(vid, _SUBSCRIBED)
+        self._colliding = sim.get(tc.VAR_COLLIDING_VEHICLES_NUMBER, 0)
+
+    def states(self) -> dict[str, VehicleState]:
+        """Every vehicle in the network now, keyed by id (insertion order)."""
+        out: dict[str, VehicleState] = {}
+        results = self.sumo.vehicle.getAllSubscriptionResults()
+        for vid, r in results.items():
+            spec = self._specs.get(vid)
+            if spec is None:
+                continue
+            fx, fy = r[tc.VAR_POSITION]
+            heading = math.radians(90.0 - r[tc.VAR_ANGLE])
+            heading = (heading + math.pi) % (2 * math.pi) - math.pi
+            half = 0.5 * self._length[vid]
+            out[vid] = VehicleState(
+                vehicle_id=vid, x_m=fx - half * math.cos(heading), y_m=fy - half * math.sin(heading),
+                heading_rad=heading, speed_mps=r[tc.VAR_SPEED], s_m=spec.start_s + r[tc.VAR_DISTANCE],
+                lane_id=r[tc.VAR_LANE_ID], movement=spec.movement, controlled_by=self._controlled_by[vid])
+        return out
+
+    def collisions(self) -> list[SumoCollision]:
+        """SUMO's collisions this step (empty unless SUMO flagged colliding vehicles)."""
+        if not self._colliding:
+            return []
+        return [SumoCollision(c.collider, c.victim, c.type) for c in self.sumo.simulation.getCollisions()]
+
+    # ----------------------------------------------------------------- commands
+    def set_speed(self, vehicle_id: str, speed_mps: float | None) -> None:
+        """Command a speed (m/s) within the vehicle's own limits, or None to release to the driver model."""
+        value = -1.0 if speed_mps is None else float(speed_mps)
+        if self._speed_cmd.get(vehicle_id, -1.0) == value:
+            return
+        self.sumo.vehicle.setSpeed(vehicle_id, value)
+        self._speed_cmd[vehicle_id] = value
+
+    def take_over(self, vehicle_id: str, controller: str) -> None:
+        """Every SUMO check off: the controller's setSpeed is exact from now on."""
+        self.sumo.vehicle.setSpeedMode(vehicle_id, SPEED_MODE_EXACT)
+        self._controlled_by[vehicle_id] = controller
+
+    def hand_back(self, vehicle_id: str) -> None:
+        self.sumo.vehicle.setSpeedMode(vehicle_id, SPEED_MODE_DEFAULT)
+        self.set_speed(vehicle_id, None)
+        self._controlled_by[vehicle_id] = "driver"
+
+    def move_to(self, vehicle_id: str, x_m: float, y_m: float, heading_rad: float, speed_mps: float) -> None:
+        """Place a vehicle's centre at (x, y) with a heading (kinematic control via moveToXY)."""
+        half = 0.5 * self._length[vehicle_id]
+        fx, fy = x_m + half * math.cos(heading_rad), y_m + half * math.sin(heading_rad)
+        self.sumo.vehicle.moveToXY(vehicle_id, "", -1, fx, fy, heading_to_sumo_angle(heading_rad), keepRoute=2)
+        self.set_speed(vehicle_id, speed_mps)
+
+    def remove(self, vehicle_id: str) -> None:
+        self.sumo.vehicle.remove(vehicle_id)
+
+    # ----------------------------------------------------------------- gui
+    def screenshot(self, path: Path) -> None:
+        self.sumo.gui.screenshot("View #0", str(path))

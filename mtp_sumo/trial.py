@@ -1,0 +1,106 @@
+"""One trial's vehicles, drawn reproducibly from a scenario and the trial's seed.
+
+Trial k of a run with seed S uses ``trial_seed(S, k)``; the draws happen in a fixed
+order that does not depend on the controller, so trials are paired across
+controllers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mtp_sumo.config import DriverProfile, Scenario
+from mtp_sumo.network import Intersection
+from mtp_sumo.network.geometry import arm_index
+
+KMH = 1.0 / 3.6
+EGO_ID = "ego"
+
+
+def trial_seed(run_seed: int, trial: int) -> int:
+    """A 31-bit seed for trial ``trial`` of a run seeded ``run_seed`` (SUMO takes a signed int)."""
+    return int(np.random.SeedSequence([int(run_seed), int(trial)]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """One vehicle's drawn driver parameters (SI units)."""
+
+    profile: str
+    target_speed_mps: float
+    accel_mps2: float
+    decel_mps2: float
+    gap_acceptance_s: float
+    reaction_time_s: float
+    ignore_conflict_prob: float
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    vehicle_id: str
+    is_ego: bool
+    movement: tuple[int, int]  #: (origin arm, destination arm)
+    params: DriverParams
+    start_s: float  #: arc length along the movement's path at departure (m)
+    start_distance_m: float  #: distance from the centre at departure (m)
+    depart_time_s: float
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    trial: int
+    seed: int
+    vehicles: tuple[VehicleSpec, ...]
+
+    @property
+    def ego(self) -> VehicleSpec:
+        return next(v for v in self.vehicles if v.is_ego)
+
+
+def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    lo, hi = bounds
+    return float(rng.uniform(lo, hi)) if hi > lo else float(lo)
+
+
+def draw_params(rng: np.random.Generator, name: str, profile: DriverProfile) -> DriverParams:
+    """Draw one vehicle's parameters from a profile (always the same number of draws)."""
+    return DriverParams(
+        profile=name,
+        target_speed_mps=_uniform(rng, profile.target_speed_kmh) * KMH,
+        accel_mps2=_uniform(rng, profile.accel_mps2),
+        decel_mps2=_uniform(rng, profile.decel_mps2),
+        gap_acceptance_s=_uniform(rng, profile.gap_acceptance_s),
+        reaction_time_s=_uniform(rng, profile.reaction_time_s),
+        ignore_conflict_prob=profile.ignore_conflict_prob,
+    )
+
+
+def _pick_profile(rng: np.random.Generator, profile: str | tuple[str, ...]) -> str:
+    if isinstance(profile, str):
+        rng.integers(0, 1)  # keep the number of draws independent of the form
+        return profile
+    return profile[int(rng.integers(0, len(profile)))]
+
+
+def sample_trial(scenario: Scenario, intersection: Intersection, trial: int, run_seed: int | None = None) -> TrialSpec:
+    """Draw the vehicles of trial ``trial``: profiles, parameters, start positions, departures."""
+    seed = trial_seed(scenario.simulation.seed if run_seed is None else run_seed, trial)
+    rng = np.random.default_rng(seed)
+    entries = [(EGO_ID, True, scenario.ego.arm, scenario.ego.destination, scenario.ego.profile,
+                scenario.ego.start_distance_m, (0.0, 0.0))]
+    entries += [(f"agent{i}", False, a.arm, a.destination, a.profile, a.start_distance_m, a.depart_time_s)
+                for i, a in enumerate(scenario.agents)]
+    vehicles = []
+    for vid, is_ego, arm, dest, profile, start_range, depart_range in entries:
+        name = _pick_profile(rng, profile)
+        params = draw_params(rng, name, scenario.profile(name))
+        start_distance = _uniform(rng, start_range)
+        depart = _uniform(rng, depart_range)
+        movement = intersection.movement(arm, dest)
+        vehicles.append(VehicleSpec(
+            vehicle_id=vid, is_ego=is_ego, movement=(arm_index(arm), arm_index(dest)), params=params,
+            start_s=movement.s_at_distance_before_centre(start_distance), start_distance_m=start_distance,
+            depart_time_s=depart))
+    return TrialSpec(trial=trial, seed=seed, vehicles=tuple(vehicles))
