@@ -29,6 +29,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     controller = args.controller or scenario.ego.controller.value
     trials = args.trials if args.trials is not None else scenario.trials
     seed = args.seed if args.seed is not None else scenario.simulation.seed
+    if trials < 1:
+        raise ConfigError("--trials", f"must be at least 1, got {trials}")
+    if not 0 <= seed < 2**31:
+        raise ConfigError("--seed", f"must be in [0, 2^31), got {seed}")
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{controller}"
     results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet)
     print(summarise(results).line(controller))

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import Any, Union
+from typing import Annotated, Any, Optional, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 from mtp_sumo.network.geometry import ARM_NAMES
 
@@ -28,6 +28,11 @@ class ConfigError(ValueError):
         self.field = field
         self.problem = problem
         super().__init__(f"{field}: {problem}" if field else problem)
+
+
+#: numbers that refuse YAML booleans and strings ("trials: true" is an error, not 1)
+Float = Annotated[float, Strict()]
+Int = Annotated[int, Strict()]
 
 
 class _Frozen(BaseModel):
@@ -62,6 +67,13 @@ def range_field(ge: float | None = None, le: float | None = None):
     return check
 
 
+def _optional(check):
+    def inner(value: Any):
+        return None if value is None else check(value)
+
+    return inner
+
+
 class Controller(str, Enum):
     autopilot = "autopilot"  #: the ego keeps its SUMO driver model (the paper's homogeneous baseline)
     mpc = "mpc"  #: reactive MPC over the ego's speed profile, others at constant velocity
@@ -85,7 +97,7 @@ class DriverProfile(_Frozen):
     decel_mps2: tuple[float, float] = (4.0, 5.0)
     gap_acceptance_s: tuple[float, float] = (1.5, 2.5)
     reaction_time_s: tuple[float, float] = (0.5, 1.0)
-    ignore_conflict_prob: float = Field(0.0, ge=0.0, le=1.0)
+    ignore_conflict_prob: Float = Field(0.0, ge=0.0, le=1.0)
 
     _speed = field_validator("target_speed_kmh", mode="before")(range_field(ge=1.0, le=150.0))
     _accel = field_validator("accel_mps2", mode="before")(range_field(ge=0.1, le=10.0))
@@ -100,9 +112,9 @@ DEFAULT_PROFILES: dict[str, DriverProfile] = {
     "cautious": DriverProfile(target_speed_kmh=(10.0, 25.0), accel_mps2=(1.0, 2.0), decel_mps2=(3.5, 4.5),
                               gap_acceptance_s=(2.5, 3.5), reaction_time_s=(0.8, 1.2), ignore_conflict_prob=0.0),
     "normal": DriverProfile(target_speed_kmh=(20.0, 40.0), accel_mps2=(2.0, 3.0), decel_mps2=(4.0, 5.0),
-                            gap_acceptance_s=(1.0, 2.0), reaction_time_s=(0.6, 1.0), ignore_conflict_prob=0.3),
+                            gap_acceptance_s=(1.0, 2.0), reaction_time_s=(0.6, 1.0), ignore_conflict_prob=0.4),
     "aggressive": DriverProfile(target_speed_kmh=(30.0, 45.0), accel_mps2=(3.0, 4.0), decel_mps2=(4.5, 6.0),
-                                gap_acceptance_s=(0.3, 0.8), reaction_time_s=(0.4, 0.7), ignore_conflict_prob=0.8),
+                                gap_acceptance_s=(0.3, 0.8), reaction_time_s=(0.4, 0.7), ignore_conflict_prob=0.9),
 }
 
 def _check_arm(value: str) -> str:
@@ -117,9 +129,9 @@ class NetworkConfig(_Frozen):
 
 
 class SimulationConfig(_Frozen):
-    step_s: float = Field(0.1, gt=0.0, le=1.0)
-    time_limit_s: float = Field(30.0, gt=0.0, le=3600.0)
-    seed: int = Field(0, ge=0, lt=2**31)
+    step_s: Float = Field(0.1, gt=0.0, le=1.0)
+    time_limit_s: Float = Field(30.0, gt=0.0, le=3600.0)
+    seed: Int = Field(0, ge=0, lt=2**31)
 
 
 class DriversConfig(_Frozen):
@@ -133,8 +145,8 @@ class EgoConfig(_Frozen):
     profile: Union[str, tuple[str, ...]] = "normal"
     controller: Controller = Controller.mpc
     control_mode: ControlMode = ControlMode.route
-    takeover_radius_m: float = Field(25.0, gt=0.0, le=200.0)
-    arrival_distance_m: float = Field(40.0, gt=0.0, le=500.0)  #: past the centre, on the exit arm
+    takeover_radius_m: Float = Field(25.0, gt=0.0, le=200.0)
+    arrival_distance_m: Float = Field(40.0, gt=0.0, le=500.0)  #: past the centre, on the exit arm
 
     _arm = field_validator("arm", "destination")(_check_arm)
     _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
@@ -149,20 +161,29 @@ class EgoConfig(_Frozen):
 
 
 class AgentConfig(_Frozen):
+    """A background vehicle. Its start is either a distance from the centre, or an arrival offset:
+    placed so that, driving freely at its drawn target speed, it reaches the centre
+    ``arrival_offset_s`` after the ego would (negative: before). Offsets near zero force an
+    interaction at the conflict point whatever speeds are drawn."""
+
     arm: str
     destination: str
     profile: Union[str, tuple[str, ...]] = "normal"  #: one name, or a list drawn from uniformly per trial
-    start_distance_m: tuple[float, float] = (50.0, 50.0)
+    start_distance_m: Optional[tuple[float, float]] = None  #: default 50 m when no arrival offset is given
+    arrival_offset_s: Optional[tuple[float, float]] = None
     depart_time_s: tuple[float, float] = (0.0, 0.0)
 
     _arm = field_validator("arm", "destination")(_check_arm)
-    _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
+    _start = field_validator("start_distance_m", mode="before")(_optional(range_field(ge=1.0, le=1000.0)))
+    _offset = field_validator("arrival_offset_s", mode="before")(_optional(range_field(ge=-60.0, le=60.0)))
     _depart = field_validator("depart_time_s", mode="before")(range_field(ge=0.0, le=3600.0))
 
     @model_validator(mode="after")
     def _distinct(self) -> "AgentConfig":
         if self.arm == self.destination:
             raise ValueError("destination: equals the origin arm")
+        if self.start_distance_m is not None and self.arrival_offset_s is not None:
+            raise ValueError("arrival_offset_s: give either start_distance_m or arrival_offset_s, not both")
         return self
 
 
@@ -171,7 +192,7 @@ class Scenario(_Frozen):
     network: NetworkConfig = NetworkConfig()
     simulation: SimulationConfig = SimulationConfig()
     drivers: DriversConfig = DriversConfig()
-    trials: int = Field(20, ge=1, le=100000)
+    trials: Int = Field(20, ge=1, le=100000)
     ego: EgoConfig = EgoConfig()
     agents: tuple[AgentConfig, ...] = ()
     profiles: dict[str, DriverProfile] = Field(default_factory=dict)  #: merged over DEFAULT_PROFILES
@@ -266,7 +287,8 @@ def check_network(scenario: Scenario) -> None:
     for where, arm, dest, start in vehicles:
         try:
             movement = intersection.movement(arm, dest)
-            movement.s_at_distance_before_centre(start[1])
+            if start is not None:
+                movement.s_at_distance_before_centre(start[1])
         except GeometryError as exc:
             field = f"{where}.destination" if "no movement" in str(exc) else f"{where}.start_distance_m"
             raise ConfigError(field, str(exc)) from None

@@ -17,6 +17,15 @@ from mtp_sumo.network.geometry import arm_index
 
 KMH = 1.0 / 3.6
 EGO_ID = "ego"
+DEFAULT_START_DISTANCE = (50.0, 50.0)
+#: an agent placed by arrival offset starts at least this far from the centre (m)
+MIN_START_DISTANCE_M = 15.0
+
+
+def _max_start_distance(movement) -> float:
+    """The farthest a vehicle can start on the movement's approach lane (m from the centre)."""
+    start = movement.position(0.0)
+    return float(np.hypot(start[0] - movement.centre[0], start[1] - movement.centre[1])) - 1.0
 
 
 def trial_seed(run_seed: int, trial: int) -> int:
@@ -89,16 +98,23 @@ def sample_trial(scenario: Scenario, intersection: Intersection, trial: int, run
     seed = trial_seed(scenario.simulation.seed if run_seed is None else run_seed, trial)
     rng = np.random.default_rng(seed)
     entries = [(EGO_ID, True, scenario.ego.arm, scenario.ego.destination, scenario.ego.profile,
-                scenario.ego.start_distance_m, (0.0, 0.0))]
-    entries += [(f"agent{i}", False, a.arm, a.destination, a.profile, a.start_distance_m, a.depart_time_s)
-                for i, a in enumerate(scenario.agents)]
+                scenario.ego.start_distance_m, None, (0.0, 0.0))]
+    entries += [(f"agent{i}", False, a.arm, a.destination, a.profile, a.start_distance_m, a.arrival_offset_s,
+                 a.depart_time_s) for i, a in enumerate(scenario.agents)]
     vehicles = []
-    for vid, is_ego, arm, dest, profile, start_range, depart_range in entries:
+    ego_arrival_s = 0.0
+    for vid, is_ego, arm, dest, profile, start_range, offset_range, depart_range in entries:
         name = _pick_profile(rng, profile)
         params = draw_params(rng, name, scenario.profile(name))
-        start_distance = _uniform(rng, start_range)
+        start_distance = _uniform(rng, start_range or DEFAULT_START_DISTANCE)
+        offset = _uniform(rng, offset_range or (0.0, 0.0))
         depart = _uniform(rng, depart_range)
         movement = intersection.movement(arm, dest)
+        if is_ego:  # free-flow time for the ego's front bumper to reach the centre
+            ego_arrival_s = start_distance / params.target_speed_mps
+        elif offset_range is not None:
+            wanted = params.target_speed_mps * (ego_arrival_s + offset - depart)
+            start_distance = min(max(wanted, MIN_START_DISTANCE_M), _max_start_distance(movement))
         vehicles.append(VehicleSpec(
             vehicle_id=vid, is_ego=is_ego, movement=(arm_index(arm), arm_index(dest)), params=params,
             start_s=movement.s_at_distance_before_centre(start_distance), start_distance_m=start_distance,

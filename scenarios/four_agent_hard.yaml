@@ -1,6 +1,7 @@
 # Four-agent Hard: aggressive and/or normal agents (paper: U[30,45] / U[20,40] km/h).
-# The ego comes from the bottom (south) arm and drives straight north; the other agents'
-# placements force interactions at its conflict points (cf. the paper's Fig. 5).
+# The ego comes from the bottom (south) arm and drives straight north; each other agent is
+# placed so that, at its drawn target speed, it reaches the centre within 1 s of the ego:
+# interactions at the ego's conflict points are forced (cf. the paper's Fig. 5).
 name: four_agent_hard
 network:
   net_file: null        # the bundled networks/cross.net.xml
@@ -16,21 +17,21 @@ ego:
   arm: south
   destination: north
   start_distance_m: [45, 55]
-  profile: normal
+  profile: [aggressive, normal]   # the autopilot ego is homogeneous with the traffic
   controller: mpc
   control_mode: route
   takeover_radius_m: 25
   arrival_distance_m: 40
 agents:
-  - arm: west             # crosses the ego's straight path from its left
+  - arm: north             # oncoming, turns left across the ego's path
     destination: east
     profile: [aggressive, normal]
-    start_distance_m: [45, 75]
-  - arm: north             # oncoming left turn across the ego's path
+    arrival_offset_s: [-1.0, 1.0]
+  - arm: west             # crosses the ego's path from its left
     destination: east
     profile: [aggressive, normal]
-    start_distance_m: [40, 70]
-  - arm: east             # crosses from the ego's right
+    arrival_offset_s: [-1.0, 1.0]
+  - arm: east             # crosses the ego's path from its right
     destination: west
     profile: [aggressive, normal]
-    start_distance_m: [45, 75]
+    arrival_offset_s: [-1.0, 1.0]

@@ -5,7 +5,8 @@ Outputs in ``out_dir``:
 * ``results.csv``: one row per trial (trial, seed, controller, collided, time_to_destination_s,
   min_distance_m, ...), floats at fixed precision so the same seed gives identical bytes;
 * ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
-* ``collisions.csv``: every collision event with its time, pair and source (sumo / geometric).
+* ``collisions.csv``: every collision event with its time, pair and source (sumo / geometric);
+* ``timing.csv``: planning latency per trial (wall clock, so not reproducible byte for byte).
 """
 
 from __future__ import annotations
@@ -28,7 +29,10 @@ from mtp_sumo.trial import sample_trial
 
 RESULT_COLUMNS = ["trial", "seed", "controller", "collided", "collided_sumo", "collided_geometric", "arrived",
                   "time_to_destination_s", "min_distance_m", "takeover_time_s", "handback_time_s",
-                  "background_collisions", "planning_p50_ms", "planning_p95_ms", "error"]
+                  "background_collisions", "error"]
+#: wall-clock figures differ run to run, so they live apart from the byte-reproducible results.csv
+TIMING_COLUMNS = ["trial", "controller", "planning_calls", "planning_p50_ms", "planning_p95_ms",
+                  "planning_max_ms"]
 
 
 @dataclass(frozen=True)
@@ -47,8 +51,15 @@ class RunSummary:
                 + (f", {self.errors} failed" if self.errors else ""))
 
 
-def _result_row(r: TrialResult) -> dict:
+def _timing_row(r: TrialResult) -> dict:
     rt = np.asarray(r.planning_runtimes_s) * 1e3
+    return {"trial": r.trial, "controller": r.controller, "planning_calls": int(rt.size),
+            "planning_p50_ms": float(np.percentile(rt, 50)) if rt.size else math.nan,
+            "planning_p95_ms": float(np.percentile(rt, 95)) if rt.size else math.nan,
+            "planning_max_ms": float(rt.max()) if rt.size else math.nan}
+
+
+def _result_row(r: TrialResult) -> dict:
     return {
         "trial": r.trial, "seed": r.seed, "controller": r.controller, "collided": int(r.collided),
         "collided_sumo": int(r.collided_sumo), "collided_geometric": int(r.collided_geometric),
@@ -56,8 +67,6 @@ def _result_row(r: TrialResult) -> dict:
         "min_distance_m": r.min_distance_m if math.isfinite(r.min_distance_m) else math.nan,
         "takeover_time_s": r.takeover_time_s, "handback_time_s": r.handback_time_s,
         "background_collisions": r.background_collisions,
-        "planning_p50_ms": float(np.percentile(rt, 50)) if rt.size else math.nan,
-        "planning_p95_ms": float(np.percentile(rt, 95)) if rt.size else math.nan,
         "error": r.error,
     }
 
@@ -95,7 +104,7 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     """
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     session = SumoSession(intersection, scenario.simulation.step_s, gui=gui, gui_delay_ms=50 if gui else 0)
-    rows, traj_frames, collision_rows = [], [], []
+    rows, timing_rows, traj_frames, collision_rows = [], [], [], []
     bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",
                disable=not progress or trials < 2, leave=False)
     try:
@@ -110,6 +119,7 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
                 message = " ".join(str(exc).split()) or type(exc).__name__
                 result = TrialResult(trial=k, seed=spec.seed, controller=controller, error=message)
             rows.append(_result_row(result))
+            timing_rows.append(_timing_row(result))
             if result.trajectory:
                 frame = pd.DataFrame(result.trajectory, columns=[
                     "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"])
@@ -129,6 +139,9 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
         collisions = pd.DataFrame(collision_rows, columns=["trial", "time_s", "a", "b", "source", "involves_ego"])
         _atomic_write(out_dir / "collisions.csv",
                       lambda p: collisions.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
+        timing = pd.DataFrame(timing_rows, columns=TIMING_COLUMNS)
+        _atomic_write(out_dir / "timing.csv",
+                      lambda p: timing.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
         traj = (pd.concat(traj_frames, ignore_index=True) if traj_frames else pd.DataFrame(
             columns=["trial", "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]))
         _atomic_write(out_dir / "trajectories.parquet", lambda p: traj.to_parquet(p, index=False))

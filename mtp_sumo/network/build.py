@@ -15,6 +15,9 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+from mtp_sumo.network.geometry import GeometryError
 
 NETWORKS_DIR = Path(__file__).resolve().parents[2] / "networks"
 DEFAULT_SOURCES = "cross"
@@ -25,6 +28,11 @@ _NETCONVERT_FLAGS = ["--no-turnarounds", "true", "--offset.disable-normalization
 
 class NetworkError(ValueError):
     """A network that cannot be built or converted; the message is one line."""
+
+
+class JunctionNotFoundError(NetworkError, GeometryError):
+    """The scenario names a junction id the net does not have (both a NetworkError and a
+    GeometryError, so that a scenario check reports it on ``network.junction``)."""
 
 
 def netconvert_binary() -> str:
@@ -79,17 +87,47 @@ def default_net_file() -> Path:
     return net
 
 
-def _file_digest(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+#: Bump when the derivation below changes, so that stale cached copies are not reused.
+_DERIVE_VERSION = "3"
+#: Lane changes are forbidden (to all but emergency vehicles) on the junction's arms and inside
+#: it: the harness's paths, conflict zones and the ego's plan assume that every car stays on its
+#: movement's lanes, and SUMO would otherwise change lanes on a multi-lane arm (even inside the
+#: junction, where parallel internal lanes form one internal edge).
+_NO_LANE_CHANGE = 'changeLeft="emergency" changeRight="emergency"'
+
+
+def _file_digest(path: Path, *extra: str) -> str:
+    h = hashlib.sha256(Path(path).read_bytes())
+    for item in extra:
+        h.update(b"\0" + item.encode())
+    return h.hexdigest()[:16]
+
+
+def _writable_cache_dir(preferred: Path) -> Path:
+    """``preferred`` if it can be created and written, else a per-user temporary cache."""
+    for candidate in (preferred, Path(tempfile.gettempdir()) / "mtp_sumo_cache"):
+        try:
+            candidate.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryFile(dir=candidate):
+                pass
+            return candidate
+        except OSError:
+            continue
+    raise NetworkError(f"cannot write the converted network to {preferred}")
 
 
 def derive_unsignalised(net_file: Path, junction_id: str, cache_dir: Path | None = None) -> Path:
     """Return a copy of ``net_file`` in which ``junction_id`` is unsignalised with right-of-way off.
 
     Traffic lights at the junction are removed, its type becomes ``right_before_left``
-    and every connection through it gets ``pass="true"``. The copy is cached by the
-    input's content hash, so repeated runs reuse it. The bundled net is already in
-    that form and is returned as it is.
+    and every connection through it gets ``pass="true"``; on arms with several lanes,
+    lane changes are forbidden on the arm edges and inside the junction (see
+    ``_NO_LANE_CHANGE``). The rest of the net is left as netconvert rewrites it. The copy
+    is cached in ``cache_dir`` (default: ``.mtp_sumo_cache/`` beside the net, or a
+    temporary folder if that is not writable) under ``{stem}.{junction}.{hash}.net.xml``,
+    the hash covering the input's bytes, the junction id and the derivation version, so
+    repeated runs reuse it; the copy is byte-identical whenever it is rebuilt. A net whose
+    junction is already in that form (the bundled one) is returned as it is.
     """
     import sumolib  # sumolib is allowed outside sim/ (it never starts SUMO)
 
@@ -101,38 +139,73 @@ def derive_unsignalised(net_file: Path, junction_id: str, cache_dir: Path | None
     except Exception as exc:  # sumolib raises assorted XML errors
         raise NetworkError(f"cannot read network {net_file}: {exc}") from exc
     if not net.hasNode(junction_id):
-        raise NetworkError(f"junction {junction_id!r} not found in {net_file.name}")
+        raise JunctionNotFoundError(f"junction {junction_id!r} not found in {net_file.name}")
     node = net.getNode(junction_id)
     connections = [c for edge in node.getIncoming() if edge.getFunction() != "internal"
                    for conns in edge.getOutgoing().values() for c in conns]
-    already = node.getType() in ("right_before_left", "priority") and all(
-        _conn_passes(c) for c in connections)
+    arm_edges = sorted({e.getID(): e for e in [*node.getIncoming(), *node.getOutgoing()]
+                        if e.getFunction() in ("", "normal")}.items())
+    already = (node.getType() in ("right_before_left", "priority") and all(_conn_passes(c) for c in connections)
+               and all(e.getLaneNumber() == 1 for _, e in arm_edges))
     if already:
         return net_file
 
-    cache_dir = Path(cache_dir) if cache_dir else net_file.parent / ".mtp_sumo_cache"
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    out = cache_dir / f"{net_file.stem.replace('.net', '')}.{junction_id}.{_file_digest(net_file)}.net.xml"
+    cache_dir = _writable_cache_dir(Path(cache_dir) if cache_dir else net_file.parent / ".mtp_sumo_cache")
+    stem = net_file.name.removesuffix(".xml").removesuffix(".net")
+    safe_junction = re.sub(r"[^A-Za-z0-9_.-]", "_", junction_id)
+    digest = _file_digest(net_file, junction_id, _DERIVE_VERSION)
+    out = cache_dir / f"{stem}.{safe_junction}.{digest}.net.xml"
     if out.is_file():
         return out
     with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
         tmp = Path(tmp)
         (tmp / "patch.nod.xml").write_text(
-            f'<nodes>\n    <node id="{junction_id}" type="right_before_left"/>\n</nodes>\n')
+            f'<nodes>\n    <node id={quoteattr(junction_id)} type="right_before_left"/>\n</nodes>\n')
         lines = ["<connections>"]
         for c in connections:
             lines.append(
-                f'    <connection from="{c.getFrom().getID()}" to="{c.getTo().getID()}" '
-                f'fromLane="{c.getFromLane().getIndex()}" toLane="{c.getToLane().getIndex()}" pass="true"/>')
+                f'    <connection from={quoteattr(c.getFrom().getID())} to={quoteattr(c.getTo().getID())} '
+                f'fromLane="{c.getFromLane().getIndex()}" toLane="{c.getToLane().getIndex()}" pass="true" '
+                f'{_NO_LANE_CHANGE}/>')
         lines.append("</connections>")
         (tmp / "patch.con.xml").write_text("\n".join(lines) + "\n")
-        shutil.copy(net_file, tmp / "input.net.xml")
-        args = ["-s", "input.net.xml", "-n", "patch.nod.xml", "-x", "patch.con.xml",
+        lines = ["<edges>"]
+        for edge_id, edge in arm_edges:
+            if edge.getLaneNumber() > 1:
+                lanes = "".join(f'<lane index="{i}" {_NO_LANE_CHANGE}/>' for i in range(edge.getLaneNumber()))
+                lines.append(f"    <edge id={quoteattr(edge_id)}>{lanes}</edge>")
+        lines.append("</edges>")
+        (tmp / "patch.edg.xml").write_text("\n".join(lines) + "\n")
+        input_name = "input.net.xml.gz" if net_file.name.endswith(".gz") else "input.net.xml"
+        shutil.copy(net_file, tmp / input_name)
+        args = ["-s", input_name, "-n", "patch.nod.xml", "-e", "patch.edg.xml", "-x", "patch.con.xml",
                 "--tls.unset", junction_id, "-o", out.name, *_NETCONVERT_FLAGS]
         _run_netconvert(args, cwd=tmp)
         _normalise_header(tmp / out.name, out.name)
+        _check_derived(tmp / out.name, junction_id, net_file.name)
         shutil.move(tmp / out.name, out)
     return out
+
+
+def _check_derived(net_xml: Path, junction_id: str, source_name: str) -> None:
+    """Fail loudly if netconvert did not apply the patches (lights left, a connection that waits)."""
+    import sumolib
+
+    net = sumolib.net.readNet(str(net_xml), withInternal=True, withPrograms=True)
+    node = net.getNode(junction_id)
+    problems = []
+    if node.getType() != "right_before_left":
+        problems.append(f"type is {node.getType()}")
+    if any(link[0].getEdge().getToNode().getID() == junction_id
+           for tls in net.getTrafficLights() for link in tls.getConnections()):
+        problems.append("a traffic light still controls it")
+    waiting = [c for e in node.getIncoming() if e.getFunction() != "internal"
+               for conns in e.getOutgoing().values() for c in conns if not _conn_passes(c)]
+    if waiting:
+        problems.append(f"{len(waiting)} connections still wait")
+    if problems:
+        raise NetworkError(f"could not derive an unsignalised copy of junction {junction_id!r} in {source_name}: "
+                           + ", ".join(problems))
 
 
 def _conn_passes(conn) -> bool:

@@ -2,9 +2,17 @@
 
 Arm order (the order of the destination one-hot the model uses): the junction's
 four two-way arms sorted counterclockwise by the direction in which they leave the
-centre, starting from the arm closest to due south (-90 deg). On the bundled net
-that is ``0 south, 1 east, 2 north, 3 west``; on a user's net the names are those
-of the same slots (the first arm counterclockwise from south is called "south").
+centre, starting from the arm closest to due south (-90 deg; on an exact tie, the
+one counterclockwise of south). On the bundled net that is ``0 south, 1 east,
+2 north, 3 west``; on a user's net the names are those of the same slots, whatever
+the compass says (an arm pointing south-west at -130 deg is "south" if it is the
+closest to -90 deg). An arm's direction is measured from the centre to the point
+15 m back along its edges from the junction.
+
+Only roads count as arms: normal edges that allow ``passenger`` (footpaths, rail,
+crossings and walking areas are ignored). On an arm with several lanes a movement
+uses one lane: right turns the rightmost approach lane, left turns the leftmost,
+straight movements the kerb lane (index 0), as SUMO's connections allow.
 
 All lengths are metres, angles radians (counterclockwise from +x) unless named
 ``*_deg``. A movement's path is the approach lane, the internal lane(s) and the
@@ -162,42 +170,99 @@ def _turn_name(origin_angle: float, destination_angle: float) -> str:
 
 
 def _lane_chain(net, conn) -> list[str]:
-    """Approach lane, internal lanes (following chained internal junctions), exit lane."""
+    """Approach lane, internal lane(s), exit lane.
+
+    A connection that waits inside the junction (typically a left turn at a traffic light or
+    on several lanes) is split by an internal junction into two internal lanes, ``:J_3_0``
+    then ``:J_16_0``: sumolib lists the second as the ``via`` of the first lane's outgoing
+    connection to the same exit lane. Older nets may instead connect one internal lane to
+    the next directly; both are followed.
+    """
+    target = conn.getToLane().getID()
     lanes = [conn.getFromLane().getID()]
     via = conn.getViaLaneID()
-    seen = 0
-    while via and seen < 5:
+    while via:
+        if via in lanes or len(lanes) > 8:
+            raise GeometryError(f"internal lanes after {lanes[0]} loop back on themselves")
         lanes.append(via)
-        nxt = [c for c in net.getLane(via).getOutgoing() if c.getToLane() is not None]
-        internal = [c.getToLane().getID() for c in nxt if c.getToLane().getID().startswith(":")]
-        via = internal[0] if internal else ""
-        seen += 1
-    lanes.append(conn.getToLane().getID())
+        outgoing = [c for c in net.getLane(via).getOutgoing() if c.getToLane() is not None]
+        to_target = [c for c in outgoing if c.getToLane().getID() == target]
+        if to_target:
+            via = to_target[0].getViaLaneID() or ""
+        else:
+            internal = [c.getToLane().getID() for c in outgoing if c.getToLane().getID().startswith(":")]
+            via = internal[0] if internal else ""
+    lanes.append(target)
     return lanes
 
 
 def _build_path(net, lanes: list[str]) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """Join the lanes' shapes into one polyline; returns (xy (P,2), s (P,), lane start offsets)."""
+    """Join the lanes' shapes into one polyline; returns (xy (P,2), s (P,), lane start offsets).
+
+    Consecutive lanes of a SUMO path share their end and start points; a duplicated point
+    is dropped. Should a lane start elsewhere, the polyline bridges the gap with a straight
+    segment and the lane's offset is the arc length at its first point.
+    """
     pts: list[tuple[float, float]] = []
+    s_list: list[float] = []
     offsets: dict[str, float] = {}
-    s_total = 0.0
     for lane_id in lanes:
         shape = [(float(p[0]), float(p[1])) for p in net.getLane(lane_id).getShape()]
-        if pts:
-            gap = math.dist(pts[-1], shape[0])
-            s_total += gap
-            if gap < 1e-6:
-                shape = shape[1:]
-        offsets[lane_id] = s_total
-        if not pts:
-            pts.append(shape[0])
-            shape = shape[1:]
-        for p in shape:
-            s_total += math.dist(pts[-1], p)
-            pts.append(p)
-    xy = np.asarray(pts, dtype=float)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    return xy, s, offsets
+        for i, p in enumerate(shape):
+            if not pts:
+                pts.append(p)
+                s_list.append(0.0)
+            else:
+                step = math.dist(pts[-1], p)
+                if step > 1e-6:
+                    pts.append(p)
+                    s_list.append(s_list[-1] + step)
+            if i == 0:
+                offsets[lane_id] = s_list[-1]
+    return np.asarray(pts, dtype=float), np.asarray(s_list, dtype=float), offsets
+
+
+#: Distance (m) back from the junction at which an arm's direction is measured.
+_ARM_PROBE_M = 15.0
+
+
+def _point_along(shape: list, distance_m: float) -> np.ndarray:
+    """The point ``distance_m`` along a polyline from its first vertex (its last if too short)."""
+    pts = np.asarray([p[:2] for p in shape], dtype=float)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    d = min(distance_m, float(s[-1]))
+    return np.array([np.interp(d, s, pts[:, 0]), np.interp(d, s, pts[:, 1])])
+
+
+def _is_road(edge) -> bool:
+    """A normal edge cars may use (not internal, crossing, walking area, footpath, rail)."""
+    return edge.getFunction() in ("", "normal") and edge.allows("passenger")
+
+
+def _lateral(edge, lane, at_end: bool) -> float:
+    """Signed lateral position (m, positive to the left of travel) of a lane's end (or start)."""
+    ref = np.asarray([p[:2] for p in edge.getLanes()[0].getShape()], dtype=float)
+    d = ref[-1] - ref[-2] if at_end else ref[1] - ref[0]
+    d = d / max(np.linalg.norm(d), 1e-9)
+    shape = lane.getShape()
+    p = np.asarray(shape[-1][:2] if at_end else shape[0][:2], dtype=float)
+    return float(d[0] * p[1] - d[1] * p[0])
+
+
+def _pick_connection(conns: list, turn: str):
+    """The connection a car making ``turn`` uses: the lane on the side it turns to.
+
+    Right turns take the rightmost approach lane into the rightmost exit lane, left turns
+    the leftmost into the leftmost (by geometry, so left-hand nets work too), straight
+    movements the kerb lane (index 0) into index 0 or the lowest index connected.
+    """
+    if turn == "straight":
+        return min(conns, key=lambda c: (c.getFromLane().getIndex(), c.getToLane().getIndex()))
+    sign = 1.0 if turn == "left" else -1.0
+    return max(conns, key=lambda c: (
+        round(sign * _lateral(c.getFrom(), c.getFromLane(), True), 3),
+        round(sign * _lateral(c.getTo(), c.getToLane(), False), 3)))
 
 
 def _conflict_zone(ma: Movement, mb: Movement) -> ConflictZone | None:
@@ -228,24 +293,37 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
         raise GeometryError(f"junction {junction_id!r} not found in {Path(net_file).name}")
     node = net.getNode(junction_id)
     centre = np.asarray(node.getCoord()[:2], dtype=float)
-    incoming = [e for e in node.getIncoming() if e.getFunction() != "internal"]
-    outgoing = [e for e in node.getOutgoing() if e.getFunction() != "internal"]
-    in_angles = {e.getID(): _angle_of(np.asarray(e.getShape()[0][:2]), centre) for e in incoming}
-    out_angles = {e.getID(): _angle_of(np.asarray(e.getShape()[-1][:2]), centre) for e in outgoing}
+    incoming = [e for e in node.getIncoming() if _is_road(e)]
+    outgoing = [e for e in node.getOutgoing() if _is_road(e)]
     if len(incoming) != 4 or len(outgoing) != 4:
         raise GeometryError(
-            f"junction {junction_id!r} has {len(incoming)} incoming and {len(outgoing)} outgoing edges; "
-            "need four two-way arms")
+            f"junction {junction_id!r} has {len(incoming)} incoming and {len(outgoing)} outgoing roads; "
+            "need four arms, each with an incoming and an outgoing edge")
+    # An arm's direction: from the centre to a point _ARM_PROBE_M back along the edge from the
+    # junction (robust to edges that curve further away).
+    in_angles = {e.getID(): _angle_of(_point_along(e.getShape()[::-1], _ARM_PROBE_M), centre)
+                 for e in incoming}
+    out_angles = {e.getID(): _angle_of(_point_along(e.getShape(), _ARM_PROBE_M), centre) for e in outgoing}
     arms_raw = []
     used_out: set[str] = set()
-    for in_id, a_in in in_angles.items():
-        best = min((o for o in out_angles if o not in used_out),
+    for in_id, a_in in sorted(in_angles.items()):
+        best = min((o for o in sorted(out_angles) if o not in used_out),
                    key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
+        gap = abs((out_angles[best] - a_in + math.pi) % (2 * math.pi) - math.pi)
+        if gap > math.radians(45):
+            raise GeometryError(
+                f"junction {junction_id!r}: incoming edge {in_id} has no outgoing edge along the same arm; "
+                "need four arms, each with an incoming and an outgoing edge")
         used_out.add(best)
         mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
         arms_raw.append((mean, in_id, best))
-    # 1e-6 rad tolerance so that an arm pointing due south (-pi/2) sorts first despite rounding.
-    arms_raw.sort(key=lambda t: (t[0] + math.pi / 2 + 1e-6) % (2 * math.pi))
+    # Counterclockwise from due south (-pi/2) ...
+    arms_raw.sort(key=lambda t: (t[0] + math.pi / 2) % (2 * math.pi))
+    # ... starting with the arm closest to due south; within 1e-6 rad of a tie the one
+    # counterclockwise of south wins (an arm pointing due south sorts first despite rounding).
+    offsets = [((t[0] + math.pi / 2 + math.pi) % (2 * math.pi)) - math.pi for t in arms_raw]
+    first = min(range(4), key=lambda i: (round(abs(offsets[i]), 6), -offsets[i]))
+    arms_raw = arms_raw[first:] + arms_raw[:first]
     arms = tuple(Arm(i, ARM_NAMES[i], a, in_id, out_id) for i, (a, in_id, out_id) in enumerate(arms_raw))
 
     movements: dict[tuple[int, int], Movement] = {}
@@ -254,24 +332,26 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
         for d in arms:
             if d.index == o.index:
                 continue
-            conns = in_edge.getOutgoing().get(net.getEdge(d.out_edge), [])
+            conns = [c for c in in_edge.getOutgoing().get(net.getEdge(d.out_edge), [])
+                     if c.getFromLane().allows("passenger") and c.getToLane().allows("passenger")]
             if not conns:
                 continue
             turn = _turn_name(o.angle_rad, d.angle_rad)
-            conns = sorted(conns, key=lambda c: (c.getFromLane().getIndex(), c.getToLane().getIndex()))
-            conn = conns[-1] if turn == "left" else conns[0]
+            conn = _pick_connection(conns, turn)
             lanes = _lane_chain(net, conn)
+            if len(lanes) < 3:
+                raise GeometryError(
+                    f"junction {junction_id!r} has no internal lanes (net built with no-internal-links?); "
+                    "SUMO detects junction collisions only on internal lanes")
             xy, s, offsets = _build_path(net, lanes)
-            approach_len = net.getLane(lanes[0]).getLength()
-            exit_start = offsets[lanes[-1]]
             ss = np.linspace(0, s[-1], 4000)
             pts = np.stack([np.interp(ss, s, xy[:, 0]), np.interp(ss, s, xy[:, 1])], axis=1)
             centre_s = float(ss[np.argmin(np.linalg.norm(pts - centre, axis=1))])
             movements[(o.index, d.index)] = Movement(
                 origin=o.index, destination=d.index, turn=turn, edges=(o.in_edge, d.out_edge),
                 lanes=tuple(lanes), lane_offsets_m=offsets, xy=xy, s=s,
-                stop_line_s=float(min(approach_len, offsets[lanes[1]] if len(lanes) > 2 else approach_len)),
-                exit_s=float(exit_start), centre_s=centre_s, centre=(float(centre[0]), float(centre[1])))
+                stop_line_s=float(offsets[lanes[1]]), exit_s=float(offsets[lanes[-1]]), centre_s=centre_s,
+                centre=(float(centre[0]), float(centre[1])))
     conflicts = {}
     for ka, ma in movements.items():
         for kb, mb in movements.items():

@@ -12,8 +12,9 @@ Two regimes, both pure Python over :class:`~mtp_sumo.state.VehicleState`:
   could arrive. The ranks are a strict order, so nobody waits in a cycle: no deadlock.
 * :class:`DecentralizedDrivers` (evaluation): each driver sees the others' positions,
   speeds and lanes, not their destinations; it assumes any movement from another
-  car's arm, extrapolates that car at constant speed and yields when the gap is below
-  its own gap acceptance. It re-decides every reaction time. With probability
+  car's arm, and goes only if it clears the conflict zone its gap acceptance before
+  the other could arrive (were it to accelerate at a nominal rate), or if the other
+  clears it before it arrives even at the other's current speed; otherwise it yields. It re-decides every reaction time. With probability
   ``ignore_conflict_prob`` (drawn once per pair) it ignores a car altogether, which is
   what makes aggressive drivers dangerous. Two cars both waiting at their lines
   resolve by waiting time (the longer waiter goes), then by arm index.
@@ -35,6 +36,9 @@ from mtp_sumo.trial import DriverParams
 
 STOP_MARGIN_M = 0.5  #: the front bumper stops this far before the stop line
 WAITING_SPEED_MPS = 0.5
+#: what a decentralized driver assumes another car may do: accelerate at this rate up to this speed
+OBSERVED_ACCEL_MPS2 = 2.5
+OBSERVED_SPEED_MPS = 11.0
 _FAR_S = 1e9
 
 
@@ -87,10 +91,16 @@ class _YieldingLayer:
         return self.intersection.movements[state.movement].stop_line_s - STOP_MARGIN_M
 
     def committed(self, state: VehicleState) -> bool:
-        """True once the vehicle is in the junction or can no longer stop before its stop line."""
+        """True once the vehicle is in the junction, or, not already braking for the line, can no
+        longer stop before it (a vehicle that is yielding keeps following its stopping profile)."""
         d = self._stop_line(state) - state.s_m
+        if d < -STOP_MARGIN_M:
+            return True
+        if self.yielding.get(state.vehicle_id, False):
+            return False
+        # committed when even one step of full braking cannot bring it onto the stopping profile
         p = self.params[state.vehicle_id]
-        return d < -STOP_MARGIN_M or braking_distance(state.speed_mps, p.decel_mps2, self.step_s) > d + 0.05
+        return stopping_speed(d, p.decel_mps2, self.step_s) < state.speed_mps - p.decel_mps2 * self.step_s - 1e-6
 
     def window(self, state: VehicleState, in_s: float, out_s: float, free: bool = True) -> _Window | None:
         """Time window (s from now) in which the vehicle occupies [in_s, out_s] of its path.
@@ -117,7 +127,7 @@ class _YieldingLayer:
 
     def _update_waiting(self, states: dict[str, VehicleState], time_s: float) -> None:
         for vid, st in states.items():
-            near_line = 0.0 <= self._stop_line(st) - st.s_m < 3.0
+            near_line = -STOP_MARGIN_M <= self._stop_line(st) - st.s_m < 3.0
             if st.speed_mps < WAITING_SPEED_MPS and near_line:
                 self.waiting_since.setdefault(vid, time_s)
             else:
@@ -198,6 +208,20 @@ class DecentralizedDrivers(_YieldingLayer):
         self.internal_lane_movement = {lane: key for key, m in intersection.movements.items()
                                        for lane in m.lanes[1:-1]}
 
+    def _observed_window(self, other: VehicleState, in_s: float, out_s: float, assume_accelerating: bool
+                         ) -> _Window | None:
+        """Another car's window as an observer judges it from position and speed alone: soonest if it
+        accelerates at a nominal rate up to a nominal speed, latest if it keeps its current speed."""
+        rear = other.s_m - CAR_LENGTH_M
+        if rear > out_s:
+            return None
+        if assume_accelerating:
+            v_max = max(other.speed_mps, OBSERVED_SPEED_MPS)
+            return _Window(time_to_travel(in_s - other.s_m, other.speed_mps, v_max, OBSERVED_ACCEL_MPS2),
+                           time_to_travel(out_s - rear, other.speed_mps, v_max, OBSERVED_ACCEL_MPS2))
+        v = max(other.speed_mps, 0.5)
+        return _Window(max(0.0, in_s - other.s_m) / v, (out_s - rear) / v)
+
     def _ignores(self, me: str, other: str) -> bool:
         key = (me, other)
         if key not in self.ignores:
@@ -249,14 +273,15 @@ class DecentralizedDrivers(_YieldingLayer):
                 if (math.floor(their_wait / 0.5), other.movement[0]) < (math.floor(my_wait / 0.5), me.movement[0]):
                     return True
                 continue
-            theirs = self.window(other, zone.b_in_s, zone.b_out_s, free=False)
             mine = self.window(me, zone.a_in_s, zone.a_out_s, free=True)
-            if theirs is None or mine is None:
+            theirs_soonest = self._observed_window(other, zone.b_in_s, zone.b_out_s, assume_accelerating=True)
+            theirs_latest = self._observed_window(other, zone.b_in_s, zone.b_out_s, assume_accelerating=False)
+            if mine is None or theirs_soonest is None:
                 continue
-            if mine.t_out + p.gap_acceptance_s <= theirs.t_in:
-                continue  # I clear it before they arrive
-            if theirs.t_out + 0.5 * p.gap_acceptance_s <= mine.t_in:
-                continue  # they clear it before I arrive
+            if mine.t_out + p.gap_acceptance_s <= theirs_soonest.t_in:
+                continue  # I clear it before they could arrive
+            if theirs_latest.t_out + 0.5 * p.gap_acceptance_s <= mine.t_in:
+                continue  # they clear it before I arrive, even at their current speed
             return True
         return False
 

@@ -7,6 +7,8 @@ SUMO's junction collisions are read only on the steps where SUMO reports some.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 import shutil
@@ -72,10 +74,11 @@ class SumoSession:
         self.gui_delay_ms = gui_delay_ms
         if gui:
             check_display()
-            import traci as backend
+            self.sumo = None  # a traci Connection, made per trial in reset()
         else:
-            import libsumo as backend
-        self.sumo = backend
+            import libsumo
+
+            self.sumo = libsumo
         self._tmp = Path(tempfile.mkdtemp(prefix="mtp_sumo_"))
         self._vtype_file = self._tmp / "vtypes.add.xml"
         self._vtype_file.write_text(_vtype_xml())
@@ -100,16 +103,15 @@ class SumoSession:
         """Start SUMO (first call) or reload it for a new trial with ``seed``."""
         args = self._args(seed)
         try:
-            if self._running:
+            if self.gui:
+                # sumo-gui hangs on traci's load: start a fresh sumo-gui for every trial
+                self.abandon()
+                self.sumo = self._start_gui(args)
+            elif self._running:
                 self.sumo.load(args)
             else:
-                if self.gui:
-                    binary = shutil.which("sumo-gui") or "sumo-gui"
-                    extra = ["--start", "--quit-on-end", "--delay", str(self.gui_delay_ms)]
-                    self.sumo.start([binary, *args, *extra])
-                else:
-                    self.sumo.start(["sumo", *args])
-                self._running = True
+                self.sumo.start(["sumo", *args])
+            self._running = True
             for (o, d), movement in self.intersection.movements.items():
                 self.sumo.route.add(f"r_{o}_{d}", list(movement.edges))
             self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
@@ -121,6 +123,20 @@ class SumoSession:
         self._controlled_by.clear()
         self._speed_cmd.clear()
         self.time_s = 0.0
+
+    def _start_gui(self, args: list[str]):
+        import subprocess
+
+        import sumolib
+        import traci
+
+        binary = shutil.which("sumo-gui") or "sumo-gui"
+        port = sumolib.miscutils.getFreeSocketPort()
+        cmd = [binary, *args, "--start", "--quit-on-end", "--delay", str(self.gui_delay_ms),
+               "--remote-port", str(port)]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with contextlib.redirect_stdout(io.StringIO()):  # traci prints every connection retry
+            return traci.connect(port, numRetries=200, proc=proc, waitBetweenRetries=0.05)
 
     def close(self) -> None:
         if self._running:
@@ -144,10 +160,10 @@ class SumoSession:
         import traci.exceptions
 
         errs: list[type[BaseException]] = [traci.exceptions.TraCIException, traci.exceptions.FatalTraCIError]
-        if hasattr(self.sumo, "TraCIException"):
-            errs.append(self.sumo.TraCIException)
-        if hasattr(self.sumo, "FatalTraCIError"):
-            errs.append(self.sumo.FatalTraCIError)
+        if not self.gui:
+            import libsumo
+
+            errs += [libsumo.TraCIException, libsumo.FatalTraCIError]
         return tuple(errs)
 
     @property

@@ -1,0 +1,127 @@
+"""Shared fixtures: repo paths, YAML writing, the bundled intersection, one-trial runs, the CLI."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from mtp_sumo.config import parse_scenario
+from mtp_sumo.network import resolve_intersection
+from mtp_sumo.rollout import run_trial
+from mtp_sumo.sim.session import SumoSession
+from mtp_sumo.state import CAR_LENGTH_M
+from mtp_sumo.trial import sample_trial
+
+TRAJECTORY_COLUMNS = ["time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    """The repository root (the folder holding scenarios/ and mtp_sumo/)."""
+    return Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def write_yaml(tmp_path):
+    """write_yaml(data, name="scenario.yaml") -> path of ``data`` dumped as YAML under tmp_path."""
+
+    def write(data, name: str = "scenario.yaml") -> Path:
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        return path
+
+    return write
+
+
+@pytest.fixture(scope="session")
+def intersection():
+    """The bundled cross intersection (networks/cross.net.xml, junction C)."""
+    return resolve_intersection(None, "C")
+
+
+def crossing_dict(regime: str = "coordinated", ignore_conflict_prob: float = 0.0, controller: str = "autopilot",
+                  agents: tuple[tuple[str, str], ...] = (("west", "east"),)) -> dict:
+    """Ego south->north and agents that all reach the centre at the same free-flow time.
+
+    Every vehicle starts 50 m from the centre on a straight movement with one fixed target speed
+    (30 km/h), so their arrivals at the conflict points coincide.
+    """
+    return {
+        "name": "crossing",
+        "drivers": {"regime": regime},
+        "trials": 1,
+        "ego": {"arm": "south", "destination": "north", "start_distance_m": 50, "profile": "fixed",
+                "controller": controller},
+        "agents": [{"arm": a, "destination": d, "start_distance_m": 50, "profile": "fixed"} for a, d in agents],
+        "profiles": {"fixed": {"target_speed_kmh": 30, "ignore_conflict_prob": ignore_conflict_prob}},
+    }
+
+
+@pytest.fixture
+def crossing_scenario():
+    """crossing_scenario(**kw) -> validated Scenario built from :func:`crossing_dict`."""
+    return lambda **kw: parse_scenario(crossing_dict(**kw))
+
+
+@pytest.fixture
+def run_one_trial(intersection):
+    """run_one_trial(scenario, controller=None, trial=0, seed=0) -> (spec, TrialResult, trajectory frame).
+
+    Real libsumo, one fresh session per call, closed afterwards.
+    """
+
+    def run(scenario, controller: str | None = None, trial: int = 0, seed: int = 0):
+        controller = controller or scenario.ego.controller.value
+        spec = sample_trial(scenario, intersection, trial, run_seed=seed)
+        session = SumoSession(intersection, scenario.simulation.step_s)
+        try:
+            result = run_trial(session, scenario, intersection, spec, controller, record=True)
+        finally:
+            session.close()
+        frame = pd.DataFrame(result.trajectory, columns=TRAJECTORY_COLUMNS)
+        return spec, result, frame
+
+    return run
+
+
+def front_bumper(frame: pd.DataFrame) -> np.ndarray:
+    """(N, 2) front-bumper positions from the recorded footprint centres and headings."""
+    half = 0.5 * CAR_LENGTH_M
+    return np.stack([frame["x_m"] + half * np.cos(frame["heading_rad"]),
+                     frame["y_m"] + half * np.sin(frame["heading_rad"])], axis=1)
+
+
+def arc_length_on(movement, points: np.ndarray, step_m: float = 0.01) -> np.ndarray:
+    """Arc length s along ``movement``'s path of the path point nearest each of ``points`` (N, 2)."""
+    ss = np.arange(0.0, movement.length_m, step_m)
+    path = movement.position(ss)
+    out = np.empty(len(points))
+    for i, p in enumerate(points):
+        out[i] = ss[np.argmin(np.sum((path - p) ** 2, axis=1))]
+    return out
+
+
+@pytest.fixture(scope="session")
+def traj_tools():
+    """Namespace with ``front_bumper(frame)`` and ``arc_length_on(movement, points)``."""
+    return SimpleNamespace(front_bumper=front_bumper, arc_length_on=arc_length_on)
+
+
+@pytest.fixture
+def run_cli(tmp_path):
+    """run_cli(*args, env_drop=(), cwd=tmp_path) -> CompletedProcess of ``python -m mtp_sumo.cli ...``."""
+
+    def run(*args: str, env_drop: tuple[str, ...] = (), cwd: Path | None = None, timeout: float = 120):
+        env = {k: v for k, v in os.environ.items() if k not in env_drop}
+        return subprocess.run([sys.executable, "-m", "mtp_sumo.cli", *map(str, args)], cwd=cwd or tmp_path,
+                              env=env, capture_output=True, text=True, timeout=timeout)
+
+    return run

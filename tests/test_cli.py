@@ -1,0 +1,152 @@
+"""``mtp-sumo run`` as a user runs it (a subprocess): determinism, pairing, results.csv, bad input, --gui."""
+
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+RUN_ARGS = ["--trials", "5", "--seed", "3", "--quiet"]
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "mtp_sumo.cli", *map(str, args)]
+
+
+@pytest.fixture(scope="module")
+def paired_runs(repo_root, tmp_path_factory):
+    """Three runs of two_agent_hard (seed 3, 5 trials) at once: autopilot twice, mpc once -> their out dirs."""
+    scenario = repo_root / "scenarios" / "two_agent_hard.yaml"
+    base = tmp_path_factory.mktemp("paired")
+    outs = {"auto_a": base / "auto_a", "auto_b": base / "auto_b", "mpc": base / "mpc"}
+    controllers = {"auto_a": "autopilot", "auto_b": "autopilot", "mpc": "mpc"}
+    procs = {name: subprocess.Popen(_cli("run", scenario, "--controller", controllers[name], *RUN_ARGS,
+                                         "--out", out), cwd=base, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+             for name, out in outs.items()}
+    for name, proc in procs.items():
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 0, f"{name}: {stderr}"
+    return outs
+
+
+def test_same_seed_gives_byte_identical_results_csv(paired_runs):
+    """Two autopilot runs with --seed 3 write byte-identical results.csv (and collisions.csv)."""
+    a, b = paired_runs["auto_a"], paired_runs["auto_b"]
+    assert (a / "results.csv").read_bytes() == (b / "results.csv").read_bytes()
+    assert (a / "collisions.csv").read_bytes() == (b / "collisions.csv").read_bytes()
+    assert len(pd.read_csv(a / "results.csv")) == 5
+
+
+def test_same_seed_gives_equal_trajectories(paired_runs):
+    """Two autopilot runs with --seed 3 record equal trajectories.parquet contents."""
+    a = pd.read_parquet(paired_runs["auto_a"] / "trajectories.parquet")
+    b = pd.read_parquet(paired_runs["auto_b"] / "trajectories.parquet")
+    assert len(a) > 0 and set(a["trial"]) == set(range(5))
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_same_seed_pairs_trials_across_controllers(paired_runs):
+    """autopilot and mpc runs with the same --seed use the same per-trial seeds (paired trials)."""
+    auto = pd.read_csv(paired_runs["auto_a"] / "results.csv")
+    mpc = pd.read_csv(paired_runs["mpc"] / "results.csv")
+    assert auto["trial"].tolist() == mpc["trial"].tolist() == list(range(5))
+    assert auto["seed"].tolist() == mpc["seed"].tolist()
+    assert set(auto["controller"]) == {"autopilot"} and set(mpc["controller"]) == {"mpc"}
+    # the vehicles start at the same places in paired trials
+    ta = pd.read_parquet(paired_runs["auto_a"] / "trajectories.parquet")
+    tm = pd.read_parquet(paired_runs["mpc"] / "trajectories.parquet")
+
+    def first_rows(t):
+        return t[t["time_s"] == t["time_s"].min()].reset_index(drop=True)[["trial", "vehicle_id", "x_m", "y_m"]]
+
+    pd.testing.assert_frame_equal(first_rows(ta), first_rows(tm))
+
+
+def test_results_csv_columns_and_time_limit_for_failed_trials(write_yaml, run_cli, tmp_path):
+    """results.csv has the key columns; collided and non-arrived trials count as the 30 s time limit."""
+    # Per trial the ego is a crawler (5 km/h: cannot arrive within 30 s) or a reckless 30 km/h car that
+    # meets an equally reckless crossing agent at the same time (collision).
+    path = write_yaml({
+        "name": "mixed",
+        "drivers": {"regime": "decentralized"},
+        "ego": {"start_distance_m": 50, "profile": ["crawl", "reckless"], "controller": "autopilot"},
+        "agents": [{"arm": "west", "destination": "east", "start_distance_m": 50, "profile": "reckless"}],
+        "profiles": {"crawl": {"target_speed_kmh": 5},
+                     "reckless": {"target_speed_kmh": 30, "ignore_conflict_prob": 1.0}},
+    })
+    out = tmp_path / "out"
+    proc = run_cli("run", path, "--trials", "8", "--seed", "1", "--out", out, "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    results = pd.read_csv(out / "results.csv")
+    for column in ["trial", "seed", "controller", "collided", "time_to_destination_s", "min_distance_m"]:
+        assert column in results.columns
+    assert results["error"].isna().all()
+    collided = results["collided"] == 1
+    timed_out = (results["collided"] == 0) & (results["arrived"] == 0)
+    assert collided.any() and timed_out.any(), "the scenario must produce both kinds of failed trial"
+    assert (results.loc[collided | timed_out, "time_to_destination_s"] == 30.0).all()
+    arrived = (results["collided"] == 0) & (results["arrived"] == 1)
+    assert (results.loc[arrived, "time_to_destination_s"] < 30.0).all()
+
+
+def _agents(n):
+    arms = ["west", "north", "east", "south"]
+    return [{"arm": a, "destination": arms[(i + 1) % 4]} for i, a in enumerate(arms[:n])]
+
+
+# (case id, scenario as a mapping / raw YAML text / None for no file, extra CLI args, what stderr must contain)
+BAD_INPUTS = [
+    ("unknown_key", {"ego": {"speeed": 3}}, [], ["ego.speeed", "unknown key"]),
+    ("wrong_type", {"simulation": {"step_s": "fast"}}, [], ["simulation.step_s"]),
+    ("negative_time_limit", {"simulation": {"time_limit_s": -1}}, [], ["simulation.time_limit_s"]),
+    ("zero_trials", {"trials": 0}, [], ["trials"]),
+    ("missing_net_file", {"network": {"net_file": "nope.net.xml"}}, [], ["network.net_file", "nope.net.xml"]),
+    ("unknown_junction", {"network": {"junction": "X"}}, [], ["network.junction"]),
+    ("more_agents_than_arms", {"agents": _agents(4)}, [], ["agents"]),
+    ("destination_is_origin", {"agents": [{"arm": "west", "destination": "west"}]}, [],
+     ["agents.0.destination"]),
+    ("unknown_profile", {"agents": [{"arm": "west", "destination": "east", "profile": "sleepy"}]}, [],
+     ["agents.0.profile", "sleepy"]),
+    ("range_low_above_high", {"agents": [{"arm": "west", "destination": "east",
+                                          "start_distance_m": [60, 40]}]}, [], ["agents.0.start_distance_m"]),
+    ("start_beyond_arm", {"ego": {"start_distance_m": 500}}, [], ["ego.start_distance_m"]),
+    ("missing_scenario_file", None, [], ["missing.yaml"]),
+    ("invalid_yaml", "ego: {arm: south\n  bad: [\n", [], ["scenario.yaml", "YAML"]),
+    ("not_a_mapping", "- 1\n- 2\n", [], ["mapping"]),
+    ("negative_seed_argument", {}, ["--seed", "-1"], ["--seed"]),
+    ("zero_trials_argument", {}, ["--trials", "0"], ["--trials"]),
+]
+
+
+@pytest.mark.parametrize("case, scenario, extra, needles", BAD_INPUTS, ids=[c[0] for c in BAD_INPUTS])
+def test_bad_input_is_one_line_exit_2(case, scenario, extra, needles, write_yaml, run_cli, tmp_path):
+    """Bad input: exit status 2, exactly one stderr line 'mtp-sumo: error: ...' naming the field, no traceback."""
+    if scenario is None:
+        path = tmp_path / "missing.yaml"
+    elif isinstance(scenario, str):
+        path = tmp_path / "scenario.yaml"
+        path.write_text(scenario)
+    else:
+        path = write_yaml(scenario)
+    proc = run_cli("run", path, "--trials", "1", *extra, "--out", tmp_path / "out", "--quiet")
+
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 2, f"exit {proc.returncode}; stderr: {proc.stderr!r}"
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("mtp-sumo: error:")
+    for needle in needles:
+        assert needle in lines[0]
+    assert not (tmp_path / "out" / "results.csv").exists()
+
+
+def test_gui_without_display_fails_cleanly(repo_root, run_cli):
+    """--gui with no DISPLAY exits 2 with one line about the display, and is not killed by a signal."""
+    proc = run_cli("run", repo_root / "scenarios" / "two_agent_easy.yaml", "--gui", "--trials", "1", "--quiet",
+                   env_drop=("DISPLAY", "WAYLAND_DISPLAY"))
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2, f"exit {proc.returncode} (negative = killed by a signal); {proc.stderr!r}"
+    assert len(lines) == 1 and lines[0].startswith("mtp-sumo: error:")
+    assert "display" in lines[0].lower()
+    assert "Traceback" not in proc.stderr

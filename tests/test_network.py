@@ -1,0 +1,432 @@
+"""Networks: building the bundled cross, deriving unsignalised copies of a user's net, geometry.
+
+Everything here runs the real netconvert/netgenerate, sumolib and libsumo (each SUMO run is a
+few hundred steps, the whole file takes seconds). User nets are copied into ``tmp_path`` first,
+so that the derived copies' cache (``.mtp_sumo_cache/`` beside the net) stays out of the repo.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sumolib
+
+from mtp_sumo.network import GeometryError, load_intersection, resolve_intersection
+from mtp_sumo.network.build import NETWORKS_DIR, NetworkError, build_network, derive_unsignalised
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = NETWORKS_DIR / "examples"
+EXAMPLE_NET = EXAMPLES / "tls_two_lane.net.xml"
+NETCONVERT_FLAGS = ["--no-turnarounds", "true", "--offset.disable-normalization", "true"]
+
+# (origin, destination) -> turn, for right-hand traffic. Arms: 0 south, 1 east, 2 north, 3 west.
+# From the south a car heads north: east is on its right, west on its left.
+EXPECTED_TURNS = {
+    (0, 1): "right", (0, 2): "straight", (0, 3): "left",
+    (1, 2): "right", (1, 3): "straight", (1, 0): "left",
+    (2, 3): "right", (2, 0): "straight", (2, 1): "left",
+    (3, 0): "right", (3, 1): "straight", (3, 2): "left",
+}
+
+
+# --------------------------------------------------------------------------- helpers
+def junction_connections(net, junction_id: str) -> list:
+    """The connections from the junction's normal incoming edges (one per lane-to-lane link)."""
+    node = net.getNode(junction_id)
+    return [c for e in node.getIncoming() if e.getFunction() != "internal"
+            for conns in e.getOutgoing().values() for c in conns]
+
+
+def has_tls(net_file: Path, junction_id: str) -> bool:
+    net = sumolib.net.readNet(str(net_file), withPrograms=True)
+    return any(link[0].getEdge().getToNode().getID() == junction_id
+               for tls in net.getTrafficLights() for link in tls.getConnections())
+
+
+def turn_by_geometry(movement) -> str:
+    """Turn from the path's own headings: the approach's last segment vs the exit's first one."""
+    h_in = movement.heading(movement.stop_line_s - 0.5)
+    h_out = movement.heading(movement.exit_s + 0.5)
+    delta = (float(h_out - h_in) + math.pi) % (2 * math.pi) - math.pi
+    if abs(delta) < math.radians(45):
+        return "straight"
+    return "left" if delta > 0 else "right"
+
+
+def junction_collisions(intersection, a: tuple[int, int], b: tuple[int, int], speed_mps: float = 10.0) -> list:
+    """Send two cars on movements ``a`` and ``b`` so that both reach their conflict zone together.
+
+    No yielding anywhere: vType with jmIgnoreJunctionFoeProb=1, speedMode 32 (every check off), on
+    the (derived) net with pass="true" connections. Returns SUMO's junction collisions.
+    """
+    import libsumo
+
+    zone = intersection.conflict(a, b)
+    # no zone (the control case): both start as far before the junction as on the bundled net
+    starts = (zone.a_in_s, zone.b_in_s) if zone is not None else tuple(
+        intersection.movements[k].stop_line_s + 5.0 for k in (a, b))
+    tmp = Path(tempfile.mkdtemp(prefix="mtp_test_"))
+    vtypes = tmp / "vtypes.add.xml"
+    vtypes.write_text('<additional><vType id="t" vClass="passenger" length="5" width="1.8" speedDev="0" '
+                      'jmIgnoreJunctionFoeProb="1" maxSpeed="20"/></additional>\n')
+    libsumo.start(["sumo", "-n", str(intersection.net_file), "-a", str(vtypes), "--step-length", "0.1",
+                   "--collision.check-junctions", "true", "--collision.mingap-factor", "0",
+                   "--collision.action", "warn", "--no-step-log", "true", "--no-warnings", "true",
+                   "--time-to-teleport", "-1"])
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        for i, (key, s_in) in enumerate(zip((a, b), starts)):
+            m = intersection.movements[key]
+            libsumo.route.add(f"r{i}", list(m.edges))
+            libsumo.vehicle.add(f"v{i}", f"r{i}", typeID="t", departLane=m.lanes[0].rsplit("_", 1)[1],
+                                departPos=f"{s_in - 4 * speed_mps:.2f}", departSpeed=f"{speed_mps}")
+        found = []
+        for step in range(150):
+            libsumo.simulationStep()
+            if step == 0:
+                for vid in ("v0", "v1"):
+                    libsumo.vehicle.setSpeedMode(vid, 32)
+                    libsumo.vehicle.setSpeed(vid, speed_mps)
+            found += [c for c in libsumo.simulation.getCollisions() if c.type == "junction"]
+        return found
+    finally:
+        libsumo.close()
+
+
+def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_type: str = "priority",
+                arm_m: float = 100.0, centre=(0.0, 0.0), extra: list[str] = ()) -> Path:
+    """A four-way junction "X" with arms A, B, C, D at -90, 0, 90, 180 deg (+ rotation); returns the net."""
+    folder.mkdir(parents=True, exist_ok=True)
+    nodes = [f'<node id="X" x="{centre[0]}" y="{centre[1]}" type="{node_type}"/>']
+    edges = []
+    for name, base in zip("ABCD", (-90, 0, 90, 180)):
+        ang = math.radians(base + rotation_deg)
+        nodes.append(f'<node id="{name}" x="{centre[0] + arm_m * math.cos(ang):.2f}" '
+                     f'y="{centre[1] + arm_m * math.sin(ang):.2f}" type="dead_end"/>')
+        edges.append(f'<edge id="{name}2X" from="{name}" to="X" numLanes="{lanes}" speed="13.89"/>')
+        edges.append(f'<edge id="X2{name}" from="X" to="{name}" numLanes="{lanes}" speed="13.89"/>')
+    (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
+    (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    subprocess.run(["netconvert", "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml", *NETCONVERT_FLAGS,
+                    *extra], cwd=folder, check=True, capture_output=True)
+    return folder / "x.net.xml"
+
+
+@pytest.fixture
+def example_net(tmp_path) -> Path:
+    """A private copy of networks/examples/tls_two_lane.net.xml (its derived copy lands in tmp_path)."""
+    return Path(shutil.copy(EXAMPLE_NET, tmp_path / EXAMPLE_NET.name))
+
+
+@pytest.fixture(scope="module")
+def grid_net(tmp_path_factory) -> Path:
+    """A 3x3 netgenerate grid, two lanes each way, traffic lights guessed (centre B1 is signalised)."""
+    folder = tmp_path_factory.mktemp("grid")
+    subprocess.run(["netgenerate", "--grid", "--grid.number", "3", "--grid.length", "150",
+                    "--default.lanenumber", "2", "--tls.guess", "true", "--no-turnarounds", "true",
+                    "-o", "grid.net.xml"], cwd=folder, check=True, capture_output=True)
+    return folder / "grid.net.xml"
+
+
+# --------------------------------------------------------------------------- the bundled net
+def test_build_network_is_reproducible_and_matches_committed_net(tmp_path):
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        build_network(NETWORKS_DIR, "cross", tmp_path / sub / "cross.net.xml")
+    first = (tmp_path / "a" / "cross.net.xml").read_bytes()
+    assert first == (tmp_path / "b" / "cross.net.xml").read_bytes()
+    assert first == (NETWORKS_DIR / "cross.net.xml").read_bytes()
+    assert b"generated on" not in first
+
+
+def test_build_network_reports_missing_sources(tmp_path):
+    with pytest.raises(NetworkError, match="missing network source"):
+        build_network(tmp_path, "nothing")
+
+
+def test_bundled_junction_is_right_before_left_with_every_connection_passing():
+    net = sumolib.net.readNet(str(NETWORKS_DIR / "cross.net.xml"), withInternal=True, withPrograms=True)
+    assert net.getNode("C").getType() == "right_before_left"
+    conns = junction_connections(net, "C")
+    assert len(conns) == 12
+    assert {c.getState() for c in conns} == {"M"}
+    assert not net.getTrafficLights()
+    # already unsignalised: used as it is, no copy
+    assert derive_unsignalised(NETWORKS_DIR / "cross.net.xml", "C") == NETWORKS_DIR / "cross.net.xml"
+
+
+def test_bundled_arms_in_order(intersection):
+    assert [a.name for a in intersection.arms] == ["south", "east", "north", "west"]
+    assert [(a.in_edge, a.out_edge) for a in intersection.arms] == [
+        ("S2C", "C2S"), ("E2C", "C2E"), ("N2C", "C2N"), ("W2C", "C2W")]
+    assert [round(math.degrees(a.angle_rad)) for a in intersection.arms] == [-90, 0, 90, 180]
+    assert intersection.centre == (0.0, 0.0)
+    assert intersection.arm_of_edge("W2C") == 3 and intersection.arm_of_edge("nope") is None
+
+
+def test_bundled_movements_and_turn_names(intersection):
+    assert len(intersection.movements) == 12
+    for key, m in intersection.movements.items():
+        assert m.turn == EXPECTED_TURNS[key], key
+        assert turn_by_geometry(m) == m.turn, key
+        assert m.edges == (intersection.arms[key[0]].in_edge, intersection.arms[key[1]].out_edge)
+    assert intersection.movement("south", "east").turn == "right"
+    assert intersection.movement("south", "west").turn == "left"
+    with pytest.raises(GeometryError, match="no movement"):
+        intersection.movement("south", "south")
+
+
+def _check_path(net, m, internal_lanes: int | None = None):
+    """Continuous polyline, lane offsets = running sum of SUMO lane lengths, junction bounds."""
+    lanes = m.lanes
+    assert lanes[0][0] != ":" and lanes[-1][0] != ":" and all(l.startswith(":") for l in lanes[1:-1])
+    if internal_lanes is not None:
+        assert len(lanes) == 2 + internal_lanes, lanes
+    running = 0.0
+    for prev, lane in zip(lanes, lanes[1:]):
+        end, start = net.getLane(prev).getShape()[-1], net.getLane(lane).getShape()[0]
+        assert math.dist(end[:2], start[:2]) < 0.05, (prev, lane)
+        running += net.getLane(prev).getLength()
+        assert m.lane_offsets_m[lane] == pytest.approx(running, abs=0.5), lane
+    assert m.lane_offsets_m[lanes[0]] == 0.0
+    assert m.stop_line_s == m.lane_offsets_m[lanes[1]]
+    assert m.exit_s == m.lane_offsets_m[lanes[-1]]
+    assert m.length_m == pytest.approx(running + net.getLane(lanes[-1]).getLength(), abs=0.5)
+    seg = np.linalg.norm(np.diff(m.xy, axis=0), axis=1)
+    assert np.all(seg > 0) and np.allclose(np.diff(m.s), seg)
+    # densely sampled, consecutive points are never further apart than the sampling step
+    pts = m.position(np.arange(0.0, m.length_m, 0.5))
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).max() <= 0.5 + 1e-6
+    assert m.stop_line_s < m.centre_s < m.exit_s
+
+
+def test_bundled_paths_are_continuous_with_internal_lengths(intersection):
+    net = sumolib.net.readNet(str(intersection.net_file), withInternal=True)
+    expected = {"straight": 22.4, "left": 20.6, "right": 15.5}  # radius 8, one lane each way
+    for m in intersection.movements.values():
+        _check_path(net, m, internal_lanes=1)
+        assert m.stop_line_s == pytest.approx(88.8, abs=0.05)
+        assert m.exit_s - m.stop_line_s == pytest.approx(expected[m.turn], abs=0.3), m.key
+        assert m.length_m == pytest.approx(m.exit_s + 88.8, abs=0.05)
+
+
+def test_bundled_conflict_zones(intersection):
+    conflicts = intersection.conflicts
+    for (a, b), zone in conflicts.items():
+        assert (b, a) in conflicts
+        assert conflicts[(b, a)] == zone.swapped()
+        assert zone.a == a and zone.b == b
+        assert zone.a_in_s <= zone.a_out_s and zone.b_in_s <= zone.b_out_s
+    sn, ns, we = (0, 2), (2, 0), (3, 1)
+    assert intersection.conflict(sn, we).kind == "cross"
+    assert intersection.conflict(sn, ns) is None and intersection.conflict(ns, sn) is None
+    for d in range(4):
+        into = [k for k in intersection.movements if k[1] == d]
+        assert len(into) == 3
+        for a in into:
+            for b in into:
+                if a != b:
+                    assert intersection.conflict(a, b).kind == "merge", (a, b)
+    assert len(conflicts) // 2 == 28
+
+
+def test_sumo_detects_junction_collisions_on_the_bundled_net(intersection):
+    assert junction_collisions(intersection, (0, 2), (3, 1))
+    # control: opposite straight movements never touch
+    assert not junction_collisions(intersection, (0, 2), (2, 0))
+
+
+# --------------------------------------------------------------------------- bring your own net
+def test_example_sources_build_the_committed_example(tmp_path):
+    for ext in ("nod", "edg"):
+        shutil.copy(EXAMPLES / f"tls_two_lane.{ext}.xml", tmp_path)
+    subprocess.run(["netconvert", "-n", "tls_two_lane.nod.xml", "-e", "tls_two_lane.edg.xml",
+                    "-o", "tls_two_lane.net.xml", *NETCONVERT_FLAGS], cwd=tmp_path, check=True,
+                   capture_output=True)
+    from mtp_sumo.network.build import _normalise_header
+
+    _normalise_header(tmp_path / "tls_two_lane.net.xml", "tls_two_lane.net.xml")
+    assert (tmp_path / "tls_two_lane.net.xml").read_bytes() == EXAMPLE_NET.read_bytes()
+
+
+def test_example_net_is_signalised_with_two_lanes():
+    net = sumolib.net.readNet(str(EXAMPLE_NET), withInternal=True, withPrograms=True)
+    node = net.getNode("J")
+    assert node.getType() == "traffic_light"
+    assert has_tls(EXAMPLE_NET, "J")
+    assert node.getCoord()[:2] == pytest.approx((500.0, 300.0))
+    arms = [e for e in node.getIncoming() + node.getOutgoing() if e.getFunction() == ""]
+    assert len(arms) == 8 and {e.getLaneNumber() for e in arms} == {2}
+    assert {c.getState() for c in junction_connections(net, "J")} != {"M"}
+
+
+def test_derived_example_has_no_lights_and_passes_everywhere(example_net):
+    derived = derive_unsignalised(example_net, "J")
+    assert derived.parent == example_net.parent / ".mtp_sumo_cache"
+    assert derived.name.startswith("tls_two_lane.J.") and derived.name.endswith(".net.xml")
+    net = sumolib.net.readNet(str(derived), withInternal=True, withPrograms=True)
+    assert net.getNode("J").getType() == "right_before_left"
+    assert not has_tls(derived, "J") and not net.getTrafficLights()
+    assert b"<tlLogic" not in derived.read_bytes()
+    conns = junction_connections(net, "J")
+    assert len(conns) == 16  # right, 2x straight, left from each arm
+    assert {c.getState() for c in conns} == {"M"}
+    # lane changes are forbidden on the arms and through the junction (cars stay on their paths)
+    text = derived.read_text()
+    for edge in ("S2J", "J2S", "E2J", "J2E", "N2J", "J2N", "W2J", "J2W", ":J_5"):
+        for i in (0, 1):
+            line = next(ln for ln in text.splitlines() if f'<lane id="{edge}_{i}"' in ln)
+            assert 'changeLeft="emergency"' in line and 'changeRight="emergency"' in line, line
+
+
+def test_derived_copy_is_cached_stable_and_byte_identical(example_net, tmp_path):
+    a = derive_unsignalised(example_net, "J", tmp_path / "cache_a")
+    b = derive_unsignalised(example_net, "J", tmp_path / "cache_b")
+    assert a.name == b.name
+    assert a.read_bytes() == b.read_bytes()
+    assert b"generated on" not in a.read_bytes()
+    mtime = a.stat().st_mtime_ns
+    assert derive_unsignalised(example_net, "J", tmp_path / "cache_a") == a  # reused
+    assert a.stat().st_mtime_ns == mtime
+    # and the name does not depend on where the input lives
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    assert derive_unsignalised(Path(shutil.copy(example_net, other)), "J").name == a.name
+
+
+def test_example_intersection_geometry(example_net):
+    inter = resolve_intersection(example_net, "J")
+    assert inter.junction_id == "J" and inter.centre == pytest.approx((500.0, 300.0))
+    assert [a.name for a in inter.arms] == ["south", "east", "north", "west"]
+    assert [a.in_edge for a in inter.arms] == ["S2J", "E2J", "N2J", "W2J"]
+    assert [a.out_edge for a in inter.arms] == ["J2S", "J2E", "J2N", "J2W"]
+    assert [math.degrees(a.angle_rad) for a in inter.arms] == pytest.approx([-70, 20, 110, -160], abs=0.5)
+    assert len(inter.movements) == 12
+    net = sumolib.net.readNet(str(inter.net_file), withInternal=True)
+    for key, m in inter.movements.items():
+        assert m.turn == EXPECTED_TURNS[key], key
+        assert turn_by_geometry(m) == m.turn, key
+        _check_path(net, m)
+        # lane choice: right turns and straight on the kerb lane, left turns from the inner lane
+        expected_lane = "1" if m.turn == "left" else "0"
+        assert m.lanes[0].endswith("_" + expected_lane) and m.lanes[-1].endswith("_" + expected_lane), m.lanes
+    # two lanes each way: opposite straights are far apart, crossing straights conflict
+    assert inter.conflict((0, 2), (2, 0)) is None
+    assert inter.conflict((0, 2), (3, 1)).kind == "cross"
+    assert inter.conflict((0, 2), (1, 2)).kind == "merge"  # east->north right turn joins lane 0
+    for (a, b), zone in inter.conflicts.items():
+        assert inter.conflicts[(b, a)] == zone.swapped()
+    sn = inter.movement("south", "north")
+    assert sn.s_at_distance_before_centre(50.0) == pytest.approx(sn.centre_s - 50.0, abs=0.5)
+    with pytest.raises(GeometryError, match="exceeds the approach"):
+        sn.s_at_distance_before_centre(150.0)
+
+
+def test_internal_junction_chains_are_followed_on_the_signalised_original():
+    """Left turns in the signalised original wait at an internal junction: :J_7_0 then :J_17_0."""
+    inter = load_intersection(EXAMPLE_NET, "J")
+    net = sumolib.net.readNet(str(EXAMPLE_NET), withInternal=True)
+    left = inter.movement("south", "west")
+    assert left.lanes == ("S2J_1", ":J_7_0", ":J_17_0", "J2W_1")
+    for m in inter.movements.values():
+        _check_path(net, m, internal_lanes=2 if m.turn == "left" else 1)
+
+
+def test_sumo_detects_junction_collisions_on_the_derived_example(example_net):
+    inter = resolve_intersection(example_net, "J")
+    assert junction_collisions(inter, (0, 2), (3, 1))  # crossing straights
+    assert junction_collisions(inter, (0, 3), (2, 0))  # left turn across the oncoming straight
+    assert not junction_collisions(inter, (0, 2), (2, 0))
+
+
+def test_netgenerate_grid_with_traffic_lights(grid_net):
+    assert has_tls(grid_net, "B1")
+    inter = resolve_intersection(grid_net, "B1")
+    assert inter.net_file != grid_net and not has_tls(inter.net_file, "B1")
+    net = sumolib.net.readNet(str(inter.net_file), withInternal=True)
+    assert net.getNode("B1").getType() == "right_before_left"
+    assert {c.getState() for c in junction_connections(net, "B1")} == {"M"}
+    assert [(a.name, a.in_edge, a.out_edge) for a in inter.arms] == [
+        ("south", "B0B1", "B1B0"), ("east", "C1B1", "B1C1"), ("north", "B2B1", "B1B2"), ("west", "A1B1", "B1A1")]
+    assert len(inter.movements) == 12
+    for key, m in inter.movements.items():
+        assert m.turn == EXPECTED_TURNS[key]
+        _check_path(net, m)
+    # the rest of the grid keeps its lights
+    assert has_tls(inter.net_file, "C1")
+    assert junction_collisions(inter, (0, 2), (3, 1))
+
+
+def test_arm_closest_to_south_comes_first(tmp_path):
+    # rotated 40 deg clockwise: arm A points to -130 deg, B to -40 deg; A is closer to due south
+    inter = resolve_intersection(write_cross(tmp_path / "rot", rotation_deg=-40.0), "X")
+    assert [a.in_edge for a in inter.arms] == ["A2X", "B2X", "C2X", "D2X"]
+    assert inter.movement("south", "north").turn == "straight"
+    # rotated 40 deg counterclockwise: A at -50 deg is the closest
+    inter = resolve_intersection(write_cross(tmp_path / "rot2", rotation_deg=40.0), "X")
+    assert [a.in_edge for a in inter.arms] == ["A2X", "B2X", "C2X", "D2X"]
+
+
+def test_unsignalised_priority_junction_is_derived_too(tmp_path):
+    net_file = write_cross(tmp_path / "prio", node_type="priority")
+    derived = derive_unsignalised(net_file, "X")
+    assert derived != net_file
+    net = sumolib.net.readNet(str(derived), withInternal=True)
+    assert net.getNode("X").getType() == "right_before_left"
+    assert {c.getState() for c in junction_connections(net, "X")} == {"M"}
+
+
+def test_left_hand_net_picks_lanes_by_geometry(tmp_path):
+    shutil.copy(EXAMPLES / "tls_two_lane.nod.xml", tmp_path)
+    shutil.copy(EXAMPLES / "tls_two_lane.edg.xml", tmp_path)
+    subprocess.run(["netconvert", "-n", "tls_two_lane.nod.xml", "-e", "tls_two_lane.edg.xml", "-o", "lh.net.xml",
+                    "--lefthand", "true", *NETCONVERT_FLAGS], cwd=tmp_path, check=True, capture_output=True)
+    inter = resolve_intersection(tmp_path / "lh.net.xml", "J")
+    assert len(inter.movements) == 12
+    for key, m in inter.movements.items():
+        assert m.turn == EXPECTED_TURNS[key]  # geometric names do not depend on the driving side
+        # in left-hand traffic the kerb-side turn is left: left turns and straight use lane 0
+        assert m.lanes[0].endswith("_1" if m.turn == "right" else "_0"), m.lanes
+
+
+def test_unknown_junction_is_a_geometry_error_naming_it(example_net):
+    with pytest.raises(GeometryError, match="'NOPE'"):
+        resolve_intersection(example_net, "NOPE")
+    with pytest.raises(GeometryError, match="'NOPE'"):
+        load_intersection(example_net, "NOPE")
+
+
+def test_three_arm_junction_is_rejected(grid_net):
+    with pytest.raises(GeometryError, match="four arms") as err:
+        resolve_intersection(grid_net, "A1")  # west edge of the grid: a T junction
+    assert "'A1'" in str(err.value)
+
+
+def test_missing_net_file_is_reported(tmp_path):
+    with pytest.raises(NetworkError, match="not found"):
+        derive_unsignalised(tmp_path / "missing.net.xml", "J")
+
+
+# --------------------------------------------------------------------------- the example scenario
+def test_example_scenario_loads_and_runs(tmp_path, run_cli):
+    from mtp_sumo.config import load_scenario
+
+    (tmp_path / "scenarios" / "examples").mkdir(parents=True)
+    (tmp_path / "networks" / "examples").mkdir(parents=True)
+    scenario_file = Path(shutil.copy(REPO / "scenarios" / "examples" / "byo_tls_two_lane.yaml",
+                                     tmp_path / "scenarios" / "examples"))
+    shutil.copy(EXAMPLE_NET, tmp_path / "networks" / "examples")
+    scenario = load_scenario(scenario_file)
+    assert scenario.network.junction == "J"
+    assert scenario.network.net_file == (tmp_path / "networks" / "examples" / EXAMPLE_NET.name).resolve()
+    result = run_cli("run", str(scenario_file), "--trials", "2", "--controller", "autopilot", "--quiet",
+                     "--out", str(tmp_path / "out"))
+    assert result.returncode == 0, result.stderr
+    assert "autopilot: 2 trials" in result.stdout
+    assert (tmp_path / "out" / "results.csv").is_file()

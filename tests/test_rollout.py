@@ -1,0 +1,84 @@
+"""The closed loop on real libsumo: collisions seen by both checks, take-over / hand-back, SUMO faults."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mtp_sumo.config import load_scenario
+from mtp_sumo.experiments.run import run_scenario
+
+TAKEOVER_RADIUS_M = 25.0
+
+
+def test_non_yielding_pair_collides_and_both_checks_see_it(crossing_scenario, run_one_trial):
+    """Two cars that ignore each other at coinciding arrivals collide; SUMO and the boxes both report it."""
+    scenario = crossing_scenario(regime="decentralized", ignore_conflict_prob=1.0)
+    _, result, _ = run_one_trial(scenario)
+
+    pairs = {(e.a, e.b, e.source) for e in result.collisions}
+    assert ("agent0", "ego", "sumo") in pairs
+    assert ("agent0", "ego", "geometric") in pairs
+    assert result.collided and result.collided_sumo and result.collided_geometric
+    assert not result.arrived
+    assert result.time_to_destination_s == scenario.simulation.time_limit_s
+
+
+def test_mpc_takes_over_at_25_m_and_hands_back_after_crossing(crossing_scenario, run_one_trial):
+    """The ego is 'driver' until ~25 m before the centre, 'mpc' through the junction, 'driver' from ~25 m after."""
+    scenario = crossing_scenario(regime="coordinated", controller="mpc")
+    spec, result, frame = run_one_trial(scenario)
+    step = scenario.simulation.step_s
+    reach = 2 * spec.ego.params.target_speed_mps * step  # at most two steps of travel: decision + recording lag
+
+    assert result.error == "" and not result.collided and result.arrived
+    assert math.isfinite(result.takeover_time_s) and math.isfinite(result.handback_time_s)
+    assert result.takeover_time_s < result.handback_time_s
+
+    ego = frame[frame["vehicle_id"] == "ego"].reset_index(drop=True)
+    heading = np.stack([np.cos(ego["heading_rad"]), np.sin(ego["heading_rad"])], axis=1)
+    front = ego[["x_m", "y_m"]].to_numpy() + 2.5 * heading  # footprint centre + half a car length
+    dist = np.linalg.norm(front, axis=1)  # the junction centre is the origin
+    past_centre = np.einsum("ij,ij->i", front, heading) > 0
+
+    labels = ego["controlled_by"].tolist()
+    first_mpc = labels.index("mpc")
+    last_mpc = len(labels) - 1 - labels[::-1].index("mpc")
+    assert set(labels[:first_mpc]) == {"driver"}
+    assert set(labels[first_mpc:last_mpc + 1]) == {"mpc"}, "one contiguous controlled stretch"
+    assert set(labels[last_mpc + 1:]) == {"driver"} and last_mpc + 1 < len(labels), "handed back before arrival"
+
+    # take-over: the first controlled row is just inside the radius, on the approach
+    assert TAKEOVER_RADIUS_M - reach - 0.05 <= dist[first_mpc] <= TAKEOVER_RADIUS_M
+    assert not past_centre[first_mpc]
+    assert dist[first_mpc - 1] <= TAKEOVER_RADIUS_M + reach  # the driver row before it was at the radius too
+    assert ego["time_s"][first_mpc - 1] == pytest.approx(result.takeover_time_s)
+    # hand-back: the first row after the controlled stretch is just beyond the radius, past the centre
+    back = last_mpc + 1
+    assert past_centre[back]
+    assert TAKEOVER_RADIUS_M <= dist[back] <= TAKEOVER_RADIUS_M + reach + 0.05
+    assert ego["time_s"][last_mpc] == pytest.approx(result.handback_time_s)
+    assert result.planning_runtimes_s, "the planner ran while in control"
+
+
+def test_sumo_error_in_one_trial_is_reported_and_other_trials_run(repo_root):
+    """A real TraCIException raised in trial 1 fills that row's error; trials 0 and 2 run as without it."""
+    scenario = load_scenario(repo_root / "scenarios" / "two_agent_hard.yaml")
+
+    def hook(session, trial):
+        if trial == 1:
+            session.sumo.vehicle.setSpeed("no_such_vehicle", 1.0)  # raises libsumo.TraCIException
+
+    quiet = dict(progress=False, echo=lambda line: None)
+    faulty = run_scenario(scenario, "autopilot", 3, 7, None, trial_hook=hook, **quiet)
+    clean = run_scenario(scenario, "autopilot", 3, 7, None, **quiet)
+
+    assert len(faulty) == 3
+    errors = faulty["error"].fillna("").tolist()
+    assert errors[1] != "" and "no_such_vehicle" in errors[1]
+    assert errors[0] == "" and errors[2] == ""
+    for k in (0, 2):
+        assert 0 < faulty.loc[k, "time_to_destination_s"] <= scenario.simulation.time_limit_s
+    pd.testing.assert_frame_equal(faulty.loc[[0, 2]], clean.loc[[0, 2]])
+    assert faulty["seed"].tolist() == clean["seed"].tolist()
