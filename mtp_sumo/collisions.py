@@ -39,13 +39,27 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
+def _boxes_overlap_scalar(a: VehicleState, b: VehicleState) -> bool:
+    """Separating-axis test of two car footprints in plain floats (the hot-loop twin of boxes_overlap)."""
+    hl, hw = 0.5 * CAR_LENGTH_M, 0.5 * CAR_WIDTH_M
+    ca, sa = math.cos(a.heading_rad), math.sin(a.heading_rad)
+    cb, sb = math.cos(b.heading_rad), math.sin(b.heading_rad)
+    dx, dy = b.x_m - a.x_m, b.y_m - a.y_m
+    # the four candidate axes: each box's length and width directions
+    for ux, uy in ((ca, sa), (-sa, ca), (cb, sb), (-sb, cb)):
+        ra = hl * abs(ux * ca + uy * sa) + hw * abs(-ux * sa + uy * ca)
+        rb = hl * abs(ux * cb + uy * sb) + hw * abs(-ux * sb + uy * cb)
+        if abs(dx * ux + dy * uy) > ra + rb:
+            return False
+    return True
+
+
 def colliding_pairs(states: dict[str, VehicleState]) -> list[tuple[str, str]]:
     """Pairs (sorted ids) of vehicles whose footprints overlap now."""
     out = []
-    items = list(states.values())
-    for a, b in itertools.combinations(items, 2):
+    for a, b in itertools.combinations(states.values(), 2):
         if abs(a.x_m - b.x_m) > _REACH_M or abs(a.y_m - b.y_m) > _REACH_M:
             continue
-        if boxes_overlap(box_corners(a.x_m, a.y_m, a.heading_rad), box_corners(b.x_m, b.y_m, b.heading_rad)):
+        if _boxes_overlap_scalar(a, b):
             out.append(tuple(sorted((a.vehicle_id, b.vehicle_id))))
     return out

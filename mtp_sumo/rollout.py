@@ -28,6 +28,8 @@ from mtp_sumo.state import VehicleState
 from mtp_sumo.trial import EGO_ID, TrialSpec
 
 HISTORY_STEPS = 15  #: steps of history handed to controllers (MTP's h_p)
+_EGO_ONLY: frozenset[str] = frozenset({EGO_ID})
+_NOBODY: frozenset[str] = frozenset()
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,7 @@ class _CollisionLog:
     def __init__(self) -> None:
         self.seen: set[tuple[str, str, str]] = set()
         self.events: list[CollisionEvent] = []
+        self.ego_hit = False
 
     def add(self, time_s: float, a: str, b: str, source: str) -> CollisionEvent | None:
         a, b = sorted((a, b))
@@ -77,6 +80,7 @@ class _CollisionLog:
         self.seen.add((a, b, source))
         event = CollisionEvent(time_s, a, b, source)
         self.events.append(event)
+        self.ego_hit = self.ego_hit or event.involves_ego
         return event
 
 
@@ -117,9 +121,12 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
         session.step()
         t = session.time_s
         states = session.states()
-        for vid, st in states.items():
-            history.setdefault(vid, deque(maxlen=HISTORY_STEPS)).append(
-                (st.x_m, st.y_m, st.heading_rad, st.speed_mps))
+        if controller is not None:  # only controllers read the history
+            for vid, st in states.items():
+                h = history.get(vid)
+                if h is None:
+                    h = history[vid] = deque(maxlen=HISTORY_STEPS)
+                h.append((st.x_m, st.y_m, st.heading_rad, st.speed_mps))
         if record:
             result.trajectory.extend((t, vid, st.x_m, st.y_m, st.heading_rad, st.speed_mps, st.controlled_by)
                                      for vid, st in states.items())
@@ -130,8 +137,8 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
         for a, b in colliding_pairs(states):
             collisions.add(t, a, b, "geometric")
         result.min_distance_m = min(result.min_distance_m, _min_distance_to_ego(states))
-        ego_hits = [e for e in collisions.events if e.involves_ego]
-        if ego_hits:
+        if collisions.ego_hit:
+            ego_hits = [e for e in collisions.events if e.involves_ego]
             result.collided = True
             result.collided_sumo = any(e.source == "sumo" for e in ego_hits)
             result.collided_geometric = any(e.source == "geometric" for e in ego_hits)
@@ -156,7 +163,7 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
                 phase = "handed_back"
 
         # background drivers (and the ego while it is not controlled)
-        exclude = {EGO_ID} if phase == "controlled" else set()
+        exclude = _EGO_ONLY if phase == "controlled" else _NOBODY
         for vid, speed in drivers.commands(states, t, exclude).items():
             session.set_speed(vid, speed)
 

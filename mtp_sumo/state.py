@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -11,9 +12,11 @@ CAR_LENGTH_M = 5.0
 CAR_WIDTH_M = 1.8
 
 
-@dataclass(frozen=True)
-class VehicleState:
-    """One vehicle at one step. Position is the footprint centre (not SUMO's front bumper)."""
+class VehicleState(NamedTuple):
+    """One vehicle at one step. Position is the footprint centre (not SUMO's front bumper).
+
+    A NamedTuple: built once per vehicle per step in the hot loop, so it must be cheap.
+    """
 
     vehicle_id: str
     x_m: float
@@ -30,14 +33,16 @@ class VehicleState:
         return np.array([self.x_m, self.y_m])
 
     @property
-    def velocity(self) -> np.ndarray:
-        return self.speed_mps * np.array([np.cos(self.heading_rad), np.sin(self.heading_rad)])
+    def velocity(self) -> tuple[float, float]:
+        """(vx, vy) in m/s."""
+        return (self.speed_mps * math.cos(self.heading_rad), self.speed_mps * math.sin(self.heading_rad))
 
 
 def sumo_angle_to_heading(angle_deg: float) -> float:
-    """SUMO's angle (degrees clockwise from north) -> heading (radians counterclockwise from east)."""
-    return float(np.radians(90.0 - angle_deg))
+    """SUMO's angle (degrees clockwise from north) -> heading (radians counterclockwise from east, wrapped)."""
+    heading = math.radians(90.0 - angle_deg)
+    return (heading + math.pi) % (2 * math.pi) - math.pi
 
 
 def heading_to_sumo_angle(heading_rad: float) -> float:
-    return float((90.0 - np.degrees(heading_rad)) % 360.0)
+    return float((90.0 - math.degrees(heading_rad)) % 360.0)

@@ -20,8 +20,18 @@ def circle_centres(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
 
 
 def circle_collisions(a: np.ndarray, b: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
-    """a (..., 3, 2), b (..., 3, 2) broadcastable -> (...) True where any circle pair overlaps."""
-    d = a[..., :, None, :] - b[..., None, :, :]  # (..., 3, 3, 2)
-    dist2 = (d * d).sum(axis=-1)
-    limit = 2.0 * CIRCLE_RADIUS_M + margin_m
-    return (dist2 < limit * limit).any(axis=(-1, -2))
+    """a (..., 3, 2), b (..., 3, 2) broadcastable -> (...) True where any circle pair overlaps.
+
+    Loops over the 9 circle pairs instead of broadcasting a (..., 3, 3, 2) temporary: the
+    big temporaries cost more than the arithmetic (and evict SUMO's data from the cache).
+    """
+    limit2 = (2.0 * CIRCLE_RADIUS_M + margin_m) ** 2
+    hit = None
+    for i in range(3):
+        ax, ay = a[..., i, 0], a[..., i, 1]
+        for j in range(3):
+            dx = ax - b[..., j, 0]
+            dy = ay - b[..., j, 1]
+            h = dx * dx + dy * dy < limit2
+            hit = h if hit is None else (hit | h)
+    return hit

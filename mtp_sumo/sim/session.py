@@ -23,7 +23,9 @@ from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_s
 from mtp_sumo.trial import VehicleSpec
 
 BASE_VTYPE = "mtp_car"
-_SUBSCRIBED = [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_DISTANCE, tc.VAR_LANE_ID]
+_POS, _ANGLE, _SPEED, _DIST, _LANE = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_DISTANCE,
+                                      tc.VAR_LANE_ID)
+_SUBSCRIBED = [_POS, _ANGLE, _SPEED, _DIST, _LANE]
 #: speedMode: 31 = all checks on (SUMO's default); 32 = every check off, setSpeed is exact.
 SPEED_MODE_DEFAULT = 31
 SPEED_MODE_EXACT = 32
@@ -85,6 +87,7 @@ class SumoSession:
         self._running = False
         self._specs: dict[str, VehicleSpec] = {}
         self._length: dict[str, float] = {}
+        self._fixed: dict[str, tuple[float, float, tuple[int, int]]] = {}  # start_s, half length, movement
         self._controlled_by: dict[str, str] = {}
         self._speed_cmd: dict[str, float] = {}
         self.time_s = 0.0
@@ -120,6 +123,7 @@ class SumoSession:
             raise SumoError(str(exc)) from exc
         self._specs.clear()
         self._length.clear()
+        self._fixed.clear()
         self._controlled_by.clear()
         self._speed_cmd.clear()
         self.time_s = 0.0
@@ -190,6 +194,7 @@ class SumoSession:
             departLane=lane_index, departPos=f"{spec.start_s:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
+        self._fixed[spec.vehicle_id] = (spec.start_s, 0.5 * CAR_LENGTH_M, spec.movement)
         self._controlled_by[spec.vehicle_id] = "driver"
 
     def step(self) -> None:
@@ -203,19 +208,18 @@ class SumoSession:
     def states(self) -> dict[str, VehicleState]:
         """Every vehicle in the network now, keyed by id (insertion order)."""
         out: dict[str, VehicleState] = {}
-        results = self.sumo.vehicle.getAllSubscriptionResults()
-        for vid, r in results.items():
-            spec = self._specs.get(vid)
-            if spec is None:
+        fixed = self._fixed
+        controlled_by = self._controlled_by
+        cos, sin, radians, pi, two_pi = math.cos, math.sin, math.radians, math.pi, 2 * math.pi
+        for vid, r in self.sumo.vehicle.getAllSubscriptionResults().items():
+            f = fixed.get(vid)
+            if f is None:
                 continue
-            fx, fy = r[tc.VAR_POSITION]
-            heading = math.radians(90.0 - r[tc.VAR_ANGLE])
-            heading = (heading + math.pi) % (2 * math.pi) - math.pi
-            half = 0.5 * self._length[vid]
-            out[vid] = VehicleState(
-                vehicle_id=vid, x_m=fx - half * math.cos(heading), y_m=fy - half * math.sin(heading),
-                heading_rad=heading, speed_mps=r[tc.VAR_SPEED], s_m=spec.start_s + r[tc.VAR_DISTANCE],
-                lane_id=r[tc.VAR_LANE_ID], movement=spec.movement, controlled_by=self._controlled_by[vid])
+            start_s, half, movement = f
+            fx, fy = r[_POS]
+            heading = (radians(90.0 - r[_ANGLE]) + pi) % two_pi - pi
+            out[vid] = VehicleState(vid, fx - half * cos(heading), fy - half * sin(heading), heading, r[_SPEED],
+                                    start_s + r[_DIST], r[_LANE], movement, controlled_by[vid])
         return out
 
     def collisions(self) -> list[SumoCollision]:
