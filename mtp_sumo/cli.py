@@ -40,6 +40,26 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from mtp_sumo.experiments.navigation import markdown_table, run_benchmark
+
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    known = [c.value for c in Controller]
+    for c in controllers:
+        if c not in known:
+            raise ConfigError("--controllers", f"unknown controller {c!r} (known: {', '.join(known)})")
+    if args.trials < 1:
+        raise ConfigError("--trials", f"must be at least 1, got {args.trials}")
+    if args.workers < 1:
+        raise ConfigError("--workers", f"must be at least 1, got {args.workers}")
+    reference = args.reference or ("mtpnav" if "mtpnav" in controllers else controllers[-1])
+    summary = run_benchmark([Path(p) for p in args.scenarios], controllers, args.trials, args.seed,
+                            Path(args.out), workers=args.workers, reference=reference, progress=not args.quiet)
+    print(markdown_table(summary, reference), end="")
+    print(f"wrote {Path(args.out) / 'summary.csv'}, table.md, summary.png in {summary.attrs['wall_s']:.0f} s")
+    return 0
+
+
 def _cmd_network_build(args: argparse.Namespace) -> int:
     from mtp_sumo.network.build import NETWORKS_DIR, build_network
 
@@ -78,6 +98,18 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--gui", action="store_true", help="show the trials in sumo-gui (needs a display)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
+
+    bench = sub.add_parser("benchmark", help="paired trials of several controllers (the paper's Table 2)")
+    bench.add_argument("scenarios", nargs="+", help="scenario YAMLs")
+    bench.add_argument("--trials", type=int, default=50)
+    bench.add_argument("--controllers", default="autopilot,mpc", help="comma-separated")
+    bench.add_argument("--seed", type=int, default=2020)
+    bench.add_argument("--workers", type=int, default=1, help="processes (one SUMO each)")
+    bench.add_argument("--reference", help="controller the others are tested against (default: mtpnav, "
+                                           "else the last one listed)")
+    bench.add_argument("--out", default="runs/benchmark")
+    bench.add_argument("--quiet", action="store_true")
+    bench.set_defaults(func=_cmd_benchmark)
 
     net = sub.add_parser("network", help="build or inspect networks")
     net_sub = net.add_subparsers(dest="network_command", required=True)

@@ -71,8 +71,13 @@ def _result_row(r: TrialResult) -> dict:
     }
 
 
+def successful(results: pd.DataFrame) -> pd.DataFrame:
+    """The trials that ran to the end (no SUMO error)."""
+    return results[results["error"].isna() | (results["error"] == "")]
+
+
 def summarise(results: pd.DataFrame) -> RunSummary:
-    ok = results[results["error"].fillna("") == ""]
+    ok = successful(results)
     times = ok["time_to_destination_s"].to_numpy(float)
     return RunSummary(
         trials=len(results), errors=len(results) - len(ok),

@@ -196,8 +196,11 @@ class DecentralizedDrivers(_YieldingLayer):
     def __init__(self, intersection: Intersection, params: dict[str, DriverParams], step_s: float,
                  rng: np.random.Generator):
         super().__init__(intersection, params, step_s)
-        self.rng = rng
-        self.ignores: dict[tuple[str, str], bool] = {}
+        # whether driver a ignores car b, drawn once per ordered pair in a fixed (sorted) order, so
+        # the draws never depend on the order in which vehicles are reported or evaluated
+        ids = sorted(params)
+        self.ignores: dict[tuple[str, str], bool] = {
+            (a, b): bool(rng.random() < params[a].ignore_conflict_prob) for a in ids for b in ids if a != b}
         self.next_decision_s: dict[str, float] = {}
         self.last: dict[str, bool] = {}
         # possible movements by origin arm, to reason about cars whose destination is unknown
@@ -221,12 +224,6 @@ class DecentralizedDrivers(_YieldingLayer):
                            time_to_travel(out_s - rear, other.speed_mps, v_max, OBSERVED_ACCEL_MPS2))
         v = max(other.speed_mps, 0.5)
         return _Window(max(0.0, in_s - other.s_m) / v, (out_s - rear) / v)
-
-    def _ignores(self, me: str, other: str) -> bool:
-        key = (me, other)
-        if key not in self.ignores:
-            self.ignores[key] = bool(self.rng.random() < self.params[me].ignore_conflict_prob)
-        return self.ignores[key]
 
     def _observed_movements(self, other: VehicleState) -> list[tuple[int, int]]:
         """What an observer can infer: the actual movement inside the junction, else any from its arm."""
@@ -253,7 +250,7 @@ class DecentralizedDrivers(_YieldingLayer):
         return decisions
 
     def _must_yield(self, me: VehicleState, other: VehicleState) -> bool:
-        if self._ignores(me.vehicle_id, other.vehicle_id):
+        if self.ignores[(me.vehicle_id, other.vehicle_id)]:
             return False
         p = self.params[me.vehicle_id]
         my_wait = self.waiting_since.get(me.vehicle_id)

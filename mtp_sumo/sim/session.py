@@ -206,16 +206,16 @@ class SumoSession:
         self._colliding = sim.get(tc.VAR_COLLIDING_VEHICLES_NUMBER, 0)
 
     def states(self) -> dict[str, VehicleState]:
-        """Every vehicle in the network now, keyed by id (insertion order)."""
+        """Every vehicle in the network now, keyed by id in insertion order (libsumo and traci agree)."""
         out: dict[str, VehicleState] = {}
         fixed = self._fixed
         controlled_by = self._controlled_by
         cos, sin, radians, pi, two_pi = math.cos, math.sin, math.radians, math.pi, 2 * math.pi
-        for vid, r in self.sumo.vehicle.getAllSubscriptionResults().items():
-            f = fixed.get(vid)
-            if f is None:
+        results = self.sumo.vehicle.getAllSubscriptionResults()
+        for vid, (start_s, half, movement) in fixed.items():  # insertion order, whatever the backend
+            r = results.get(vid)
+            if r is None:
                 continue
-            start_s, half, movement = f
             fx, fy = r[_POS]
             heading = (radians(90.0 - r[_ANGLE]) + pi) % two_pi - pi
             out[vid] = VehicleState(vid, fx - half * cos(heading), fy - half * sin(heading), heading, r[_SPEED],

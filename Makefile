@@ -1,0 +1,32 @@
+# Set-up is part of the two commands: `make run` and `make test` create .venv and install
+# everything on first use (SUMO from PyPI, torch's CPU build, Debian's xvfb for the gui test).
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+SCENARIO ?= scenarios/three_agent_hard.yaml
+
+.PHONY: run test install xvfb clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	# torch first and pinned: an unpinned torch would pull a multi-GB CUDA build
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $@
+
+install: $(BIN)/.installed
+
+run: $(BIN)/.installed
+	$(BIN)/mtp-sumo run $(SCENARIO)
+
+xvfb:
+	@command -v xvfb-run >/dev/null 2>&1 || { \
+	  SUDO=$$(command -v sudo >/dev/null 2>&1 && [ "$$(id -u)" != 0 ] && echo sudo); \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq xvfb xauth >/dev/null; }
+
+test: $(BIN)/.installed xvfb
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

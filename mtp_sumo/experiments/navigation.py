@@ -1,0 +1,173 @@
+"""``mtp-sumo benchmark``: paired trials of several controllers on several scenarios,
+summarised like the paper's Table 2.
+
+For each scenario and controller, trial k uses the same seed (derived from the run
+seed and k), so the trials are paired across controllers. Outputs in ``out_dir``:
+
+* ``SCENARIO/CONTROLLER/`` with each run's results.csv, trajectories.parquet, ...;
+* ``summary.csv``: scenario, controller, trials, collision_rate, collision_se, time_mean_s,
+  time_std_s, planning_p50_ms, planning_p95_ms, wilcoxon_p_time (vs the reference controller);
+* ``table.md``: T (mean ± std) and C (% ± standard error) per controller and scenario;
+* ``summary.png``: collision % and time per scenario and controller.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.stats import wilcoxon
+from tqdm import tqdm
+
+from mtp_sumo.config import load_scenario
+from mtp_sumo.experiments.run import successful
+
+SUMMARY_COLUMNS = ["scenario", "controller", "trials", "errors", "collision_rate", "collision_se", "time_mean_s",
+                   "time_std_s", "planning_p50_ms", "planning_p95_ms", "wilcoxon_p_time", "wilcoxon_p_collision"]
+
+
+@dataclass(frozen=True)
+class _Job:
+    scenario_path: str
+    controller: str
+    trials: int
+    seed: int
+    out_dir: str
+
+
+def _run_job(job: _Job) -> tuple[str, str, str]:
+    """Run one (scenario, controller) in this worker process; returns (scenario, controller, out_dir)."""
+    from mtp_sumo.experiments.run import run_scenario
+
+    scenario = load_scenario(job.scenario_path)
+    run_scenario(scenario, job.controller, job.trials, job.seed, Path(job.out_dir), progress=False,
+                 echo=lambda _line: None)
+    return scenario.name, job.controller, job.out_dir
+
+
+def _paired_p(a: np.ndarray, b: np.ndarray) -> float:
+    """Two-sided Wilcoxon signed-rank p-value of paired samples (1.0 when they never differ)."""
+    d = a - b
+    if len(d) == 0 or np.all(d == 0):
+        return 1.0
+    return float(wilcoxon(a, b, zero_method="wilcox").pvalue)
+
+
+def summarise(runs: dict[tuple[str, str], Path], reference: str | None) -> pd.DataFrame:
+    """One row per (scenario, controller) from the runs' results.csv and timing.csv."""
+    rows = []
+    frames = {key: pd.read_csv(path / "results.csv", dtype={"error": "string"}) for key, path in runs.items()}
+    for (scenario, controller), path in runs.items():
+        df = frames[(scenario, controller)]
+        ok = successful(df)
+        timing = pd.read_csv(path / "timing.csv")
+        n = len(ok)
+        rate = float(ok["collided"].mean()) if n else math.nan
+        p_time = p_col = math.nan
+        ref_key = (scenario, reference)
+        if reference and controller != reference and ref_key in frames:
+            ref = frames[ref_key]
+            both = ok.merge(successful(ref), on="trial", suffixes=("", "_ref"))
+            p_time = _paired_p(both["time_to_destination_s"].to_numpy(float),
+                               both["time_to_destination_s_ref"].to_numpy(float))
+            p_col = _paired_p(both["collided"].to_numpy(float), both["collided_ref"].to_numpy(float))
+        runtimes = timing["planning_p50_ms"].dropna()
+        rows.append({
+            "scenario": scenario, "controller": controller, "trials": n, "errors": len(df) - n,
+            "collision_rate": rate, "collision_se": math.sqrt(rate * (1 - rate) / n) if n else math.nan,
+            "time_mean_s": float(ok["time_to_destination_s"].mean()) if n else math.nan,
+            "time_std_s": float(ok["time_to_destination_s"].std(ddof=1)) if n > 1 else math.nan,
+            "planning_p50_ms": float(runtimes.median()) if len(runtimes) else math.nan,
+            "planning_p95_ms": float(timing["planning_p95_ms"].dropna().median()) if len(runtimes) else math.nan,
+            "wilcoxon_p_time": p_time, "wilcoxon_p_collision": p_col,
+        })
+    return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
+
+
+def markdown_table(summary: pd.DataFrame, reference: str | None) -> str:
+    """Table 2 layout: a T row and a C row per controller, one column per scenario."""
+    scenarios = list(dict.fromkeys(summary["scenario"]))
+    controllers = list(dict.fromkeys(summary["controller"]))
+    lines = ["| Controller | Metric | " + " | ".join(scenarios) + " |",
+             "|---|---|" + "---|" * len(scenarios)]
+    cell = {(r.scenario, r.controller): r for r in summary.itertuples()}
+    for c in controllers:
+        t_cells, c_cells = [], []
+        for s in scenarios:
+            r = cell.get((s, c))
+            if r is None:
+                t_cells.append("")
+                c_cells.append("")
+                continue
+            stars = ""
+            if reference and c != reference and not math.isnan(r.wilcoxon_p_time):
+                stars = f" (p={r.wilcoxon_p_time:.2g})"
+            t_cells.append(f"{r.time_mean_s:.2f} ± {r.time_std_s:.2f}{stars}")
+            c_cells.append(f"{100 * r.collision_rate:.0f} ± {100 * r.collision_se:.0f}")
+        lines.append(f"| {c} | T (s) | " + " | ".join(t_cells) + " |")
+        lines.append(f"| | C (%) | " + " | ".join(c_cells) + " |")
+    if reference:
+        lines.append("")
+        lines.append(f"p: two-sided Wilcoxon signed-rank test of the paired times against {reference}.")
+    return "\n".join(lines) + "\n"
+
+
+def plot_summary(summary: pd.DataFrame, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = list(dict.fromkeys(summary["scenario"]))
+    controllers = list(dict.fromkeys(summary["controller"]))
+    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(scenarios) + 4), 4))
+    width = 0.8 / max(1, len(controllers))
+    x = np.arange(len(scenarios))
+    for k, c in enumerate(controllers):
+        sub = summary[summary["controller"] == c].set_index("scenario").reindex(scenarios)
+        axes[0].bar(x + k * width, 100 * sub["collision_rate"], width, yerr=100 * sub["collision_se"], label=c)
+        axes[1].bar(x + k * width, sub["time_mean_s"], width, yerr=sub["time_std_s"], label=c)
+    for ax, title in zip(axes, ["ego collisions (%)", "time to destination (s)"]):
+        ax.set_xticks(x + 0.4 - width / 2, scenarios, rotation=30, ha="right")
+        ax.set_title(title)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=len(controllers), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: int, seed: int, out_dir: Path,
+                  workers: int = 1, reference: str | None = None, progress: bool = True) -> pd.DataFrame:
+    """Run every (scenario, controller) pair (in ``workers`` processes) and write the summary."""
+    out_dir = Path(out_dir)
+    names = [load_scenario(p).name for p in scenario_paths]  # validates every scenario up front
+    jobs = [_Job(str(p), c, trials, seed, str(out_dir / name / c))
+            for p, name in zip(scenario_paths, names) for c in controllers]
+    runs: dict[tuple[str, str], Path] = {}
+    start = time.perf_counter()
+    bar = tqdm(total=len(jobs), desc="benchmark", unit="run", disable=not progress)
+    if workers <= 1:
+        for job in jobs:
+            s, c, d = _run_job(job)
+            runs[(s, c)] = Path(d)
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for s, c, d in pool.map(_run_job, jobs):
+                runs[(s, c)] = Path(d)
+                bar.update()
+    bar.close()
+    runs = {(n, c): runs[(n, c)] for n in names for c in controllers}  # table order = argument order
+    reference = reference if reference in controllers else None
+    summary = summarise(runs, reference)
+    summary.to_csv(out_dir / "summary.csv", index=False, float_format="%.4f", lineterminator="\n")
+    (out_dir / "table.md").write_text(markdown_table(summary, reference))
+    plot_summary(summary, out_dir / "summary.png")
+    summary.attrs["wall_s"] = time.perf_counter() - start
+    return summary
