@@ -26,7 +26,7 @@ xvfb:
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq xvfb xauth >/dev/null; }
 
 test: $(BIN)/.installed xvfb
-	$(BIN)/python -m pytest -q
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python -m pytest -q
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -15,6 +15,8 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+
+from mtp_sumo.sumo_tools import sumo_binary
 from xml.sax.saxutils import quoteattr
 
 from mtp_sumo.network.geometry import GeometryError
@@ -36,10 +38,10 @@ class JunctionNotFoundError(NetworkError, GeometryError):
 
 
 def netconvert_binary() -> str:
-    exe = shutil.which("netconvert")
-    if exe is None:
-        raise NetworkError("netconvert not found on PATH (pip install eclipse-sumo)")
-    return exe
+    try:
+        return sumo_binary("netconvert")
+    except FileNotFoundError as exc:
+        raise NetworkError(str(exc)) from None
 
 
 def _normalise_header(net_xml: Path, output_name: str) -> None:

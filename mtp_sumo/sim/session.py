@@ -19,6 +19,7 @@ from pathlib import Path
 import traci.constants as tc
 
 from mtp_sumo.network import Intersection
+from mtp_sumo.sumo_tools import sumo_binary
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_sumo_angle
 from mtp_sumo.trial import VehicleSpec
 
@@ -113,7 +114,7 @@ class SumoSession:
             elif self._running:
                 self.sumo.load(args)
             else:
-                self.sumo.start(["sumo", *args])
+                self.sumo.start([sumo_binary("sumo"), *args])
             self._running = True
             for (o, d), movement in self.intersection.movements.items():
                 self.sumo.route.add(f"r_{o}_{d}", list(movement.edges))
@@ -134,7 +135,7 @@ class SumoSession:
         import sumolib
         import traci
 
-        binary = shutil.which("sumo-gui") or "sumo-gui"
+        binary = sumo_binary("sumo-gui")
         port = sumolib.miscutils.getFreeSocketPort()
         cmd = [binary, *args, "--start", "--quit-on-end", "--delay", str(self.gui_delay_ms),
                "--remote-port", str(port)]

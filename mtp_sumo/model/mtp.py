@@ -1,0 +1,293 @@
+"""MTP: mode-conditioned trajectory reconstruction and the beta-VAE-like mode predictor.
+
+Paper: Roh et al., CoRL 2020, Sec. 4.2 and appendix "Training"; sizes and losses from
+DESIGN.md section 4. All tensors are batched over windows; the only Python loops are over
+time steps (the recurrence) and never over samples, windows or modes.
+
+Shapes (B windows, N agents, E = N(N-1) ordered edges, P = 15 past, F = 25 future steps):
+
+* positions ``xy`` ``(B, N, T, 2)`` in metres, intersection frame;
+* a mode as ``edge_classes`` ``(B, E)`` (winding class per ordered edge: 1 = +1) and
+  ``destinations`` ``(B, N)`` (arm 0..3);
+* predictions ``(B, N, F, 2)`` in metres.
+
+Trajectory reconstruction (:class:`MTPTrajectory`). Per step: encoder G_en -> recurrent G_re
+(GRU cells for edges, nodes, global) -> decoder G_de, the mode embedded and concatenated into
+every edge and node update. The decoder's node output is the next per-step displacement
+(normalised); the next graph is built from the integrated positions (nodes x, y, dx, dy and
+edges the relative positions) and fed back (student forcing). During the 15 history steps the
+input is the true graph and the outputs are discarded, except the last, which is the first
+future step. Loss: MSE of the 25 future positions (m^2).
+
+MTP-fc (``recurrent=False``): G_re replaced by a GraphNet block of MLPs with no state, so each
+step sees only the current graph.
+
+Mode predictor (:class:`MTPModePredictor`). The same encoder + G_re over the ground-truth graph
+sequence (no mode input). From the latent graph at step t a Gaussian ``z ~ N(mu, sigma)`` of size
+``latent`` per node and per edge; ``F_cn`` (an MLP) turns each node's z into destination logits
+(4) and each edge's z into winding logits (2). Trained on the whole window (past + true future),
+with cross-entropy at every step t >= P (the last history step onward) plus ``beta`` times the KL
+divergence to N(0, I) (beta = 8; the KL is averaged over latent dimensions and elements, like the
+cross-entropy over elements). At test time only the history is fed and step P's distribution is
+sampled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mtp_sumo.model.graph import (
+    EDGE_DIM,
+    N_DEST,
+    N_WIND,
+    NODE_DIM,
+    CompleteGraph,
+    GraphDecoder,
+    GraphEncoder,
+    GraphNetBlock,
+    RecurrentGraphBlock,
+    graph_sequence,
+    mlp,
+)
+
+MODEL_KINDS = ("mtp", "mtp-fc", "gru", "mfp")
+DISPLAY_NAMES = {"mtp": "MTP", "mtp-fc": "MTP-fc", "gru": "GRU", "mfp": "MFP", "cv": "CV"}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild a model; stored in its checkpoint.
+
+    Attributes:
+        kind: "mtp", "mtp-fc", "gru", "mfp" (or "cv", no parameters).
+        n_agents: N. past, future: P and F steps.
+        pos_scale, disp_scale: normalisation of positions (m) and per-step displacements (m).
+        hidden: MLP width (30). recurrent: GRU size (20). latent: z size (20). cond_embed: size of the
+        destination / winding-sign embeddings. beta: KL weight of the mode predictor (8).
+        mfp_*: MFP sizes (the paper's: 3 modes, encoder 64, decoder 128, neighbour encoding 8,
+        attention embedding 20).
+    """
+
+    kind: str
+    n_agents: int
+    past: int = 15
+    future: int = 25
+    pos_scale: float = 30.0
+    disp_scale: float = 1.0
+    hidden: int = 30
+    recurrent: int = 20
+    latent: int = 20
+    cond_embed: int = 8
+    beta: float = 8.0
+    mfp_modes: int = 3
+    mfp_embed: int = 32
+    mfp_encoder: int = 64
+    mfp_decoder: int = 128
+    mfp_neighbour: int = 8
+    mfp_attention: int = 20
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS + ("cv",):
+            raise ValueError(f"kind: unknown model {self.kind!r} (choose from {', '.join(MODEL_KINDS)}, cv)")
+        if not 2 <= self.n_agents <= 4:
+            raise ValueError(f"n_agents: must be 2, 3 or 4, got {self.n_agents}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def trajectory_mse(pred: Tensor, target: Tensor) -> Tensor:
+    """Mean squared error (m^2) over batch, agents, steps and coordinates."""
+    return torch.mean((pred - target) ** 2)
+
+
+class ModeEmbedding(nn.Module):
+    """Learned embeddings of the winding class per edge and the destination per node."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.wind = nn.Embedding(N_WIND, size)
+        self.dest = nn.Embedding(N_DEST, size)
+
+    def forward(self, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, Tensor]:
+        return self.wind(edge_classes), self.dest(destinations)
+
+
+class MTPTrajectory(nn.Module):
+    """Mode-conditioned trajectory reconstruction (MTP; MTP-fc with ``recurrent=False``)."""
+
+    def __init__(self, cfg: ModelConfig, recurrent: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.recurrent = recurrent
+        h, c = cfg.hidden, cfg.cond_embed
+        self.graph = CompleteGraph(cfg.n_agents)
+        self.cond = ModeEmbedding(c)
+        self.encoder = GraphEncoder(self.graph, EDGE_DIM, NODE_DIM, h, c, c)
+        if recurrent:
+            self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, c, c)
+            d_core = cfg.recurrent
+        else:
+            self.core = GraphNetBlock(self.graph, h, h, h, c, c, h)
+            d_core = h
+        self.decoder = GraphDecoder(self.graph, d_core, h, c, c, 2)
+
+    def _step(self, nodes: Tensor, edges: Tensor, hidden, ce: Tensor, cv: Tensor):
+        g0 = self.encoder(nodes, edges, ce, cv)
+        if self.recurrent:
+            g1 = self.core(g0, hidden, ce, cv)
+            hidden = g1
+        else:
+            g1 = self.core(g0, ce, cv)
+        disp, _ = self.decoder(g1, ce, cv)
+        return disp, hidden
+
+    def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor,
+                future: int | None = None) -> Tensor:
+        """``past_xy (B, N, P, 2)`` m, mode ``(B, E)``, ``(B, N)`` -> future positions ``(B, N, F, 2)`` m."""
+        cfg = self.cfg
+        future = future or cfg.future
+        b = past_xy.shape[0]
+        ce, cv = self.cond(edge_classes, destinations)
+        nodes, edges = graph_sequence(past_xy, self.graph, cfg.pos_scale, cfg.disp_scale)
+        hidden = self.core.initial(b, past_xy) if self.recurrent else None
+        # MTP-fc has no state: only the last history graph influences the rollout
+        first = 0 if self.recurrent else past_xy.shape[2] - 1
+        for t in range(first, past_xy.shape[2]):
+            disp, hidden = self._step(nodes[:, t], edges[:, t], hidden, ce, cv)
+        pos = past_xy[:, :, -1]
+        out = []
+        for k in range(future):
+            pos = pos + disp * cfg.disp_scale
+            out.append(pos)
+            if k + 1 == future:
+                break
+            node_in = torch.cat([pos / cfg.pos_scale, disp], -1)
+            edge_in = self.graph.relative(pos) / cfg.pos_scale
+            disp, hidden = self._step(node_in, edge_in, hidden, ce, cv)
+        return torch.stack(out, 2)
+
+    def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, Tensor]:
+        """Whole windows ``(B, N, P + F, 2)`` -> (MSE m^2, predictions ``(B, N, F, 2)``)."""
+        p = self.cfg.past
+        pred = self(xy[:, :, :p], edge_classes, destinations, xy.shape[2] - p)
+        return trajectory_mse(pred, xy[:, :, p:]), pred
+
+
+def gaussian_kl(mu: Tensor, logvar: Tensor) -> Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)) per dimension, same shape as ``mu``."""
+    return 0.5 * (mu ** 2 + logvar.exp() - 1.0 - logvar)
+
+
+class ModePredictor(nn.Module):
+    """Shared machinery of the beta-VAE-like mode predictors.
+
+    Subclasses implement :meth:`latent_steps` (Gaussian parameters at each step of a sequence)
+    and :meth:`decode` (latent samples -> edge and node logits). Latents are a list of tensors
+    (e.g. one per node and one per edge) whose last dimension is ``latent``.
+    """
+
+    cfg: ModelConfig
+
+    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
+        """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``."""
+        raise NotImplementedError
+
+    def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
+        """Latent samples (any leading dims L) -> edge logits ``(L, E, 2)`` and node logits ``(L, N, 4)``."""
+        raise NotImplementedError
+
+    def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, dict]:
+        """Whole windows -> (CE_edges + CE_nodes + beta * KL, metrics). Cross-entropy at every step >= P."""
+        first = self.cfg.past - 1
+        params = self.latent_steps(xy, first)
+        zs = [mu + torch.randn_like(mu) * (0.5 * lv).exp() for mu, lv in params]
+        edge_logits, node_logits = self.decode(zs)  # (B, S, E, 2), (B, S, N, 4)
+        s = edge_logits.shape[1]
+        ce_e = F.cross_entropy(edge_logits.reshape(-1, N_WIND),
+                               edge_classes.unsqueeze(1).expand(-1, s, -1).reshape(-1))
+        ce_v = F.cross_entropy(node_logits.reshape(-1, N_DEST),
+                               destinations.unsqueeze(1).expand(-1, s, -1).reshape(-1))
+        kl = torch.stack([gaussian_kl(mu, lv).mean() for mu, lv in params]).mean()
+        loss = ce_e + ce_v + self.cfg.beta * kl
+        with torch.no_grad():
+            acc_e = (edge_logits[:, 0].argmax(-1) == edge_classes).float().mean()
+            acc_v = (node_logits[:, 0].argmax(-1) == destinations).float().mean()
+        return loss, {"ce_edges": float(ce_e), "ce_nodes": float(ce_v), "kl": float(kl),
+                      "acc_edges_hp": float(acc_e), "acc_nodes_hp": float(acc_v)}
+
+    def history_params(self, past_xy: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """The Gaussian at the last history step: per latent tensor ``(mu, logvar)`` ``(B, ..., Z)``."""
+        return [(mu[:, -1], lv[:, -1]) for mu, lv in self.latent_steps(past_xy, past_xy.shape[2] - 1)]
+
+    def sample_logits(self, past_xy: Tensor, samples: int, generator: torch.Generator | None = None
+                      ) -> tuple[Tensor, Tensor]:
+        """``samples`` latent draws per window -> logits ``(B, S, E, 2)`` and ``(B, S, N, 4)``."""
+        zs = []
+        for mu, lv in self.history_params(past_xy):
+            shape = (mu.shape[0], samples) + tuple(mu.shape[1:])
+            eps = torch.randn(shape, generator=generator, dtype=mu.dtype, device=mu.device)
+            zs.append(mu.unsqueeze(1) + eps * (0.5 * lv).exp().unsqueeze(1))
+        return self.decode(zs)
+
+    def mean_logits(self, past_xy: Tensor) -> tuple[Tensor, Tensor]:
+        """Logits at the latent means: ``(B, E, 2)`` and ``(B, N, 4)``."""
+        return self.decode([mu for mu, _ in self.history_params(past_xy)])
+
+
+class MTPModePredictor(ModePredictor):
+    """Graph mode predictor: encoder + G_re (or, for MTP-fc, a stateless GraphNet block)."""
+
+    def __init__(self, cfg: ModelConfig, recurrent: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.recurrent = recurrent
+        h, z = cfg.hidden, cfg.latent
+        self.graph = CompleteGraph(cfg.n_agents)
+        self.encoder = GraphEncoder(self.graph, EDGE_DIM, NODE_DIM, h, 0, 0)
+        if recurrent:
+            self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, 0, 0)
+            d = cfg.recurrent
+        else:
+            self.core = GraphNetBlock(self.graph, h, h, h, 0, 0, h)
+            d = h
+        self.node_gauss = nn.Linear(d, 2 * z)
+        self.edge_gauss = nn.Linear(d, 2 * z)
+        self.node_cn = mlp(z, h, N_DEST)  # F_cn for destinations
+        self.edge_cn = mlp(z, h, N_WIND)  # F_cn for winding signs
+
+    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
+        cfg = self.cfg
+        b, n, t_len, _ = xy.shape
+        nodes, edges = graph_sequence(xy, self.graph, cfg.pos_scale, cfg.disp_scale)
+        if self.recurrent:
+            hidden = self.core.initial(b, xy)
+            outs_v, outs_e = [], []
+            for t in range(t_len):
+                hidden = self.core(self.encoder(nodes[:, t], edges[:, t]), hidden)
+                if t >= first:
+                    outs_v.append(hidden.nodes)
+                    outs_e.append(hidden.edges)
+            hv, he = torch.stack(outs_v, 1), torch.stack(outs_e, 1)
+        else:  # no state: every step is independent, so all steps go through as one batch
+            s = t_len - first
+            nv = nodes[:, first:].reshape(b * s, n, -1)
+            ne = edges[:, first:].reshape(b * s, edges.shape[2], -1)
+            g = self.core(self.encoder(nv, ne))
+            hv, he = g.nodes.reshape(b, s, n, -1), g.edges.reshape(b, s, edges.shape[2], -1)
+        mv, lv = self.node_gauss(hv).chunk(2, -1)
+        me, le = self.edge_gauss(he).chunk(2, -1)
+        return [(me, le.clamp(-8.0, 8.0)), (mv, lv.clamp(-8.0, 8.0))]
+
+    def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
+        z_e, z_v = zs
+        return self.edge_cn(z_e), self.node_cn(z_v)

@@ -1,0 +1,98 @@
+"""MTPnav's cost terms (the paper's appendix A), vectorised over modes.
+
+J = w_sm * J_sm + w_ref * J_ref + w_col * J_col + w_p * J_p, evaluated for each of M
+predicted modes on the ego's predicted trajectory in that mode:
+
+* J_sm  = sum_t gamma^t ||v_{t+1} - v_t||          (smoothness; v from finite differences, m/s)
+* J_ref = sum_t gamma^t |dist(tau^t, X^t) sin(psi_tau^t - psi_X^t)|   (cross-track error to the ego's
+  reference path tau; the paper writes the per-step term, we discount and sum it like the others)
+* J_col = sum_t gamma^t c_t, c_t = 1 if any other agent's three circles come within d_min of the ego's
+* J_p   = 1 / p(mode)
+
+Shapes: ``ego_xy`` (M, T, 2), ``others_xy`` (M, K, T, 2), ``probabilities`` (M,).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mtp_sumo.network import Movement
+from mtp_sumo.plan.circles import circle_centres, circle_collisions
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """The paper's weights: w_sm 50, w_ref 100, w_col 10000, w_p 1."""
+
+    smooth: float = 50.0
+    reference: float = 100.0
+    collision: float = 10000.0
+    probability: float = 1.0
+    discount: float = 0.95
+    collision_margin_m: float = 0.3  #: d_min = two circle radii + this margin
+
+
+def headings_from_positions(xy: np.ndarray, initial_heading: np.ndarray | float, min_step_m: float = 0.05
+                            ) -> np.ndarray:
+    """(..., T, 2) positions -> (..., T) headings of the step into each point.
+
+    The first point (and any step shorter than ``min_step_m``, where the direction is noise)
+    keeps the previous heading, starting from ``initial_heading`` (...,).
+    """
+    d = np.diff(xy, axis=-2)
+    h = np.arctan2(d[..., 1], d[..., 0])
+    moving = np.hypot(d[..., 0], d[..., 1]) >= min_step_m
+    init = np.broadcast_to(np.asarray(initial_heading, dtype=float), h.shape[:-1])
+    h = np.concatenate([init[..., None], h], axis=-1)
+    valid = np.concatenate([np.ones(h.shape[:-1] + (1,), bool), moving], axis=-1)
+    idx = np.where(valid, np.arange(h.shape[-1]), 0)
+    idx = np.maximum.accumulate(idx, axis=-1)  # index of the last valid heading
+    return np.take_along_axis(h, idx, axis=-1)
+
+
+def smoothness(ego_xy: np.ndarray, dt: float, discount: float) -> np.ndarray:
+    v = np.diff(ego_xy, axis=1) / dt  # (M, T-1, 2)
+    dv = np.linalg.norm(np.diff(v, axis=1), axis=-1)  # (M, T-2)
+    return (dv * discount ** np.arange(dv.shape[1])).sum(axis=1)
+
+
+def cross_track(ego_xy: np.ndarray, ego_heading: np.ndarray, path: Movement, discount: float) -> np.ndarray:
+    """Discounted |distance to the nearest path point x sin(heading difference)| per mode."""
+    dense_s = np.arange(0.0, path.length_m, 0.5)
+    dense = path.position(dense_s)  # (P, 2)
+    d = ego_xy[..., None, :] - dense  # (M, T, P, 2)
+    dist2 = (d * d).sum(axis=-1)
+    nearest = dist2.argmin(axis=-1)  # (M, T)
+    dist = np.sqrt(np.take_along_axis(dist2, nearest[..., None], axis=-1)[..., 0])
+    psi_ref = path.heading(dense_s[nearest])
+    err = np.abs(dist * np.sin(psi_ref - ego_heading))
+    return (err * discount ** np.arange(err.shape[1])).sum(axis=1)
+
+
+def collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray, others_heading: np.ndarray,
+              discount: float, margin_m: float) -> np.ndarray:
+    """Discounted count of steps at which any other agent's circles touch the ego's, per mode."""
+    if others_xy.shape[1] == 0:
+        return np.zeros(ego_xy.shape[0])
+    ego_c = circle_centres(ego_xy, ego_heading)[:, None]  # (M, 1, T, 3, 2)
+    oth_c = circle_centres(others_xy, others_heading)  # (M, K, T, 3, 2)
+    hit = circle_collisions(ego_c, oth_c, margin_m).any(axis=1)  # (M, T)
+    return (hit * discount ** np.arange(hit.shape[1])).sum(axis=1)
+
+
+def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndarray, path: Movement, dt: float,
+               weights: CostWeights, ego_heading_now: float, others_heading_now: np.ndarray) -> dict[str, np.ndarray]:
+    """Every term (unweighted) and the weighted total, each (M,)."""
+    ego_h = headings_from_positions(ego_xy, np.full(ego_xy.shape[0], ego_heading_now))
+    oth_h = headings_from_positions(others_xy, np.broadcast_to(others_heading_now, others_xy.shape[:2]))
+    terms = {
+        "smooth": smoothness(ego_xy, dt, weights.discount),
+        "reference": cross_track(ego_xy, ego_h, path, weights.discount),
+        "collision": collision(ego_xy, ego_h, others_xy, oth_h, weights.discount, weights.collision_margin_m),
+        "probability": 1.0 / np.maximum(probabilities, 1e-6),
+    }
+    terms["total"] = (weights.smooth * terms["smooth"] + weights.reference * terms["reference"]
+                      + weights.collision * terms["collision"] + weights.probability * terms["probability"])
+    return terms

@@ -1,0 +1,105 @@
+"""MTPnav: the cost-based planner over MTP's predicted modes (the paper's Sec. "Following
+High-Quality Modes").
+
+Every control step: the last 15 steps of every agent (ego first) go to the predictor,
+which returns the distinct modes consistent with the ego's known destination, their
+probabilities and joint trajectories. Each mode is scored with
+J = w_sm J_sm + w_ref J_ref + w_col J_col + w_p J_p (:mod:`mtp_sumo.plan.costs`) on the
+ego's predicted trajectory against the other agents' predicted trajectories in that
+same mode; the ego trajectory of the cheapest mode becomes the plan, as a speed profile
+along the ego's path for the tracker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from mtp_sumo.plan.base import Observation, PlannedTrajectory, Planner
+from mtp_sumo.plan.costs import CostWeights, headings_from_positions, mode_costs
+from mtp_sumo.state import CAR_LENGTH_M
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What a predictor returns for one scene: M distinct modes."""
+
+    mode_keys: list[str]
+    probabilities: np.ndarray  #: (M,), sums to 1
+    trajectories: np.ndarray  #: (M, n, T, 2) future centre positions, agents in the input order
+
+
+class ModePredictor(Protocol):
+    n_agents: int
+    future_steps: int
+
+    def predict(self, history: np.ndarray, origins: Sequence[int], ego_destination: int | None) -> Prediction:
+        """history (n, H, 4) of x_m, y_m, heading_rad, speed_mps, oldest first; agent 0 is the ego."""
+
+
+def _speed_profile_along(path, ego_xy: np.ndarray, s_now_front: float, v_now: float, dt: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Project predicted centre positions (T, 2) onto the path: front-bumper arc length and speed per step."""
+    centre_now = s_now_front - 0.5 * CAR_LENGTH_M
+    dense_s = np.arange(max(0.0, centre_now - 2.0), min(path.length_m, centre_now + 60.0), 0.1)
+    dense = path.position(dense_s)
+    d2 = ((ego_xy[:, None, :] - dense[None]) ** 2).sum(axis=-1)
+    s_centre = dense_s[d2.argmin(axis=1)]
+    s_centre = np.maximum.accumulate(np.maximum(s_centre, centre_now))  # never backwards
+    speeds = np.diff(np.concatenate([[centre_now], s_centre])) / dt
+    return s_centre + 0.5 * CAR_LENGTH_M, speeds
+
+
+class MTPnav(Planner):
+    name = "mtpnav"
+
+    def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 3):
+        super().__init__()
+        self.predictor = predictor
+        self.weights = weights or CostWeights()
+        self.speed_smoothing_steps = speed_smoothing_steps
+        #: one entry per call: time, modes, probabilities, costs per term, chosen index
+        self.log: list[dict] = []
+
+    def _scene(self, obs: Observation) -> tuple[np.ndarray, list[int], list[str]]:
+        """(n, H, 4) history with the ego first and the others in id order, their origin arms, their ids."""
+        others = sorted(obs.others, key=lambda o: o.vehicle_id)
+        ids = [obs.ego.vehicle_id] + [o.vehicle_id for o in others]
+        n_model = self.predictor.n_agents
+        if len(ids) != n_model:
+            raise ValueError(f"the MTP model predicts {n_model} agents but the scene has {len(ids)} "
+                             f"(the ego and {len(ids) - 1} others)")
+        steps = max(len(obs.history[i]) for i in ids)
+        hist = np.empty((len(ids), steps, 4))
+        for k, vid in enumerate(ids):
+            h = obs.history[vid]
+            hist[k, steps - len(h):] = h
+            hist[k, : steps - len(h)] = h[0]  # a car that just appeared: pad with its first state
+        origins = [obs.ego.movement[0]] + [o.movement[0] for o in others]
+        return hist, origins, ids
+
+    def compute_trajectory(self, obs: Observation) -> PlannedTrajectory:
+        history, origins, _ids = self._scene(obs)
+        pred = self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
+        ego_xy = pred.trajectories[:, 0]
+        others_xy = pred.trajectories[:, 1:]
+        others_heading = history[1:, -1, 2]
+        costs = mode_costs(ego_xy, others_xy, pred.probabilities, obs.ego_movement, obs.step_s, self.weights,
+                           float(history[0, -1, 2]), others_heading)
+        best = int(np.argmin(costs["total"]))
+        s_front, speeds = _speed_profile_along(obs.ego_movement, ego_xy[best], obs.ego.s_m, obs.ego.speed_mps,
+                                               obs.step_s)
+        k = max(1, min(self.speed_smoothing_steps, len(speeds)))
+        speeds = speeds.copy()
+        speeds[0] = float(speeds[:k].mean())
+        self.log.append({"time_s": obs.time_s, "mode_keys": list(pred.mode_keys),
+                         "probabilities": pred.probabilities.astype(float).tolist(),
+                         **{f"cost_{name}": values.astype(float).tolist() for name, values in costs.items()},
+                         "chosen": best})
+        times = obs.step_s * np.arange(1, len(speeds) + 1)
+        centre_s = s_front - 0.5 * CAR_LENGTH_M
+        return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=ego_xy[best],
+                                 heading_rad=headings_from_positions(ego_xy[best][None], history[0, -1, 2])[0]
+                                 if len(centre_s) else np.zeros(0))

@@ -1,0 +1,26 @@
+"""Where SUMO's programs are: PATH first, then eclipse-sumo's own bin folder (a venv that is not
+activated has them there but not on PATH)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from functools import lru_cache
+
+
+@lru_cache(maxsize=None)
+def sumo_binary(name: str) -> str:
+    """Absolute path of a SUMO program (``sumo``, ``sumo-gui``, ``netconvert``, ``netgenerate``)."""
+    found = shutil.which(name) or shutil.which(name, path=os.path.dirname(sys.executable))
+    if found:
+        return found
+    try:
+        import sumo  # eclipse-sumo
+
+        found = shutil.which(name, path=os.path.join(sumo.SUMO_HOME, "bin"))
+    except ImportError:
+        found = None
+    if not found:
+        raise FileNotFoundError(f"{name} not found on PATH or in eclipse-sumo (pip install eclipse-sumo)")
+    return found
