@@ -24,6 +24,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from mtp_sumo.sim.session import check_display
 
     scenario = load_scenario(args.scenario)
+    if args.screenshot and not args.gui:
+        raise ConfigError("--screenshot", "needs --gui")
     if args.gui:
         check_display()
     controller = args.controller or scenario.ego.controller.value
@@ -34,9 +36,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if not 0 <= seed < 2**31:
         raise ConfigError("--seed", f"must be in [0, 2^31), got {seed}")
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{controller}"
-    results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet)
+    results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet,
+                           screenshot_dir=Path(args.screenshot) if args.screenshot else None)
     print(summarise(results).line(controller))
-    print(f"wrote {out / 'results.csv'}, {out / 'trajectories.parquet'}, {out / 'collisions.csv'}")
+    print(f"wrote {out / 'results.csv'}, trajectories.parquet, collisions.csv, timing.csv")
     return 0
 
 
@@ -96,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, help="run seed; trial k's seed derives from it and k")
     run.add_argument("--out", help="output folder (default runs/NAME-CONTROLLER)")
     run.add_argument("--gui", action="store_true", help="show the trials in sumo-gui (needs a display)")
+    run.add_argument("--screenshot", metavar="DIR", help="with --gui: save every step as a PNG in DIR")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=_cmd_run)
 

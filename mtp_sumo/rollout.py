@@ -63,6 +63,8 @@ class TrialResult:
     #: recorded rows: (time_s, vehicle_id, x_m, y_m, heading_rad, speed_mps, controlled_by)
     trajectory: list[tuple] = field(default_factory=list)
     planning_runtimes_s: list[float] = field(default_factory=list)
+    #: the planner's per-call decisions (MTPnav: modes, probabilities, cost terms, chosen mode)
+    planning_log: list[dict] = field(default_factory=list)
 
 
 class _CollisionLog:
@@ -188,4 +190,7 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
     result.background_collisions = len({(e.a, e.b) for e in collisions.events if not e.involves_ego})
     if controller is not None:
         result.planning_runtimes_s = list(controller.planner.runtimes_s)
+        log = getattr(controller.planner, "log", [])
+        result.planning_log = [{**entry, "runtime_ms": 1e3 * rt} for entry, rt in
+                               zip(log, controller.planner.runtimes_s)]
     return result

@@ -6,7 +6,8 @@ Outputs in ``out_dir``:
   min_distance_m, ...), floats at fixed precision so the same seed gives identical bytes;
 * ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
 * ``collisions.csv``: every collision event with its time, pair and source (sumo / geometric);
-* ``timing.csv``: planning latency per trial (wall clock, so not reproducible byte for byte).
+* ``timing.csv``: planning latency per trial (wall clock, so not reproducible byte for byte);
+* ``planning.parquet``: the planner's decisions per control step, for planners that log them.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from mtp_sumo.network import resolve_intersection
 from mtp_sumo.rollout import TrialResult, run_trial
 from mtp_sumo.sim.session import SumoError, SumoSession
 from mtp_sumo.trial import sample_trial
+from mtp_sumo.viz.gui import GuiViewer
 
 RESULT_COLUMNS = ["trial", "seed", "controller", "collided", "collided_sumo", "collided_geometric", "arrived",
                   "time_to_destination_s", "min_distance_m", "takeover_time_s", "handback_time_s",
@@ -100,16 +102,19 @@ def _atomic_write(path: Path, write) -> None:
 
 
 def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, out_dir: Path | None,
-                 gui: bool = False, progress: bool = True, echo=print, trial_hook=None) -> pd.DataFrame:
+                 gui: bool = False, progress: bool = True, echo=print, trial_hook=None,
+                 screenshot_dir: Path | None = None) -> pd.DataFrame:
     """Run ``trials`` paired trials; returns the results table (and writes it if ``out_dir``).
 
     Trial k uses the seed derived from (seed, k), the same for every controller. A SUMO error
     in one trial is recorded in that trial's ``error`` column and the next trials still run.
     ``trial_hook(session, trial)`` runs before each trial (used by tests to inject faults).
+    With ``gui``, the controller's plan is drawn live and, with ``screenshot_dir``, every step
+    is saved as a PNG there.
     """
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     session = SumoSession(intersection, scenario.simulation.step_s, gui=gui, gui_delay_ms=50 if gui else 0)
-    rows, timing_rows, traj_frames, collision_rows = [], [], [], []
+    rows, timing_rows, traj_frames, collision_rows, planning_rows = [], [], [], [], []
     bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",
                disable=not progress or trials < 2, leave=False)
     try:
@@ -118,7 +123,9 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
             try:
                 if trial_hook is not None:
                     trial_hook(session, k)
-                result = run_trial(session, scenario, intersection, spec, controller, record=out_dir is not None)
+                viewer = GuiViewer(screenshot_dir, trial=k) if gui else None
+                result = run_trial(session, scenario, intersection, spec, controller, record=out_dir is not None,
+                                   on_step=viewer)
             except (SumoError, *session.errors) as exc:
                 session.abandon()
                 message = " ".join(str(exc).split()) or type(exc).__name__
@@ -130,6 +137,7 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
                     "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"])
                 frame.insert(0, "trial", k)
                 traj_frames.append(frame)
+            planning_rows += [{"trial": k, **entry} for entry in result.planning_log]
             collision_rows += [{"trial": k, "time_s": e.time_s, "a": e.a, "b": e.b, "source": e.source,
                                 "involves_ego": int(e.involves_ego)} for e in result.collisions]
             tqdm.write(_trial_line(result)) if progress and trials >= 2 else echo(_trial_line(result))
@@ -147,6 +155,9 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
         timing = pd.DataFrame(timing_rows, columns=TIMING_COLUMNS)
         _atomic_write(out_dir / "timing.csv",
                       lambda p: timing.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
+        if planning_rows:  # planners that log their decisions (MTPnav: modes, probabilities, costs)
+            planning = pd.DataFrame(planning_rows)
+            _atomic_write(out_dir / "planning.parquet", lambda p: planning.to_parquet(p, index=False))
         traj = (pd.concat(traj_frames, ignore_index=True) if traj_frames else pd.DataFrame(
             columns=["trial", "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]))
         _atomic_write(out_dir / "trajectories.parquet", lambda p: traj.to_parquet(p, index=False))

@@ -55,6 +55,10 @@ class EgoCommand:
     pose: tuple[float, float, float] | None = None  #: (x_m, y_m, heading_rad) of the centre
 
 
+#: a polyline to draw: (points [(x_m, y_m), ...], RGBA 0-255, line width m)
+OverlayLine = tuple[list[tuple[float, float]], tuple[int, int, int, int], float]
+
+
 class Planner(ABC):
     """Observation -> PlannedTrajectory; records the wall time of every call in ``runtimes_s``."""
 
@@ -72,6 +76,10 @@ class Planner(ABC):
     @abstractmethod
     def compute_trajectory(self, obs: Observation) -> PlannedTrajectory:
         """The planner's work; implement this, call :meth:`plan`."""
+
+    def overlay(self) -> list[OverlayLine]:
+        """Polylines showing the last plan (drawn live in sumo-gui); the default is none."""
+        return []
 
 
 class Tracker(ABC):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mtp_sumo.plan.base import Observation, PlannedTrajectory, Planner
+from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
 from mtp_sumo.plan.circles import circle_collisions, circle_centres
 from mtp_sumo.state import CAR_LENGTH_M
 
@@ -81,5 +81,17 @@ class ReactiveMPC(Planner):
         cost = (cfg.w_collision * col - cfg.w_progress * progress + cfg.w_speed * speed_err
                 + cfg.w_smooth * smooth)
         best = int(np.argmin(cost))
-        return PlannedTrajectory(times_s=times, s_m=s[best], speed_mps=v[best], xy_m=ego_xy[best],
-                                 heading_rad=ego_h[best])
+        self._last = PlannedTrajectory(times_s=times, s_m=s[best], speed_mps=v[best], xy_m=ego_xy[best],
+                                       heading_rad=ego_h[best])
+        self._last_obstacles = other_xy if obs.others else None
+        return self._last
+
+    def overlay(self) -> list[OverlayLine]:
+        """The chosen ego plan (green) and the constant-velocity obstacle predictions (grey)."""
+        lines: list[OverlayLine] = []
+        if getattr(self, "_last_obstacles", None) is not None:
+            for m in range(self._last_obstacles.shape[1]):
+                lines.append(([tuple(p) for p in self._last_obstacles[:, m]], (160, 160, 160, 200), 0.4))
+        if getattr(self, "_last", None) is not None:
+            lines.append(([tuple(p) for p in self._last.xy_m], (0, 200, 0, 255), 0.8))
+        return lines

@@ -91,6 +91,7 @@ class SumoSession:
         self._fixed: dict[str, tuple[float, float, tuple[int, int]]] = {}  # start_s, half length, movement
         self._controlled_by: dict[str, str] = {}
         self._speed_cmd: dict[str, float] = {}
+        self._drawn: dict[str, list[str]] = {}
         self.time_s = 0.0
 
     # ----------------------------------------------------------------- lifecycle
@@ -127,6 +128,7 @@ class SumoSession:
         self._fixed.clear()
         self._controlled_by.clear()
         self._speed_cmd.clear()
+        self._drawn: dict[str, list[str]] = {}
         self.time_s = 0.0
 
     def _start_gui(self, args: list[str]):
@@ -138,7 +140,7 @@ class SumoSession:
         binary = sumo_binary("sumo-gui")
         port = sumolib.miscutils.getFreeSocketPort()
         cmd = [binary, *args, "--start", "--quit-on-end", "--delay", str(self.gui_delay_ms),
-               "--remote-port", str(port)]
+               "--window-size", "900,900", "--remote-port", str(port)]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with contextlib.redirect_stdout(io.StringIO()):  # traci prints every connection retry
             return traci.connect(port, numRetries=200, proc=proc, waitBetweenRetries=0.05)
@@ -260,4 +262,26 @@ class SumoSession:
 
     # ----------------------------------------------------------------- gui
     def screenshot(self, path: Path) -> None:
+        """Save the gui view as a PNG (written by sumo-gui at the end of the next step)."""
         self.sumo.gui.screenshot("View #0", str(path))
+
+    def draw_polylines(self, lines: list[tuple[list[tuple[float, float]], tuple[int, int, int, int], float]],
+                       prefix: str = "overlay") -> None:
+        """Replace the overlay drawn under ``prefix`` by ``lines`` of (points, RGBA 0-255, width m)."""
+        for pid in self._drawn.get(prefix, []):
+            self.sumo.polygon.remove(pid)
+        ids = []
+        for k, (points, color, width) in enumerate(lines):
+            if len(points) < 2:
+                continue
+            pid = f"{prefix}_{k}"
+            self.sumo.polygon.add(pid, [tuple(map(float, p)) for p in points], color, fill=False,
+                                  polygonType=prefix, layer=100 + k, lineWidth=float(width))
+            ids.append(pid)
+        self._drawn[prefix] = ids
+
+    def show_area(self, half_width_m: float = 35.0) -> None:
+        """Fit the gui view to a square of +-half_width_m around the junction centre."""
+        cx, cy = self.intersection.centre
+        self.sumo.gui.setBoundary("View #0", cx - half_width_m, cy - half_width_m, cx + half_width_m,
+                                  cy + half_width_m)

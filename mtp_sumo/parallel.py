@@ -1,0 +1,305 @@
+"""Executors shared by dataset generation and benchmarks: local processes or a Ray cluster.
+
+libsumo holds one simulation per process, so parallel work means processes, and each worker
+process keeps its SUMO instance alive across tasks: :func:`process_local` caches one object
+per slot per process (a task asks for its session with a key; a different key closes the
+old object and builds a new one, so a process never holds two SUMO instances).
+
+Both executors have one interface::
+
+    with make_executor("local", workers=2) as ex:      # or "ray", ray_address="auto"
+        ex.warmup(init_fn, arg)                        # optional: start every worker first
+        for index, result in ex.imap_unordered(fn, items):
+            ...                                        # result, or a TaskFailed
+
+``fn`` must be a module-level function (it is pickled by reference) and should catch its own
+errors; a task whose worker process dies is run once more on a fresh worker, and if that dies
+too it comes back as :class:`TaskFailed` with the reason. Results arrive in completion order;
+``index`` is the item's position in ``items``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+from abc import ABC, abstractmethod
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+#: tasks in flight per worker (one running, one queued so the worker never waits on the parent)
+IN_FLIGHT_PER_WORKER = 2
+TASK_ATTEMPTS = 2
+
+_LOCAL: dict[str, tuple[Any, Any]] = {}
+
+
+def process_local(slot: str, key: Any, factory: Callable[[], Any]) -> Any:
+    """The object in ``slot`` of this process, built by ``factory()`` unless it was built for ``key``.
+
+    A different key closes the previous object (``.close()`` if it has one) before building the new
+    one: with slot ``"sumo"`` a process never holds two SUMO instances.
+    """
+    current = _LOCAL.get(slot)
+    if current is not None and current[0] == key:
+        return current[1]
+    if current is not None:
+        close = getattr(current[1], "close", None)
+        if close is not None:
+            close()
+        del _LOCAL[slot]
+    obj = factory()
+    _LOCAL[slot] = (key, obj)
+    return obj
+
+
+def close_process_locals() -> None:
+    for slot in list(_LOCAL):
+        close = getattr(_LOCAL.pop(slot)[1], "close", None)
+        if close is not None:
+            close()
+
+
+def available_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class TaskFailed:
+    """A task whose worker died on every attempt."""
+
+    reason: str
+
+
+class Executor(ABC):
+    kind: str = ""
+
+    def __init__(self, workers: int):
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        self.workers = workers
+
+    @abstractmethod
+    def warmup(self, fn: Callable[[Any], Any], arg: Any) -> None:
+        """Run ``fn(arg)`` once on every worker (start SUMO there before timing anything)."""
+
+    @abstractmethod
+    def imap_unordered(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+        """Yield ``(index, fn(items[index]) or TaskFailed)`` as tasks complete."""
+
+    @abstractmethod
+    def close(self) -> None:
+        ...
+
+    def terminate(self) -> None:
+        """Stop at once, abandoning tasks in flight (after Ctrl-C); by default the same as close."""
+        self.close()
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _warm(fn: Callable[[Any], Any], arg: Any, hold_s: float) -> int:
+    fn(arg)
+    time.sleep(hold_s)  # keep this worker busy so that the next warm-up task lands on another one
+    return os.getpid()
+
+
+class LocalExecutor(Executor):
+    """A pool of ``workers`` spawned processes (spawn: no SUMO state or threads are forked)."""
+
+    kind = "local"
+
+    def __init__(self, workers: int):
+        super().__init__(workers)
+        self._ctx = multiprocessing.get_context("spawn")
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _get_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx)
+        return self._pool
+
+    def _restart(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def warmup(self, fn, arg) -> None:
+        for _ in range(TASK_ATTEMPTS):
+            pool = self._get_pool()
+            try:
+                for f in [pool.submit(_warm, fn, arg, 0.3) for _ in range(self.workers)]:
+                    f.result()
+                return
+            except BrokenProcessPool:
+                self._restart()
+        raise RuntimeError("worker processes died while starting")
+
+    def imap_unordered(self, fn, items):
+        items = list(items)
+        pending = list(range(len(items)))[::-1]  # a stack: pop() gives the lowest index first
+        attempts = [0] * len(items)
+        limit = self.workers * IN_FLIGHT_PER_WORKER
+        futures: dict[Any, int] = {}
+        while pending or futures:
+            pool = self._get_pool()
+            broken = False
+            while pending and len(futures) < limit:
+                i = pending.pop()
+                attempts[i] += 1
+                try:
+                    futures[pool.submit(fn, items[i])] = i
+                except BrokenProcessPool:
+                    pending.append(i)
+                    attempts[i] -= 1
+                    broken = True
+                    break
+            if not broken:
+                done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = futures.pop(fut)
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        futures[fut] = i  # handled below with the others in flight
+                        continue
+                    yield i, result
+            if broken:
+                # a worker died: the tasks in flight that did not finish get one more attempt on a fresh pool
+                lost = []
+                for fut, i in sorted(futures.items(), key=lambda kv: kv[1]):
+                    if fut.done() and not fut.cancelled() and fut.exception() is None:
+                        yield i, fut.result()
+                    else:
+                        lost.append(i)
+                futures.clear()
+                self._restart()
+                for i in reversed(lost):
+                    if attempts[i] >= TASK_ATTEMPTS:
+                        yield i, TaskFailed(f"worker process died ({attempts[i]} attempts)")
+                    else:
+                        pending.append(i)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def terminate(self) -> None:
+        """Stop the worker processes now (after Ctrl-C), without waiting for their tasks."""
+        if self._pool is not None:
+            processes = list(getattr(self._pool, "_processes", {}).values())
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            for p in processes:
+                if p.is_alive():
+                    p.terminate()
+            for p in processes:
+                p.join(timeout=5)
+            self._pool = None
+
+
+class _RayWorkerImpl:
+    """Body of the Ray actor: calls module-level functions in one long-lived process."""
+
+    def call(self, fn, arg):
+        return fn(arg)
+
+    def warm(self, fn, arg):
+        fn(arg)
+        return os.getpid()
+
+
+class RayExecutor(Executor):
+    """``workers`` Ray actors (one process, one SUMO instance each) on a cluster or a local instance.
+
+    ``address``: ``None`` starts a local Ray instance with ``workers`` CPUs (unless Ray is already
+    initialised in this process); ``"auto"`` or ``"ray://host:10001"`` joins a cluster, whose nodes
+    must have this package installed in the same environment.
+    """
+
+    kind = "ray"
+
+    def __init__(self, workers: int, address: str | None = None):
+        super().__init__(workers)
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("--executor ray needs Ray: pip install 'ray>=2.40'") from None
+        self._ray = ray
+        self._owns_ray = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False,
+                                          logging_level="ERROR")
+            if address:
+                ray.init(address=address, **kwargs)
+            else:
+                ray.init(num_cpus=workers, **kwargs)
+            self._owns_ray = True
+        self._actor_cls = ray.remote(num_cpus=1)(_RayWorkerImpl)
+        self._actors = [self._actor_cls.remote() for _ in range(workers)]
+
+    def warmup(self, fn, arg) -> None:
+        self._ray.get([a.warm.remote(fn, arg) for a in self._actors])
+
+    def imap_unordered(self, fn, items):
+        ray = self._ray
+        from ray.exceptions import RayActorError, WorkerCrashedError
+
+        items = list(items)
+        pending = list(range(len(items)))[::-1]
+        attempts = [0] * len(items)
+        refs: dict[Any, tuple[int, int]] = {}  # ref -> (item index, actor slot)
+        load = [0] * len(self._actors)
+        while pending or refs:
+            for slot in range(len(self._actors)):
+                while pending and load[slot] < IN_FLIGHT_PER_WORKER:
+                    i = pending.pop()
+                    attempts[i] += 1
+                    refs[self._actors[slot].call.remote(fn, items[i])] = (i, slot)
+                    load[slot] += 1
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                i, slot = refs.pop(ref)
+                load[slot] -= 1
+                try:
+                    result = ray.get(ref)
+                except (RayActorError, WorkerCrashedError) as exc:
+                    self._actors[slot] = self._actor_cls.remote()  # a fresh process
+                    if attempts[i] >= TASK_ATTEMPTS:
+                        yield i, TaskFailed(f"Ray worker died ({attempts[i]} attempts): {type(exc).__name__}")
+                    else:
+                        pending.append(i)
+                    continue
+                yield i, result
+
+    def close(self) -> None:
+        for a in self._actors:
+            try:
+                self._ray.kill(a)
+            except Exception:  # noqa: BLE001 - best effort on shutdown
+                pass
+        self._actors = []
+        if self._owns_ray:
+            self._ray.shutdown()
+            self._owns_ray = False
+
+
+def make_executor(kind: str = "local", workers: int | None = None, ray_address: str | None = None) -> Executor:
+    workers = workers or available_cpus()
+    if kind == "local":
+        if ray_address:
+            raise ValueError("--ray-address needs --executor ray")
+        return LocalExecutor(workers)
+    if kind == "ray":
+        return RayExecutor(workers, ray_address)
+    raise ValueError(f"unknown executor {kind!r} (expected local or ray)")

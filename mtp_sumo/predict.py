@@ -1,0 +1,305 @@
+"""One predictor for the prediction benchmark and the MTPnav planner.
+
+    history (n, 15, 4) [x_m, y_m, heading_rad, speed_mps] + origin arms
+      -> mode predictor: 100 latent samples -> argmax per edge and per node -> mode tuples
+      -> drop tuples where an agent's destination is its origin, w_ij != w_ji, or (optionally)
+         the ego's destination differs from the known one; keep the distinct ones,
+         probability = count / surviving samples
+      -> the trajectory model reconstructs every distinct mode, all in one batch
+      -> Prediction: modes, probabilities (sum 1), joint trajectories (M, n, 25, 2)
+
+Positions are metres in the intersection frame (x east, y north, centre at the origin); arms
+0 south, 1 east, 2 north, 3 west. If no sample survives the filters, the single mode built from
+the latent means under the same constraints is returned with probability 1.
+
+For the MFP checkpoint the K joint futures are returned (``modes`` is None, probabilities the
+renormalised product of the agents' priors); for constant velocity (``Predictor.constant_velocity``)
+one future with probability 1.
+
+``Predictor.bundled(n)`` loads the MTP model shipped in ``mtp_sumo/models/`` for n agents.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mtp_sumo.model.baselines import ConstantVelocity
+from mtp_sumo.model.checkpoint import Checkpoint, CheckpointError, bundled_mtp, load_checkpoint
+from mtp_sumo.model.graph import N_DEST, CompleteGraph, symmetric_windings
+from mtp_sumo.model.mtp import ModelConfig
+from mtp_sumo.topology import Mode, ordered_pairs, unordered_pairs
+
+MODE_KINDS = ("mtp", "mtp-fc", "gru")
+
+
+@dataclass
+class Prediction:
+    """Distinct predicted modes of one scene, most probable first.
+
+    Attributes:
+        modes: one :class:`~mtp_sumo.topology.Mode` per prediction (None for MFP / constant velocity).
+        probabilities: ``(M,)``, summing to 1.
+        trajectories: ``(M, n, F, 2)`` future positions (m), F = 25 steps of 0.1 s.
+        samples_kept: latent samples that passed the filters (0: the fallback mode was used).
+    """
+
+    modes: list[Mode] | None
+    probabilities: np.ndarray
+    trajectories: np.ndarray
+    samples_kept: int
+
+    def __len__(self) -> int:
+        return len(self.probabilities)
+
+
+@dataclass
+class BatchPrediction:
+    """Predictions of B scenes, flat over their modes (M_total rows), grouped by scene.
+
+    Attributes:
+        window: ``(M,)`` scene index of each row. probabilities ``(M,)``. trajectories ``(M, n, F, 2)``.
+        edge_classes ``(M, E)`` / destinations ``(M, n)``: the mode of each row (-1 for MFP / CV).
+        samples_kept: ``(B,)``.
+    """
+
+    window: np.ndarray
+    probabilities: np.ndarray
+    trajectories: np.ndarray
+    edge_classes: np.ndarray
+    destinations: np.ndarray
+    samples_kept: np.ndarray
+
+    def scene(self, b: int, origins: np.ndarray | None = None) -> Prediction:
+        rows = np.flatnonzero(self.window == b)
+        modes = None
+        if origins is not None and len(rows) and self.destinations[rows[0], 0] >= 0:
+            modes = [_mode_of(origins, self.edge_classes[r], self.destinations[r]) for r in rows]
+        return Prediction(modes, self.probabilities[rows], self.trajectories[rows], int(self.samples_kept[b]))
+
+
+def _mode_of(origins: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray) -> Mode:
+    n = len(origins)
+    pairs = unordered_pairs(n)
+    index = {p: k for k, p in enumerate(ordered_pairs(n))}
+    w = tuple(1 if edge_classes[index[p]] == 1 else -1 for p in pairs)
+    return Mode(tuple(int(o) for o in origins), tuple(int(d) for d in destinations), w)
+
+
+def distinct_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, ego_destination: Tensor,
+                   graph: CompleteGraph, ego_index: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Distinct, filtered modes of S latent samples per scene, batched over scenes.
+
+    Args:
+        edge_logits ``(B, S, E, 2)``, node_logits ``(B, S, N, 4)``; origins ``(B, N)`` arms;
+        ego_destination ``(B,)`` arm or -1 (unknown: no ego filter).
+    Returns:
+        window ``(M,)``, edge classes ``(M, E)``, destinations ``(M, N)``, probabilities ``(M,)`` (per
+        scene they sum to 1 over the surviving samples), kept samples per scene ``(B,)``. Scenes
+        with no surviving sample have no rows. Rows are grouped by scene, most probable first.
+    """
+    b, s, e, _ = edge_logits.shape
+    n = node_logits.shape[2]
+    ec = edge_logits.argmax(-1)
+    dn = node_logits.argmax(-1)
+    valid = symmetric_windings(ec, graph) & (dn != origins.unsqueeze(1)).all(-1)
+    ego = ego_destination.unsqueeze(1)
+    valid &= (ego < 0) | (dn[..., ego_index] == ego)
+    kept = valid.sum(1)
+    w_edge = 2 ** torch.arange(e, dtype=torch.long)
+    w_node = 4 ** torch.arange(n, dtype=torch.long) * (2 ** e)
+    code = (ec * w_edge).sum(-1) + (dn * w_node).sum(-1)  # (B, S)
+    base = 2 ** (e + 2 * n)
+    key = (torch.arange(b, dtype=torch.long).unsqueeze(1) * base + code)[valid]
+    uniq, counts = torch.unique(key, return_counts=True)
+    window = uniq // base
+    code = uniq % base
+    prob = counts.to(torch.float64) / kept[window].to(torch.float64)
+    order = np.lexsort((-prob.numpy(), window.numpy()))
+    order = torch.from_numpy(order)
+    window, code, prob = window[order], code[order], prob[order]
+    edge_classes = (code.unsqueeze(1) // w_edge) % 2
+    destinations = (code.unsqueeze(1) // w_node) % 4
+    return window, edge_classes, destinations, prob, kept
+
+
+def fallback_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, ego_destination: Tensor,
+                   graph: CompleteGraph, ego_index: int = 0) -> tuple[Tensor, Tensor]:
+    """The most likely mode under the constraints from one set of logits (``(B, E, 2)``, ``(B, N, 4)``):
+    each pair's sign from the summed logits of (i, j) and (j, i); destinations never the origin and
+    the ego's the known one. Returns edge classes ``(B, E)`` and destinations ``(B, N)``."""
+    sym = edge_logits + edge_logits.index_select(1, graph.reverse)
+    ec = sym.argmax(-1)
+    mask = torch.nn.functional.one_hot(origins, N_DEST).bool()
+    logits = node_logits.masked_fill(mask, float("-inf"))
+    known = (ego_destination >= 0).unsqueeze(1)
+    allowed = torch.nn.functional.one_hot(ego_destination.clamp_min(0), N_DEST).bool()
+    ego_logits = logits[:, ego_index].masked_fill(known & ~allowed, float("-inf"))
+    logits = torch.cat([logits[:, :ego_index], ego_logits.unsqueeze(1), logits[:, ego_index + 1:]], 1)
+    return ec, logits.argmax(-1)
+
+
+class _HistoryParams(torch.nn.Module):
+    """The mode predictor's Gaussian at the last history step, flattened for tracing."""
+
+    def __init__(self, mode):
+        super().__init__()
+        self.mode = mode
+
+    def forward(self, past_xy: Tensor):
+        out = []
+        for mu, lv in self.mode.history_params(past_xy):
+            out += [mu, lv]
+        return tuple(out)
+
+
+class Predictor:
+    """Distinct modes with probabilities and joint trajectories from a checkpoint.
+
+    Args:
+        checkpoint: a path or a loaded :class:`~mtp_sumo.model.checkpoint.Checkpoint`.
+        samples: latent samples per scene (100, as in the paper).
+        seed: seed of the latent samples (a generator owned by the predictor).
+        jit: trace the networks with ``torch.jit.trace`` (same numbers, about 2x less overhead per
+            call); falls back to eager mode if tracing fails.
+        chunk: largest batch of reconstructions run at once.
+    """
+
+    def __init__(self, checkpoint: Path | str | Checkpoint, samples: int = 100, seed: int = 0, jit: bool = True,
+                 chunk: int = 4096):
+        self.ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        self.config: ModelConfig = self.ckpt.config
+        if self.config.kind not in MODE_KINDS + ("mfp", "cv"):
+            raise CheckpointError(f"cannot predict with a {self.config.kind!r} model")
+        self.samples = samples
+        self.chunk = chunk
+        self.generator = torch.Generator().manual_seed(seed)
+        self.graph = CompleteGraph(self.config.n_agents)
+        self._jit = jit
+        self._traced: dict[str, object] = {}
+        self._cv = ConstantVelocity(self.config.future)
+
+    @classmethod
+    def bundled(cls, n_agents: int, **kwargs) -> "Predictor":
+        """The MTP model shipped with the package for ``n_agents`` agents."""
+        return cls(bundled_mtp(n_agents), **kwargs)
+
+    @classmethod
+    def constant_velocity(cls, n_agents: int, past: int = 15, future: int = 25) -> "Predictor":
+        cfg = ModelConfig(kind="cv", n_agents=n_agents, past=past, future=future)
+        return cls(Checkpoint(cfg, {}, {}), jit=False)
+
+    @property
+    def n_agents(self) -> int:
+        return self.config.n_agents
+
+    @property
+    def kind(self) -> str:
+        return self.config.kind
+
+    @property
+    def name(self) -> str:
+        return self.ckpt.display_name
+
+    # -- the networks, traced on first use ------------------------------------------------------
+    def _module(self, name: str, example: tuple[Tensor, ...]):
+        if name in self._traced:
+            return self._traced[name]
+        base = self.ckpt.modules["mode"] if name == "mode_params" else self.ckpt.modules[name]
+        module = _HistoryParams(base) if name == "mode_params" else base
+        fn = module
+        if self._jit:
+            try:
+                with warnings.catch_warnings(), torch.no_grad():
+                    warnings.simplefilter("ignore")
+                    fn = torch.jit.trace(module, example, check_trace=False)
+            except Exception:  # noqa: BLE001 - eager mode gives the same numbers
+                fn = module
+        self._traced[name] = fn
+        return fn
+
+    def _check(self, past_xy: np.ndarray) -> None:
+        cfg = self.config
+        if past_xy.ndim != 4 or past_xy.shape[1] != cfg.n_agents or past_xy.shape[3] != 2:
+            raise ValueError(f"history must be (B, {cfg.n_agents}, T, 2+) for this {cfg.n_agents}-agent model, "
+                             f"got {tuple(past_xy.shape)}")
+        if past_xy.shape[2] < 2:
+            raise ValueError("history needs at least 2 steps")
+
+    def predict(self, history: np.ndarray, origins, ego_destination: int | None = None,
+                ego_index: int = 0) -> Prediction:
+        """One scene: ``history (n, P, 4)`` [x, y, heading, speed] (P = 15), origin arms ``(n,)``."""
+        history = np.asarray(history, dtype=np.float32)
+        if history.ndim != 3 or history.shape[0] != self.n_agents:
+            raise ValueError(f"history must be ({self.n_agents}, 15, 4), got {history.shape}")
+        origins = np.asarray(origins, dtype=np.int64).reshape(1, -1)
+        ego = np.array([-1 if ego_destination is None else int(ego_destination)])
+        out = self.predict_batch(history[None, :, :, :2], origins, ego, heading=history[None, :, :, 2],
+                                 ego_index=ego_index)
+        return out.scene(0, origins[0])
+
+    @torch.inference_mode()
+    def predict_batch(self, past_xy: np.ndarray, origins: np.ndarray, ego_destinations: np.ndarray | None = None,
+                      heading: np.ndarray | None = None, ego_index: int = 0) -> BatchPrediction:
+        """B scenes at once. ``past_xy (B, n, P, 2)`` m; ``origins (B, n)``; ``ego_destinations (B,)`` arm or
+        -1 (None: all unknown); ``heading (B, n, P)`` rad (MFP only; else unused)."""
+        past_xy = np.asarray(past_xy, dtype=np.float32)
+        self._check(past_xy)
+        b = past_xy.shape[0]
+        xy = torch.from_numpy(np.ascontiguousarray(past_xy[:, :, -self.config.past:]))
+        kind = self.kind
+        if kind == "cv":
+            traj = self._cv(xy)[:, 0].numpy()
+            return BatchPrediction(np.arange(b), np.ones(b), traj, -np.ones((b, self.graph.n_edges), np.int64),
+                                   -np.ones((b, self.n_agents), np.int64), np.zeros(b, np.int64))
+        if kind == "mfp":
+            if heading is None:
+                raise ValueError("the MFP model needs headings")
+            head = torch.from_numpy(np.ascontiguousarray(np.asarray(heading, np.float32)[:, :, -self.config.past:]))
+            mean, prob = self.ckpt.modules["mfp"].predict(xy, head)
+            k = mean.shape[1]
+            return BatchPrediction(np.repeat(np.arange(b), k), prob.reshape(-1).numpy().astype(np.float64),
+                                   mean.reshape(b * k, *mean.shape[2:]).numpy(),
+                                   -np.ones((b * k, self.graph.n_edges), np.int64),
+                                   -np.ones((b * k, self.n_agents), np.int64), np.zeros(b, np.int64))
+        origins_t = torch.as_tensor(np.asarray(origins, dtype=np.int64)).reshape(b, self.n_agents)
+        if ego_destinations is None:
+            ego_t = torch.full((b,), -1, dtype=torch.long)
+        else:
+            ego_t = torch.as_tensor(np.asarray(ego_destinations, dtype=np.int64)).reshape(b)
+        mode = self.ckpt.modules["mode"]
+        params = self._module("mode_params", (xy,))(xy)
+        pairs = [(params[i], params[i + 1]) for i in range(0, len(params), 2)]
+        zs = []
+        for mu, lv in pairs:
+            eps = torch.randn((b, self.samples) + tuple(mu.shape[1:]), generator=self.generator)
+            zs.append(mu.unsqueeze(1) + eps * (0.5 * lv).exp().unsqueeze(1))
+        edge_logits, node_logits = mode.decode(zs)
+        window, ec, dn, prob, kept = distinct_modes(edge_logits, node_logits, origins_t, ego_t, self.graph,
+                                                    ego_index)
+        empty = torch.flatnonzero(kept == 0)
+        if len(empty):
+            e_mean, n_mean = mode.decode([mu[empty] for mu, _ in pairs])
+            f_ec, f_dn = fallback_modes(e_mean, n_mean, origins_t[empty], ego_t[empty], self.graph, ego_index)
+            window = torch.cat([window, empty])
+            ec, dn = torch.cat([ec, f_ec]), torch.cat([dn, f_dn])
+            prob = torch.cat([prob, torch.ones(len(empty), dtype=prob.dtype)])
+            order = torch.from_numpy(np.lexsort((-prob.numpy(), window.numpy())))
+            window, ec, dn, prob = window[order], ec[order], dn[order], prob[order]
+        traj = self.reconstruct(xy[window], ec, dn)
+        return BatchPrediction(window.numpy(), prob.numpy(), traj.numpy(), ec.numpy(), dn.numpy(), kept.numpy())
+
+    @torch.inference_mode()
+    def reconstruct(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> Tensor:
+        """The trajectory model on given modes: ``(M, n, P, 2)``, ``(M, E)``, ``(M, n)`` -> ``(M, n, F, 2)``."""
+        if past_xy.shape[0] == 0:
+            return past_xy.new_zeros((0, self.n_agents, self.config.future, 2))
+        fn = self._module("trajectory", (past_xy[:1], edge_classes[:1], destinations[:1]))
+        outs = [fn(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk])
+                for i in range(0, past_xy.shape[0], self.chunk)]
+        return torch.cat(outs)

@@ -1,0 +1,281 @@
+"""Training of MTP, MTP-fc, GRU and MFP on a dataset store: one flat loop.
+
+    windows (train / val / test by episode) -> normalisation from the training windows
+    -> every step: a batch of 200 windows -> losses -> backward -> clip 1.0 -> Adam (lr 1e-3)
+    -> every ``eval_every`` steps: validation losses; the best weights of each module are kept
+    -> ``out`` (best weights + config, small) and ``out.last.pt`` (optimiser state, to resume)
+
+Mode-conditioned models (mtp, mtp-fc, gru) train their trajectory reconstruction (MSE, the
+ground-truth mode as input, student forcing) and their mode predictor (cross-entropy +
+beta * KL, the whole window as input) side by side, each with its own optimiser; the best
+validation step is kept separately for each. MFP trains with its EM-like loss.
+
+Batches are a function of the step alone (a seeded permutation per epoch), so a resumed run
+sees the same batches as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from mtp_sumo.data.windows import Batch, DataError, WindowConfig, Windows, load_splits, normalisation_stats, read_manifest
+from mtp_sumo.model import build_modules
+from mtp_sumo.model.checkpoint import CheckpointError, read_payload, save_checkpoint
+from mtp_sumo.model.mtp import MODEL_KINDS, ModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training options (the paper's: Adam, lr 1e-3, clip 1.0, batch 200; DESIGN.md sizes).
+
+    Attributes:
+        model: "mtp", "mtp-fc", "gru" or "mfp". steps: optimiser steps. batch_size: windows per step.
+        lr: Adam learning rate; lr_schedule "constant" or "cosine" (to ``lr_final`` over ``steps``).
+        clip: gradient-norm clip per module. eval_every: steps between validations.
+        val_windows: validation windows (from the validation episodes). seed: weights, batches, noise.
+        threads: torch CPU threads. hidden/recurrent/latent/beta: model sizes. max_train_windows: if
+        set, train on a fixed random subset of that many training windows.
+    """
+
+    model: str = "mtp"
+    steps: int = 3000
+    batch_size: int = 200
+    lr: float = 1e-3
+    lr_schedule: str = "constant"
+    lr_final: float = 1e-4
+    clip: float = 1.0
+    eval_every: int = 250
+    val_windows: int = 2000
+    seed: int = 0
+    threads: int = 1
+    hidden: int = 30
+    recurrent: int = 20
+    latent: int = 20
+    beta: float = 8.0
+    max_train_windows: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"--model: unknown model {self.model!r} (choose from {', '.join(MODEL_KINDS)})")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"--lr-schedule: must be constant or cosine, got {self.lr_schedule!r}")
+        for name in ("steps", "batch_size", "eval_every", "val_windows", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')}: must be at least 1")
+
+    def lr_at(self, step: int) -> float:
+        if self.lr_schedule == "constant":
+            return self.lr
+        frac = min(step / max(self.steps, 1), 1.0)
+        return self.lr_final + 0.5 * (self.lr - self.lr_final) * (1.0 + math.cos(math.pi * frac))
+
+
+def to_tensors(batch: Batch) -> dict[str, torch.Tensor]:
+    return {"xy": torch.from_numpy(batch.xy), "heading": torch.from_numpy(batch.heading),
+            "edge_classes": torch.from_numpy(batch.edge_classes), "destinations": torch.from_numpy(batch.destinations)}
+
+
+def module_losses(modules: dict[str, torch.nn.Module], kind: str, t: dict[str, torch.Tensor]
+                  ) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+    """Loss per module name and metrics for one batch."""
+    if kind == "mfp":
+        loss, metrics = modules["mfp"].loss(t["xy"], t["heading"])
+        return {"mfp": loss}, {"mfp_loss": float(loss), **metrics}
+    traj_loss, pred = modules["trajectory"].loss(t["xy"], t["edge_classes"], t["destinations"])
+    mode_loss, metrics = modules["mode"].loss(t["xy"], t["edge_classes"], t["destinations"])
+    past = modules["trajectory"].cfg.past
+    with torch.no_grad():
+        ade = torch.linalg.norm(pred - t["xy"][:, :, past:], dim=-1).mean()
+    return ({"trajectory": traj_loss, "mode": mode_loss},
+            {"trajectory_mse": float(traj_loss), "ade_true_mode_m": float(ade), "mode_loss": float(mode_loss),
+             **metrics})
+
+
+class BatchSchedule:
+    """Windows of step ``k``: slice ``k`` of a per-epoch seeded permutation of the training windows."""
+
+    def __init__(self, n: int, batch_size: int, seed: int):
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self._epoch, self._perm = -1, None
+
+    def _permutation(self, epoch: int) -> np.ndarray:
+        if epoch != self._epoch:
+            self._epoch = epoch
+            self._perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        return self._perm
+
+    def indices(self, step: int) -> np.ndarray:
+        start = step * self.batch_size
+        out = []
+        while len(out) < self.batch_size:
+            epoch, offset = divmod(start + len(out), self.n)
+            perm = self._permutation(epoch)
+            out.extend(perm[offset:offset + self.batch_size - len(out)].tolist())
+        return np.sort(np.array(out, dtype=np.int64))
+
+
+def _dataset_meta(data_dir: Path) -> dict:
+    manifest = read_manifest(data_dir)
+    keep = {}
+    for k, v in manifest.items():
+        text = repr(v)
+        if len(text) <= 4000:
+            keep[k] = v
+    return {"path": str(data_dir), "manifest": keep}
+
+
+def last_path(out: Path) -> Path:
+    return out.with_name(out.name + ".last.pt")
+
+
+def train(data_dir: Path | str, out: Path | str, cfg: TrainConfig, resume: bool = False, progress: bool = True,
+          command: str | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """Train one model; returns a summary dict (also stored as the checkpoint's ``meta["train"]``)."""
+    from tqdm import tqdm
+
+    data_dir, out = Path(data_dir), Path(out)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    write = log or (lambda s: tqdm.write(s))
+    window_cfg = WindowConfig()
+    episodes, splits = load_splits(data_dir, window_cfg)
+    train_w, val_w = splits["train"], splits["val"]
+    if len(train_w) == 0 or len(val_w) == 0:
+        raise DataError(f"{data_dir}: {len(train_w)} training and {len(val_w)} validation windows; need both "
+                        f"(episodes of at least {window_cfg.length} steps, and enough episodes to split)")
+    norm = normalisation_stats(train_w, seed=cfg.seed)
+    mcfg = ModelConfig(kind=cfg.model, n_agents=episodes.n_agents, past=window_cfg.past, future=window_cfg.future,
+                       pos_scale=norm["pos_scale"], disp_scale=norm["disp_scale"], hidden=cfg.hidden,
+                       recurrent=cfg.recurrent, latent=cfg.latent, beta=cfg.beta)
+    modules = build_modules(mcfg)
+    optims = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr) for k, m in modules.items()}
+    train_rows = np.arange(len(train_w))
+    if cfg.max_train_windows is not None and cfg.max_train_windows < len(train_w):
+        train_rows = np.sort(np.random.default_rng([cfg.seed, 7]).choice(len(train_w), cfg.max_train_windows,
+                                                                          replace=False))
+    schedule = BatchSchedule(len(train_rows), cfg.batch_size, cfg.seed)
+    val_idx = np.sort(np.random.default_rng([cfg.seed, 11]).choice(len(val_w), min(cfg.val_windows, len(val_w)),
+                                                                    replace=False))
+    val_batch = to_tensors(val_w.batch(val_idx))
+
+    step, elapsed = 0, 0.0
+    best = {k: math.inf for k in modules}
+    best_state = {k: {n: v.clone() for n, v in m.state_dict().items()} for k, m in modules.items()}
+    history: list[dict] = []
+    resume_file = last_path(out)
+    if resume and resume_file.is_file():
+        payload = read_payload(resume_file)
+        prev = ModelConfig.from_dict(payload["config"])
+        if prev.kind != mcfg.kind or prev.n_agents != mcfg.n_agents:
+            raise CheckpointError(f"{resume_file}: cannot resume a {prev.kind!r} {prev.n_agents}-agent run as a "
+                                  f"{mcfg.kind!r} {mcfg.n_agents}-agent one")
+        r = payload["resume"]
+        if r["train_config"] != asdict(cfg):
+            changed = [k for k, v in asdict(cfg).items() if r["train_config"].get(k) != v]
+            write(f"resume: options changed since the saved run: {', '.join(changed)}")
+        mcfg = prev  # keep the saved normalisation
+        modules = build_modules(mcfg)
+        for k, m in modules.items():
+            m.load_state_dict(payload["state"][k])
+        optims = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr) for k, m in modules.items()}
+        for k, o in optims.items():
+            o.load_state_dict(r["optim"][k])
+        best_state = r["best_state"]
+        best = {k: float(v) for k, v in r["best"].items()}
+        step, elapsed, history = int(r["step"]), float(r["elapsed_s"]), list(payload["meta"]["train"]["history"])
+        torch.set_rng_state(r["torch_rng"])
+        write(f"resumed {resume_file} at step {step}")
+    elif resume:
+        write(f"resume: no {resume_file}, starting from scratch")
+
+    def summary() -> dict:
+        return {"config": asdict(cfg), "command": command, "steps_done": step, "train_seconds": round(elapsed, 1),
+                "windows_per_s": round(step * cfg.batch_size / elapsed, 1) if elapsed > 0 else None,
+                "train_windows": int(len(train_rows)), "val_windows": int(len(val_idx)),
+                "test_windows": int(len(splits["test"])),
+                "test_episodes": int(len(np.unique(splits["test"].rows))),
+                "best_val": best, "history": history}
+
+    def meta() -> dict:
+        return {"windows": window_cfg.to_dict(), "dataset": _dataset_meta(data_dir), "train": summary()}
+
+    def save(final: bool) -> None:
+        best_modules = build_modules(mcfg)
+        for k, m in best_modules.items():
+            m.load_state_dict(best_state[k])
+        save_checkpoint(out, mcfg, best_modules, meta())
+        extra = {"resume": {"optim": {k: o.state_dict() for k, o in optims.items()}, "step": step,
+                            "elapsed_s": elapsed, "best": best, "best_state": best_state,
+                            "train_config": asdict(cfg), "torch_rng": torch.get_rng_state()}}
+        save_checkpoint(resume_file, mcfg, modules, meta(), extra)
+
+    def validate() -> dict[str, float]:
+        for m in modules.values():
+            m.eval()
+        with torch.no_grad(), torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed + 1)
+            losses, metrics = {}, {}
+            for i in range(0, len(val_idx), 500):
+                part = {k: v[i:i + 500] for k, v in val_batch.items()}
+                l, mt = module_losses(modules, mcfg.kind, part)
+                w = part["xy"].shape[0] / len(val_idx)
+                for k, v in l.items():
+                    losses[k] = losses.get(k, 0.0) + w * float(v)
+                for k, v in mt.items():
+                    metrics[k] = metrics.get(k, 0.0) + w * v
+        for m in modules.values():
+            m.train()
+        return {**{f"val_{k}": v for k, v in losses.items()}, **{f"val_{k}": v for k, v in metrics.items()}}
+
+    bar = tqdm(total=cfg.steps, initial=step, disable=not progress, desc=f"train {mcfg.kind}", unit="step",
+               dynamic_ncols=True, file=sys.stderr)
+    running: dict[str, float] = {}
+    for m in modules.values():
+        m.train()
+    while step < cfg.steps:
+        t0 = time.perf_counter()
+        lr = cfg.lr_at(step)
+        for o in optims.values():
+            for g in o.param_groups:
+                g["lr"] = lr
+        batch = to_tensors(train_w.batch(train_rows[schedule.indices(step)]))
+        losses, metrics = module_losses(modules, mcfg.kind, batch)
+        for o in optims.values():
+            o.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()
+        for k, m in modules.items():
+            torch.nn.utils.clip_grad_norm_(m.parameters(), cfg.clip)
+            optims[k].step()
+        step += 1
+        elapsed += time.perf_counter() - t0
+        for k, v in metrics.items():
+            running[k] = 0.95 * running.get(k, v) + 0.05 * v
+        bar.update(1)
+        bar.set_postfix({k: f"{v:.3g}" for k, v in running.items() if k in
+                         ("trajectory_mse", "ade_true_mode_m", "mode_loss", "mfp_loss", "min_ade_m")})
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            val = validate()
+            improved = []
+            for k in modules:
+                v = val[f"val_{k}"]
+                if v < best[k]:
+                    best[k] = v
+                    best_state[k] = {n: t.detach().clone() for n, t in modules[k].state_dict().items()}
+                    improved.append(k)
+            history.append({"step": step, "elapsed_s": round(elapsed, 1), "lr": lr,
+                            **{k: round(v, 5) for k, v in running.items()}, **{k: round(v, 5) for k, v in val.items()}})
+            save(final=step == cfg.steps)
+            write(f"step {step}/{cfg.steps} {elapsed:.0f}s " + " ".join(f"{k}={v:.4g}" for k, v in val.items())
+                  + (f"  best: {', '.join(improved)}" if improved else ""))
+    bar.close()
+    if not history:  # resumed a finished run
+        save(final=True)
+    return summary()
