@@ -63,6 +63,26 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plot_trial(args: argparse.Namespace) -> int:
+    import json
+
+    from mtp_sumo.config import parse_scenario
+    from mtp_sumo.network import resolve_intersection
+    from mtp_sumo.viz.plots import plot_trial
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "run.json").is_file():
+        raise UsageError(f"{run_dir} is not a run folder (no run.json; made by mtp-sumo run)")
+    scenario = parse_scenario(json.loads((run_dir / "run.json").read_text())["scenario"])
+    intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
+    try:
+        out = plot_trial(run_dir, args.trial, Path(args.out), intersection)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"wrote {out}")
+    return 0
+
+
 def _cmd_network_build(args: argparse.Namespace) -> int:
     from mtp_sumo.network.build import NETWORKS_DIR, build_network
 
@@ -114,6 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="runs/benchmark")
     bench.add_argument("--quiet", action="store_true")
     bench.set_defaults(func=_cmd_benchmark)
+
+    plot = sub.add_parser("plot", help="figures of runs and datasets")
+    plot_sub = plot.add_subparsers(dest="plot_command", required=True)
+    ptrial = plot_sub.add_parser("trial", help="one trial of a run: paths, ego speed, chosen modes")
+    ptrial.add_argument("run_dir", help="a folder written by mtp-sumo run")
+    ptrial.add_argument("--trial", type=int, default=0)
+    ptrial.add_argument("--out", required=True, help="output PNG")
+    ptrial.set_defaults(func=_cmd_plot_trial)
 
     net = sub.add_parser("network", help="build or inspect networks")
     net_sub = net.add_subparsers(dest="network_command", required=True)

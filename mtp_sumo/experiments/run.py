@@ -2,6 +2,7 @@
 
 Outputs in ``out_dir``:
 
+* ``run.json``: the validated scenario, controller, trial count and seed of the run;
 * ``results.csv``: one row per trial (trial, seed, controller, collided, time_to_destination_s,
   min_distance_m, ...), floats at fixed precision so the same seed gives identical bytes;
 * ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
@@ -12,6 +13,7 @@ Outputs in ``out_dir``:
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
@@ -147,6 +149,9 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     results = pd.DataFrame(rows, columns=RESULT_COLUMNS)
     if out_dir is not None:
         out_dir = Path(out_dir)
+        record = {"scenario": scenario.model_dump(mode="json"), "controller": controller, "trials": trials,
+                  "seed": seed}
+        _atomic_write(out_dir / "run.json", lambda p: Path(p).write_text(json.dumps(record, indent=2) + "\n"))
         _atomic_write(out_dir / "results.csv",
                       lambda p: results.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
         collisions = pd.DataFrame(collision_rows, columns=["trial", "time_s", "a", "b", "source", "involves_ego"])
