@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 
 from mtp_sumo.config import ConfigError, Controller, load_scenario
+from mtp_sumo.data import cli as data_cli
+from mtp_sumo.data.store import StoreError
 from mtp_sumo.network import GeometryError, NetworkError
 from mtp_sumo.sim.session import DisplayError
 
@@ -83,6 +85,34 @@ def _cmd_plot_trial(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_dataset_info(args: argparse.Namespace) -> int:
+    import json
+
+    from mtp_sumo.data.inspect import dataset_info, format_info
+
+    info = dataset_info(Path(args.dir))
+    print(json.dumps(info, indent=2) if args.json else format_info(info))
+    return 0
+
+
+def _cmd_plot_episode(args: argparse.Namespace) -> int:
+    from mtp_sumo.viz.dataset import plot_episode
+
+    try:
+        out = plot_episode(Path(args.dir), args.episode, Path(args.out))
+    except KeyError as exc:
+        raise UsageError(str(exc).strip("'\"")) from None
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_plot_dataset(args: argparse.Namespace) -> int:
+    from mtp_sumo.viz.dataset import plot_dataset
+
+    print(f"wrote {plot_dataset(Path(args.dir), Path(args.out))}")
+    return 0
+
+
 def _cmd_network_build(args: argparse.Namespace) -> int:
     from mtp_sumo.network.build import NETWORKS_DIR, build_network
 
@@ -108,7 +138,8 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mtp-sumo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="mtp-sumo", description="SUMO harness for unsignalised intersections; MTP and MTPnav (CoRL 2020).")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run trials of a scenario in SUMO")
@@ -142,6 +173,23 @@ def build_parser() -> argparse.ArgumentParser:
     ptrial.add_argument("--trial", type=int, default=0)
     ptrial.add_argument("--out", required=True, help="output PNG")
     ptrial.set_defaults(func=_cmd_plot_trial)
+    pep = plot_sub.add_parser("episode", help="one dataset episode like the paper's Fig. 2")
+    pep.add_argument("dir", help="a dataset folder written by mtp-sumo generate")
+    pep.add_argument("--episode", type=int, required=True, help="episode id")
+    pep.add_argument("--out", required=True, help="output PNG")
+    pep.set_defaults(func=_cmd_plot_episode)
+    pds = plot_sub.add_parser("dataset", help="a dataset overview: modes, sample trajectories, speeds")
+    pds.add_argument("dir", help="a dataset folder")
+    pds.add_argument("--out", required=True, help="output PNG")
+    pds.set_defaults(func=_cmd_plot_dataset)
+
+    data_cli.add_parsers(sub)  # generate
+    dataset = sub.add_parser("dataset", help="inspect datasets")
+    dataset_sub = dataset.add_subparsers(dest="dataset_command", required=True)
+    dinfo = dataset_sub.add_parser("info", help="counts, mode distribution, speed statistics")
+    dinfo.add_argument("dir", help="a dataset folder")
+    dinfo.add_argument("--json", action="store_true", help="print JSON")
+    dinfo.set_defaults(func=_cmd_dataset_info)
 
     net = sub.add_parser("network", help="build or inspect networks")
     net_sub = net.add_subparsers(dest="network_command", required=True)
@@ -164,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"mtp-sumo: error: {exc}", file=sys.stderr)
-    except (GeometryError, NetworkError, DisplayError, UsageError) as exc:
+    except (GeometryError, NetworkError, DisplayError, StoreError, UsageError) as exc:
         print(f"mtp-sumo: error: {exc}", file=sys.stderr)
     except KeyboardInterrupt:
         print("mtp-sumo: interrupted", file=sys.stderr)

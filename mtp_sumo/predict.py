@@ -282,7 +282,7 @@ class Predictor:
         edge_logits, node_logits = mode.decode(zs)
         window, ec, dn, prob, kept = distinct_modes(edge_logits, node_logits, origins_t, ego_t, self.graph,
                                                     ego_index)
-        empty = torch.flatnonzero(kept == 0)
+        empty = torch.nonzero(kept == 0).flatten()
         if len(empty):
             e_mean, n_mean = mode.decode([mu[empty] for mu, _ in pairs])
             f_ec, f_dn = fallback_modes(e_mean, n_mean, origins_t[empty], ego_t[empty], self.graph, ego_index)

@@ -88,14 +88,14 @@ def module_losses(modules: dict[str, torch.nn.Module], kind: str, t: dict[str, t
     """Loss per module name and metrics for one batch."""
     if kind == "mfp":
         loss, metrics = modules["mfp"].loss(t["xy"], t["heading"])
-        return {"mfp": loss}, {"mfp_loss": float(loss), **metrics}
+        return {"mfp": loss}, {"mfp_loss": loss.item(), **metrics}
     traj_loss, pred = modules["trajectory"].loss(t["xy"], t["edge_classes"], t["destinations"])
     mode_loss, metrics = modules["mode"].loss(t["xy"], t["edge_classes"], t["destinations"])
     past = modules["trajectory"].cfg.past
     with torch.no_grad():
         ade = torch.linalg.norm(pred - t["xy"][:, :, past:], dim=-1).mean()
     return ({"trajectory": traj_loss, "mode": mode_loss},
-            {"trajectory_mse": float(traj_loss), "ade_true_mode_m": float(ade), "mode_loss": float(mode_loss),
+            {"trajectory_mse": traj_loss.item(), "ade_true_mode_m": ade.item(), "mode_loss": mode_loss.item(),
              **metrics})
 
 

@@ -222,7 +222,7 @@ class ModePredictor(nn.Module):
         with torch.no_grad():
             acc_e = (edge_logits[:, 0].argmax(-1) == edge_classes).float().mean()
             acc_v = (node_logits[:, 0].argmax(-1) == destinations).float().mean()
-        return loss, {"ce_edges": float(ce_e), "ce_nodes": float(ce_v), "kl": float(kl),
+        return loss, {"ce_edges": ce_e.item(), "ce_nodes": ce_v.item(), "kl": kl.item(),
                       "acc_edges_hp": float(acc_e), "acc_nodes_hp": float(acc_v)}
 
     def history_params(self, past_xy: Tensor) -> list[tuple[Tensor, Tensor]]:

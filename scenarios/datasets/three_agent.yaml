@@ -11,13 +11,31 @@
 #   162 x 64 x 125 = 1,296,000 = the paper's "about 1.29M" (with 7^3 it would be 6.9M).
 #
 # Per agent: the target speed is its vType maxSpeed and its departure speed; the acceleration is
-# its vType accel and its deceleration is max(accel, decel_floor_mps2) (see two_agent.yaml for why).
-# Start distances are drawn per agent with the episode's seed, so that arrival orders vary; the
-# episode ends when every agent is end_distance_m past the centre, a timeout at time_limit_s fails.
+# its vType accel, and its deceleration is max(accel, decel_floor_mps2). The paper varies
+# "acceleration/deceleration" together, but a car at 11.2 m/s braking at 1 m/s^2 needs 63 m to
+# stop, more than its whole approach, so it could never yield; the floor of 3 m/s^2 (about a
+# normal driver's comfortable braking) keeps every agent able to stop at its line from its start.
+#
+# Start: each agent's front bumper starts start_distance_m from the centre, drawn uniformly per
+# agent with the episode's seed (fixed starts would make agents of equal speed arrive together in
+# every episode; drawn ones vary the order of arrival). The low end, 35 m, is the closest start
+# from which the fastest agent (11.2 m/s, 3 m/s^2) can still stop at its stop line (11.2 m before
+# the centre + 21.5 m of braking); the high end, 65 m, spreads arrivals by up to ~11 s.
+# End: the episode ends at the first step at which every agent is end_distance_m past the centre
+# on its exit arm; one not finished by time_limit_s is recorded as failed ("timeout").
+#
+# Arms: speeds differ by up to 4x, so a fast agent drives 100 m past the centre (the end of the
+# bundled net's 100 m arms, where SUMO would remove it) long before a slow one has crossed, in
+# most episodes. arm_length_m: 500 rebuilds the bundled cross with 500 m arms: the junction, its
+# lanes and the frame are identical; an agent that has finished simply drives on.
+#
+# Drivers: the coordinated layer (mtp_sumo.sim.drivers.CoordinatedDrivers); episodes in which two
+# cars touch anyway are pruned and counted (manifest pruned_collisions).
 name: three_agent
 network:
   net_file: null
   junction: C
+arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see below)
 n_agents: 3
 seed: 2020
 target_speeds_mps: [2.8, 5.6, 8.4, 11.2]
