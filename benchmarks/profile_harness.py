@@ -98,7 +98,7 @@ def sectioned_trial(session, scenario, intersection, spec, controller_name: str,
     clock = time.perf_counter_ns
     step_s = scenario.simulation.step_s
     result = TrialResult(trial=spec.trial, seed=spec.seed, controller=controller_name)
-    controller = make_controller(controller_name, scenario.ego.control_mode.value)
+    controller = make_controller(controller_name, scenario)
     ego_spec = spec.ego
     ego_path = intersection.movements[ego_spec.movement]
     takeover_s = ego_path.s_at_distance_before_centre(scenario.ego.takeover_radius_m)

@@ -77,6 +77,7 @@ def _optional(check):
 class Controller(str, Enum):
     autopilot = "autopilot"  #: the ego keeps its SUMO driver model (the paper's homogeneous baseline)
     mpc = "mpc"  #: reactive MPC over the ego's speed profile, others at constant velocity
+    mtpnav = "mtpnav"  #: the paper's planner over MTP's predicted modes
 
 
 class ControlMode(str, Enum):
@@ -138,6 +139,17 @@ class DriversConfig(_Frozen):
     regime: DriverRegime = DriverRegime.decentralized
 
 
+class MTPnavConfig(_Frozen):
+    """MTPnav's cost weights (the paper's 50, 100, 10000, 1) and its predictor."""
+
+    w_sm: Float = Field(50.0, ge=0.0)
+    w_ref: Float = Field(100.0, ge=0.0)
+    w_col: Float = Field(10000.0, ge=0.0)
+    w_p: Float = Field(1.0, ge=0.0)
+    samples: Int = Field(100, ge=1, le=10000)  #: latent samples per prediction
+    checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
+
+
 class EgoConfig(_Frozen):
     arm: str = "south"
     destination: str = "north"
@@ -147,6 +159,7 @@ class EgoConfig(_Frozen):
     control_mode: ControlMode = ControlMode.route
     takeover_radius_m: Float = Field(25.0, gt=0.0, le=200.0)
     arrival_distance_m: Float = Field(40.0, gt=0.0, le=500.0)  #: past the centre, on the exit arm
+    mtpnav: MTPnavConfig = MTPnavConfig()
 
     _arm = field_validator("arm", "destination")(_check_arm)
     _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
+import threading
 import time
 from abc import ABC, abstractmethod
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -113,6 +115,20 @@ def _warm(fn: Callable[[Any], Any], arg: Any, hold_s: float) -> int:
     return os.getpid()
 
 
+def _worker_init(parent_pid: int) -> None:
+    """In each local worker: leave Ctrl-C to the parent (it stops the pool), and exit when the
+    parent is gone (killed with SIGKILL, a worker would otherwise wait on its queue forever)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
 class LocalExecutor(Executor):
     """A pool of ``workers`` spawned processes (spawn: no SUMO state or threads are forked)."""
 
@@ -125,7 +141,8 @@ class LocalExecutor(Executor):
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=self._ctx,
+                                             initializer=_worker_init, initargs=(os.getpid(),))
         return self._pool
 
     def _restart(self) -> None:

@@ -21,7 +21,6 @@ one future with probability 1.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -144,20 +143,6 @@ def fallback_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, eg
     return ec, logits.argmax(-1)
 
 
-class _HistoryParams(torch.nn.Module):
-    """The mode predictor's Gaussian at the last history step, flattened for tracing."""
-
-    def __init__(self, mode):
-        super().__init__()
-        self.mode = mode
-
-    def forward(self, past_xy: Tensor):
-        out = []
-        for mu, lv in self.mode.history_params(past_xy):
-            out += [mu, lv]
-        return tuple(out)
-
-
 class Predictor:
     """Distinct modes with probabilities and joint trajectories from a checkpoint.
 
@@ -165,8 +150,8 @@ class Predictor:
         checkpoint: a path or a loaded :class:`~mtp_sumo.model.checkpoint.Checkpoint`.
         samples: latent samples per scene (100, as in the paper).
         seed: seed of the latent samples (a generator owned by the predictor).
-        jit: trace the networks with ``torch.jit.trace`` (same numbers, about 2x less overhead per
-            call); falls back to eager mode if tracing fails.
+        jit: trace the per-step networks with ``torch.jit.trace`` (same numbers, about 2x less
+            overhead per call); eager mode if tracing fails.
         chunk: largest batch of reconstructions run at once.
     """
 
@@ -180,8 +165,10 @@ class Predictor:
         self.chunk = chunk
         self.generator = torch.Generator().manual_seed(seed)
         self.graph = CompleteGraph(self.config.n_agents)
-        self._jit = jit
-        self._traced: dict[str, object] = {}
+        self._jit = False
+        if jit:  # trace the per-step networks once; eager mode if tracing is not possible
+            compiled = [m.compile() for m in self.ckpt.modules.values() if hasattr(m, "compile")]
+            self._jit = any(compiled)
         self._cv = ConstantVelocity(self.config.future)
 
     @classmethod
@@ -205,23 +192,6 @@ class Predictor:
     @property
     def name(self) -> str:
         return self.ckpt.display_name
-
-    # -- the networks, traced on first use ------------------------------------------------------
-    def _module(self, name: str, example: tuple[Tensor, ...]):
-        if name in self._traced:
-            return self._traced[name]
-        base = self.ckpt.modules["mode"] if name == "mode_params" else self.ckpt.modules[name]
-        module = _HistoryParams(base) if name == "mode_params" else base
-        fn = module
-        if self._jit:
-            try:
-                with warnings.catch_warnings(), torch.no_grad():
-                    warnings.simplefilter("ignore")
-                    fn = torch.jit.trace(module, example, check_trace=False)
-            except Exception:  # noqa: BLE001 - eager mode gives the same numbers
-                fn = module
-        self._traced[name] = fn
-        return fn
 
     def _check(self, past_xy: np.ndarray) -> None:
         cfg = self.config
@@ -273,8 +243,7 @@ class Predictor:
         else:
             ego_t = torch.as_tensor(np.asarray(ego_destinations, dtype=np.int64)).reshape(b)
         mode = self.ckpt.modules["mode"]
-        params = self._module("mode_params", (xy,))(xy)
-        pairs = [(params[i], params[i + 1]) for i in range(0, len(params), 2)]
+        pairs = mode.history_params(xy, fast=self._jit)
         zs = []
         for mu, lv in pairs:
             eps = torch.randn((b, self.samples) + tuple(mu.shape[1:]), generator=self.generator)
@@ -299,7 +268,7 @@ class Predictor:
         """The trajectory model on given modes: ``(M, n, P, 2)``, ``(M, E)``, ``(M, n)`` -> ``(M, n, F, 2)``."""
         if past_xy.shape[0] == 0:
             return past_xy.new_zeros((0, self.n_agents, self.config.future, 2))
-        fn = self._module("trajectory", (past_xy[:1], edge_classes[:1], destinations[:1]))
-        outs = [fn(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk])
-                for i in range(0, past_xy.shape[0], self.chunk)]
+        model = self.ckpt.modules["trajectory"]
+        outs = [model(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk],
+                      fast=self._jit) for i in range(0, past_xy.shape[0], self.chunk)]
         return torch.cat(outs)

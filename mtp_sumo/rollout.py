@@ -101,7 +101,7 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
     """
     step_s = scenario.simulation.step_s
     result = TrialResult(trial=spec.trial, seed=spec.seed, controller=controller_name)
-    controller: Controller | None = make_controller(controller_name, scenario.ego.control_mode.value)
+    controller: Controller | None = make_controller(controller_name, scenario, seed=spec.seed)
 
     ego_spec = spec.ego
     ego_path = intersection.movements[ego_spec.movement]

@@ -82,7 +82,7 @@ class GRUTrajectory(nn.Module):
         return disp.reshape(state.shape[0], self.cfg.n_agents, 2), hidden
 
     def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor,
-                future: int | None = None) -> Tensor:
+                future: int | None = None, fast: bool = False) -> Tensor:
         cfg = self.cfg
         future = future or cfg.future
         b = past_xy.shape[0]
@@ -122,7 +122,7 @@ class GRUModePredictor(ModePredictor):
         self.gauss = nn.Linear(cfg.recurrent, 2 * cfg.latent)
         self.cn = mlp(cfg.latent, h, self.n_edges * N_WIND + n * N_DEST)
 
-    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
+    def latent_steps(self, xy: Tensor, first: int, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
         out, _ = self.gru(self.embed(_flat_nodes(xy, self.cfg)))
         mu, lv = self.gauss(out[:, first:]).chunk(2, -1)
         return [(mu, lv.clamp(-8.0, 8.0))]

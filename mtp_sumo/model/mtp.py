@@ -46,6 +46,7 @@ from mtp_sumo.model.graph import (
     N_WIND,
     NODE_DIM,
     CompleteGraph,
+    Graph,
     GraphDecoder,
     GraphEncoder,
     GraphNetBlock,
@@ -122,16 +123,32 @@ class ModeEmbedding(nn.Module):
         return self.wind(edge_classes), self.dest(destinations)
 
 
-class MTPTrajectory(nn.Module):
-    """Mode-conditioned trajectory reconstruction (MTP; MTP-fc with ``recurrent=False``)."""
+def _trace(module: nn.Module, example: tuple[Tensor, ...]):
+    """``torch.jit.trace`` of a one-step module (the same numbers, less per-op overhead); None if it fails."""
+    import warnings
 
-    def __init__(self, cfg: ModelConfig, recurrent: bool = True):
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")
+            return torch.jit.trace(module.eval(), example, check_trace=False)
+    except Exception:  # noqa: BLE001 - eager mode is the fallback
+        return None
+
+
+class MTPStep(nn.Module):
+    """One step of the reconstruction: G_en -> G_re (or a stateless GraphNet block) -> G_de.
+
+    Tensors in and out so that it can be traced: node ``(B, N, 4)`` and edge ``(B, E, 2)`` attributes,
+    the hidden graph (``(B, N, R)``, ``(B, E, R)``, ``(B, R)``; size 0 without recurrence), the
+    embedded mode ``(B, E, C)``, ``(B, N, C)``. Returns the normalised displacement ``(B, N, 2)`` and the
+    new hidden graph.
+    """
+
+    def __init__(self, cfg: ModelConfig, recurrent: bool):
         super().__init__()
-        self.cfg = cfg
-        self.recurrent = recurrent
         h, c = cfg.hidden, cfg.cond_embed
+        self.recurrent = recurrent
         self.graph = CompleteGraph(cfg.n_agents)
-        self.cond = ModeEmbedding(c)
         self.encoder = GraphEncoder(self.graph, EDGE_DIM, NODE_DIM, h, c, c)
         if recurrent:
             self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, c, c)
@@ -141,29 +158,56 @@ class MTPTrajectory(nn.Module):
             d_core = h
         self.decoder = GraphDecoder(self.graph, d_core, h, c, c, 2)
 
-    def _step(self, nodes: Tensor, edges: Tensor, hidden, ce: Tensor, cv: Tensor):
+    def forward(self, nodes: Tensor, edges: Tensor, h_nodes: Tensor, h_edges: Tensor, h_globals: Tensor,
+                ce: Tensor, cv: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         g0 = self.encoder(nodes, edges, ce, cv)
         if self.recurrent:
-            g1 = self.core(g0, hidden, ce, cv)
-            hidden = g1
+            g1 = self.core(g0, Graph(h_nodes, h_edges, h_globals), ce, cv)
+            h_nodes, h_edges, h_globals = g1.nodes, g1.edges, g1.globals
         else:
             g1 = self.core(g0, ce, cv)
         disp, _ = self.decoder(g1, ce, cv)
-        return disp, hidden
+        return disp, h_nodes, h_edges, h_globals
+
+
+class MTPTrajectory(nn.Module):
+    """Mode-conditioned trajectory reconstruction (MTP; MTP-fc with ``recurrent=False``)."""
+
+    def __init__(self, cfg: ModelConfig, recurrent: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.recurrent = recurrent
+        self.graph = CompleteGraph(cfg.n_agents)
+        self.cond = ModeEmbedding(cfg.cond_embed)
+        self.step = MTPStep(cfg, recurrent)
+        self._fast: dict = {}  # the traced step (not a submodule: no state-dict entries)
+
+    def compile(self) -> bool:
+        """Trace the step for inference (``forward(..., fast=True)``); False if tracing failed."""
+        cfg = self.cfg
+        n, e, r, c = cfg.n_agents, self.graph.n_edges, cfg.recurrent if self.recurrent else 0, cfg.cond_embed
+        example = (torch.zeros(2, n, NODE_DIM), torch.zeros(2, e, EDGE_DIM), torch.zeros(2, n, r),
+                   torch.zeros(2, e, r), torch.zeros(2, r), torch.zeros(2, e, c), torch.zeros(2, n, c))
+        traced = _trace(self.step, example)
+        if traced is not None:
+            self._fast["step"] = traced
+        return traced is not None
 
     def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor,
-                future: int | None = None) -> Tensor:
+                future: int | None = None, fast: bool = False) -> Tensor:
         """``past_xy (B, N, P, 2)`` m, mode ``(B, E)``, ``(B, N)`` -> future positions ``(B, N, F, 2)`` m."""
         cfg = self.cfg
         future = future or cfg.future
-        b = past_xy.shape[0]
+        b, n = past_xy.shape[:2]
+        step = self._fast.get("step", self.step) if fast else self.step
         ce, cv = self.cond(edge_classes, destinations)
         nodes, edges = graph_sequence(past_xy, self.graph, cfg.pos_scale, cfg.disp_scale)
-        hidden = self.core.initial(b, past_xy) if self.recurrent else None
+        r = cfg.recurrent if self.recurrent else 0
+        hv, he, hu = past_xy.new_zeros(b, n, r), past_xy.new_zeros(b, self.graph.n_edges, r), past_xy.new_zeros(b, r)
         # MTP-fc has no state: only the last history graph influences the rollout
         first = 0 if self.recurrent else past_xy.shape[2] - 1
         for t in range(first, past_xy.shape[2]):
-            disp, hidden = self._step(nodes[:, t], edges[:, t], hidden, ce, cv)
+            disp, hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu, ce, cv)
         pos = past_xy[:, :, -1]
         out = []
         for k in range(future):
@@ -173,7 +217,7 @@ class MTPTrajectory(nn.Module):
                 break
             node_in = torch.cat([pos / cfg.pos_scale, disp], -1)
             edge_in = self.graph.relative(pos) / cfg.pos_scale
-            disp, hidden = self._step(node_in, edge_in, hidden, ce, cv)
+            disp, hv, he, hu = step(node_in, edge_in, hv, he, hu, ce, cv)
         return torch.stack(out, 2)
 
     def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, Tensor]:
@@ -198,9 +242,14 @@ class ModePredictor(nn.Module):
 
     cfg: ModelConfig
 
-    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
-        """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``."""
+    def latent_steps(self, xy: Tensor, first: int, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
+        """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``.
+        ``fast``: use the traced step of :meth:`compile` if there is one."""
         raise NotImplementedError
+
+    def compile(self) -> bool:
+        """Trace the per-step computation for inference; False if there is nothing to trace or it failed."""
+        return False
 
     def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
         """Latent samples (any leading dims L) -> edge logits ``(L, E, 2)`` and node logits ``(L, N, 4)``."""
@@ -225,9 +274,9 @@ class ModePredictor(nn.Module):
         return loss, {"ce_edges": ce_e.item(), "ce_nodes": ce_v.item(), "kl": kl.item(),
                       "acc_edges_hp": float(acc_e), "acc_nodes_hp": float(acc_v)}
 
-    def history_params(self, past_xy: Tensor) -> list[tuple[Tensor, Tensor]]:
+    def history_params(self, past_xy: Tensor, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
         """The Gaussian at the last history step: per latent tensor ``(mu, logvar)`` ``(B, ..., Z)``."""
-        return [(mu[:, -1], lv[:, -1]) for mu, lv in self.latent_steps(past_xy, past_xy.shape[2] - 1)]
+        return [(mu[:, -1], lv[:, -1]) for mu, lv in self.latent_steps(past_xy, past_xy.shape[2] - 1, fast)]
 
     def sample_logits(self, past_xy: Tensor, samples: int, generator: torch.Generator | None = None
                       ) -> tuple[Tensor, Tensor]:
@@ -264,19 +313,35 @@ class MTPModePredictor(ModePredictor):
         self.edge_gauss = nn.Linear(d, 2 * z)
         self.node_cn = mlp(z, h, N_DEST)  # F_cn for destinations
         self.edge_cn = mlp(z, h, N_WIND)  # F_cn for winding signs
+        self._fast: dict = {}
 
-    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
+    def compile(self) -> bool:
+        if not self.recurrent:
+            return False
+        n, e, r = self.cfg.n_agents, self.graph.n_edges, self.cfg.recurrent
+        example = (torch.zeros(2, n, NODE_DIM), torch.zeros(2, e, EDGE_DIM), torch.zeros(2, n, r),
+                   torch.zeros(2, e, r), torch.zeros(2, r))
+        traced = _trace(_ModeStep(self.encoder, self.core), example)
+        if traced is not None:
+            self._fast["step"] = traced
+        return traced is not None
+
+    def latent_steps(self, xy: Tensor, first: int, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
         cfg = self.cfg
         b, n, t_len, _ = xy.shape
         nodes, edges = graph_sequence(xy, self.graph, cfg.pos_scale, cfg.disp_scale)
         if self.recurrent:
-            hidden = self.core.initial(b, xy)
+            step = self._fast.get("step") if fast else None
+            if step is None:
+                step = _ModeStep(self.encoder, self.core)
+            r = cfg.recurrent
+            hv, he, hu = xy.new_zeros(b, n, r), xy.new_zeros(b, self.graph.n_edges, r), xy.new_zeros(b, r)
             outs_v, outs_e = [], []
             for t in range(t_len):
-                hidden = self.core(self.encoder(nodes[:, t], edges[:, t]), hidden)
+                hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu)
                 if t >= first:
-                    outs_v.append(hidden.nodes)
-                    outs_e.append(hidden.edges)
+                    outs_v.append(hv)
+                    outs_e.append(he)
             hv, he = torch.stack(outs_v, 1), torch.stack(outs_e, 1)
         else:  # no state: every step is independent, so all steps go through as one batch
             s = t_len - first
@@ -291,3 +356,16 @@ class MTPModePredictor(ModePredictor):
     def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
         z_e, z_v = zs
         return self.edge_cn(z_e), self.node_cn(z_v)
+
+
+class _ModeStep(nn.Module):
+    """Encoder + G_re of the mode predictor for one step (built on the fly; shares the parameters)."""
+
+    def __init__(self, encoder: GraphEncoder, core: RecurrentGraphBlock):
+        super().__init__()
+        self.encoder, self.core = encoder, core
+
+    def forward(self, nodes: Tensor, edges: Tensor, h_nodes: Tensor, h_edges: Tensor, h_globals: Tensor
+                ) -> tuple[Tensor, Tensor, Tensor]:
+        g = self.core(self.encoder(nodes, edges), Graph(h_nodes, h_edges, h_globals))
+        return g.nodes, g.edges, g.globals

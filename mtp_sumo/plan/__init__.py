@@ -2,23 +2,53 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+from pathlib import Path
+
 from mtp_sumo.plan.base import Controller, EgoCommand, Observation, PlannedTrajectory, Planner, Tracker
+from mtp_sumo.plan.costs import CostWeights
 from mtp_sumo.plan.mpc import ReactiveMPC
 from mtp_sumo.plan.tracker import PurePursuitTracker, SpeedTracker
 
 #: controllers that take over the ego; "autopilot" is absent on purpose: it never takes over
-PLANNERS: dict[str, type[Planner]] = {"mpc": ReactiveMPC}
+CONTROLLERS = ("autopilot", "mpc", "mtpnav")
 
 
-def make_controller(name: str, control_mode: str = "route") -> Controller | None:
-    """The controller called ``name``, or None for ``autopilot`` (the ego keeps its driver model)."""
+@lru_cache(maxsize=4)
+def load_predictor(checkpoint: str | None, n_agents: int, samples: int):
+    """The MTP predictor for ``n_agents`` (bundled when ``checkpoint`` is None), loaded once per process."""
+    from mtp_sumo.model.checkpoint import load_checkpoint
+    from mtp_sumo.predict import Predictor
+
+    if checkpoint is None:
+        return Predictor.bundled(n_agents, samples=samples)
+    ckpt = load_checkpoint(Path(checkpoint), n_agents=n_agents, kind=("mtp", "mtp-fc", "gru"))
+    return Predictor(ckpt, samples=samples)
+
+
+def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
+    """The controller called ``name`` for a trial of ``scenario`` (None for ``autopilot``: the ego
+    keeps its driver model). ``seed`` seeds anything random in the planner (MTP's latent samples)."""
     if name == "autopilot":
         return None
-    if name not in PLANNERS:
-        raise ValueError(f"unknown controller {name!r} (known: autopilot, {', '.join(PLANNERS)})")
-    tracker: Tracker = PurePursuitTracker() if control_mode == "kinematic" else SpeedTracker()
-    return Controller(name, PLANNERS[name](), tracker)
+    tracker: Tracker = PurePursuitTracker() if scenario.ego.control_mode.value == "kinematic" else SpeedTracker()
+    if name == "mpc":
+        return Controller(name, ReactiveMPC(), tracker)
+    if name == "mtpnav":
+        from mtp_sumo.plan.mtpnav import MTPnav
+
+        cfg = scenario.ego.mtpnav
+        n_agents = len(scenario.agents) + 1
+        predictor = load_predictor(str(cfg.checkpoint) if cfg.checkpoint else None, n_agents, cfg.samples)
+        if predictor.n_agents != n_agents:
+            from mtp_sumo.model.checkpoint import CheckpointError
+
+            raise CheckpointError(f"the MTP model predicts {predictor.n_agents} agents, the scenario has {n_agents}")
+        predictor.generator.manual_seed(int(seed))
+        weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
+        return Controller(name, MTPnav(predictor, weights), tracker)
+    raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
 
 
-__all__ = ["Controller", "EgoCommand", "Observation", "PLANNERS", "PlannedTrajectory", "Planner", "Tracker",
-           "make_controller"]
+__all__ = ["CONTROLLERS", "Controller", "EgoCommand", "Observation", "PlannedTrajectory", "Planner", "Tracker",
+           "load_predictor", "make_controller"]

@@ -12,31 +12,25 @@ along the ego's path for the tracker.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 import numpy as np
 
-from mtp_sumo.plan.base import Observation, PlannedTrajectory, Planner
+from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
 from mtp_sumo.plan.costs import CostWeights, headings_from_positions, mode_costs
 from mtp_sumo.state import CAR_LENGTH_M
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """What a predictor returns for one scene: M distinct modes."""
-
-    mode_keys: list[str]
-    probabilities: np.ndarray  #: (M,), sums to 1
-    trajectories: np.ndarray  #: (M, n, T, 2) future centre positions, agents in the input order
+from mtp_sumo.topology import mode_to_key
 
 
 class ModePredictor(Protocol):
-    n_agents: int
-    future_steps: int
+    """What MTPnav needs of :class:`mtp_sumo.predict.Predictor`."""
 
-    def predict(self, history: np.ndarray, origins: Sequence[int], ego_destination: int | None) -> Prediction:
-        """history (n, H, 4) of x_m, y_m, heading_rad, speed_mps, oldest first; agent 0 is the ego."""
+    n_agents: int
+
+    def predict(self, history: np.ndarray, origins: Sequence[int], ego_destination: int | None = None):
+        """history (n, H, 4) of x_m, y_m, heading_rad, speed_mps, oldest first; agent 0 is the ego.
+        Returns a Prediction with ``modes`` (list of topology.Mode or None), ``probabilities`` (M,)
+        and ``trajectories`` (M, n, T, 2)."""
 
 
 def _speed_profile_along(path, ego_xy: np.ndarray, s_now_front: float, v_now: float, dt: float
@@ -83,6 +77,8 @@ class MTPnav(Planner):
     def compute_trajectory(self, obs: Observation) -> PlannedTrajectory:
         history, origins, _ids = self._scene(obs)
         pred = self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
+        mode_keys = ([mode_to_key(m) for m in pred.modes] if pred.modes is not None
+                     else [f"future{k}" for k in range(len(pred.probabilities))])
         ego_xy = pred.trajectories[:, 0]
         others_xy = pred.trajectories[:, 1:]
         others_heading = history[1:, -1, 2]
@@ -94,12 +90,32 @@ class MTPnav(Planner):
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
         speeds = speeds.copy()
         speeds[0] = float(speeds[:k].mean())
-        self.log.append({"time_s": obs.time_s, "mode_keys": list(pred.mode_keys),
+        self._last = (pred.trajectories, np.asarray(pred.probabilities, dtype=float), best)
+        self.log.append({"time_s": obs.time_s, "mode_keys": mode_keys,
                          "probabilities": pred.probabilities.astype(float).tolist(),
                          **{f"cost_{name}": values.astype(float).tolist() for name, values in costs.items()},
                          "chosen": best})
         times = obs.step_s * np.arange(1, len(speeds) + 1)
-        centre_s = s_front - 0.5 * CAR_LENGTH_M
+        heading = headings_from_positions(ego_xy[best][None], history[0, -1, 2])[0]
         return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=ego_xy[best],
-                                 heading_rad=headings_from_positions(ego_xy[best][None], history[0, -1, 2])[0]
-                                 if len(centre_s) else np.zeros(0))
+                                 heading_rad=heading)
+
+
+    def overlay(self) -> list[OverlayLine]:
+        """A polyline per agent per predicted mode, shaded by the mode's probability; the chosen mode
+        thick and green (the ego) / orange (the others)."""
+        last = getattr(self, "_last", None)
+        if last is None:
+            return []
+        trajectories, probabilities, best = last
+        lines: list[OverlayLine] = []
+        for m in np.argsort(probabilities):  # most probable drawn last, on top
+            if m == best:
+                continue
+            alpha = int(60 + 195 * float(probabilities[m]))
+            for a in range(trajectories.shape[1]):
+                lines.append(([tuple(p) for p in trajectories[m, a]], (90, 140, 255, alpha), 0.3))
+        for a in range(trajectories.shape[1]):
+            color = (0, 200, 0, 255) if a == 0 else (255, 140, 0, 255)
+            lines.append(([tuple(p) for p in trajectories[best, a]], color, 0.7))
+        return lines

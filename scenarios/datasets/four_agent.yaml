@@ -33,7 +33,7 @@ name: four_agent
 network:
   net_file: null
   junction: C
-arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see below)
+arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see above)
 n_agents: 4
 seed: 2020
 target_speeds_mps: [2.8, 5.6, 8.4]

@@ -35,7 +35,7 @@ name: three_agent
 network:
   net_file: null
   junction: C
-arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see below)
+arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see above)
 n_agents: 3
 seed: 2020
 target_speeds_mps: [2.8, 5.6, 8.4, 11.2]

@@ -36,7 +36,7 @@ name: two_agent
 network:
   net_file: null          # the bundled networks/cross.net.xml
   junction: C
-arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see below)
+arm_length_m: 500         # the bundled cross with 500 m arms instead of 100 m (see above)
 n_agents: 2
 seed: 2020
 target_speeds_mps: [2.8, 4.2, 5.6, 7.0, 8.4, 9.8, 11.2]

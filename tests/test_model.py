@@ -1,0 +1,285 @@
+"""Models, checkpoints, training and the two CLI verbs, on small tensors and a tiny fake store."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mtp_sumo.model import build_modules
+from mtp_sumo.model.baselines import MFP, ConstantVelocity
+from mtp_sumo.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from mtp_sumo.model.cli import add_parsers
+from mtp_sumo.model.graph import CompleteGraph, GraphNetBlock, Graph
+from mtp_sumo.model.mtp import ModelConfig, MTPTrajectory
+from mtp_sumo.topology import ordered_pairs
+from mtp_sumo.train import BatchSchedule, TrainConfig, train
+from test_windows import write_fake_store
+
+torch.set_num_threads(1)
+
+
+def scene(b: int, n: int, t: int = 40, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    start = torch.randn(b, n, 1, 2, generator=g) * 20
+    vel = torch.randn(b, n, 1, 2, generator=g)
+    acc = torch.randn(b, n, 1, 2, generator=g) * 0.02
+    k = torch.arange(t, dtype=torch.float32)[None, None, :, None]
+    xy = start + vel * k + 0.5 * acc * k ** 2
+    e = n * (n - 1)
+    return xy, torch.randint(0, 2, (b, e), generator=g), torch.randint(0, 4, (b, n), generator=g)
+
+
+@pytest.mark.parametrize("kind", ["mtp", "mtp-fc", "gru"])
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_mode_model_shapes(kind, n):
+    cfg = ModelConfig(kind=kind, n_agents=n)
+    mods = build_modules(cfg)
+    xy, ec, dn = scene(5, n)
+    with torch.no_grad():
+        out = mods["trajectory"](xy[:, :, :15], ec, dn)
+        el, nl = mods["mode"].sample_logits(xy[:, :, :15], 7)
+    assert out.shape == (5, n, 25, 2) and torch.isfinite(out).all()
+    assert el.shape == (5, 7, n * (n - 1), 2) and nl.shape == (5, 7, n, 4)
+    loss, metrics = mods["mode"].loss(xy, ec, dn)
+    assert loss.ndim == 0 and metrics["kl"] >= 0
+
+
+@pytest.mark.parametrize("n", [2, 4])
+def test_mfp_shapes_and_probabilities(n):
+    cfg = ModelConfig(kind="mfp", n_agents=n)
+    model = MFP(cfg)
+    xy, _, _ = scene(4, n)
+    heading = torch.zeros(4, n, 40)
+    with torch.no_grad():
+        mean, prob = model.predict(xy[:, :, :15], heading[:, :, :15])
+    assert mean.shape == (4, 3, n, 25, 2)
+    torch.testing.assert_close(prob.sum(1), torch.ones(4))
+    loss, metrics = model.loss(xy, heading)
+    assert torch.isfinite(loss) and metrics["min_ade_m"] > 0
+
+
+@pytest.mark.parametrize("kind", ["mtp", "mtp-fc", "gru"])
+def test_mode_conditioning_changes_the_prediction(kind):
+    torch.manual_seed(0)
+    model = build_modules(ModelConfig(kind=kind, n_agents=3))["trajectory"].eval()
+    xy, ec, dn = scene(4, 3)
+    past = xy[:, :, :15]
+    with torch.no_grad():
+        a = model(past, ec, dn)
+        again = model(past, ec, dn)
+        other_dest = model(past, ec, (dn + 1) % 4)
+        other_wind = model(past, 1 - ec, dn)
+    torch.testing.assert_close(a, again)
+    assert (a - other_dest).abs().max() > 1e-4
+    assert (a - other_wind).abs().max() > 1e-4
+
+
+def test_mtp_is_permutation_equivariant():
+    """Relabelling the agents relabels the prediction: the graph blocks have no agent order."""
+    torch.manual_seed(1)
+    n = 3
+    model = MTPTrajectory(ModelConfig(kind="mtp", n_agents=n)).eval()
+    xy, ec, dn = scene(2, n)
+    perm = [2, 0, 1]  # new agent a is old agent perm[a]
+    pairs = ordered_pairs(n)
+    edge_perm = [pairs.index((perm[i], perm[j])) for i, j in pairs]
+    with torch.no_grad():
+        out = model(xy[:, :, :15], ec, dn)
+        out_p = model(xy[:, perm, :15], ec[:, edge_perm], dn[:, perm])
+    torch.testing.assert_close(out_p, out[:, perm], atol=1e-4, rtol=1e-4)
+
+
+def test_graph_block_mean_aggregation_and_residual():
+    graph = CompleteGraph(3)
+    block = GraphNetBlock(graph, 5, 4, 3, 0, 0, 8)
+    for p in block.parameters():
+        torch.nn.init.zeros_(p)
+    g = Graph(torch.randn(2, 3, 4), torch.randn(2, 6, 5), torch.randn(2, 3))
+    out = block(g)  # zero MLPs: residual updates leave the graph unchanged
+    torch.testing.assert_close(out.nodes, g.nodes)
+    torch.testing.assert_close(out.edges, g.edges)
+    agg = graph.aggregate(g.edges)
+    for i in range(3):
+        incoming = [k for k, (_, r) in enumerate(ordered_pairs(3)) if r == i]
+        torch.testing.assert_close(agg[:, i], g.edges[:, incoming].mean(1))
+    with pytest.raises(ValueError):
+        Graph(torch.randn(2, 3, 4), torch.randn(2, 5, 5), torch.randn(2, 3))
+
+
+def test_constant_velocity_is_exact_on_constant_velocity_data():
+    xy, _, _ = scene(6, 3)
+    g = torch.Generator().manual_seed(3)
+    start, vel = torch.randn(6, 3, 1, 2, generator=g) * 10, torch.randn(6, 3, 1, 2, generator=g)
+    xy = start + vel * torch.arange(40.0)[None, None, :, None]
+    pred = ConstantVelocity(25)(xy[:, :, :15])
+    assert pred.shape == (6, 1, 3, 25, 2)
+    torch.testing.assert_close(pred[:, 0], xy[:, :, 15:], atol=1e-4, rtol=1e-5)
+
+
+def test_trajectory_training_reduces_the_loss():
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="mtp", n_agents=2, pos_scale=20.0, disp_scale=1.0)
+    model = MTPTrajectory(cfg)
+    xy, ec, dn = scene(16, 2, seed=5)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(120):
+        loss, _ = model.loss(xy, ec, dn)
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+    assert loss.item() < 0.2 * first
+
+
+def test_mode_predictor_training_reduces_the_loss():
+    torch.manual_seed(0)
+    mode = build_modules(ModelConfig(kind="mtp", n_agents=2))["mode"]
+    xy, ec, dn = scene(32, 2, seed=6)
+    opt = torch.optim.Adam(mode.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(80):
+        loss, _ = mode.loss(xy, ec, dn)
+        losses.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert np.mean(losses[-10:]) < 0.7 * np.mean(losses[:5])
+
+
+def test_mfp_em_training_reduces_the_loss():
+    torch.manual_seed(0)
+    model = MFP(ModelConfig(kind="mfp", n_agents=2, pos_scale=20.0, mfp_encoder=16, mfp_decoder=16))
+    xy, _, _ = scene(16, 2, seed=7)
+    heading = torch.atan2(xy[:, :, 1:, 1] - xy[:, :, :-1, 1], xy[:, :, 1:, 0] - xy[:, :, :-1, 0])
+    heading = torch.cat([heading[:, :, :1], heading], 2)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(60):
+        loss, _ = model.loss(xy, heading)
+        losses.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]) - 0.5
+
+
+def test_checkpoint_round_trip_and_clear_errors(tmp_path):
+    cfg = ModelConfig(kind="mtp", n_agents=3, pos_scale=33.0, disp_scale=0.4)
+    mods = build_modules(cfg)
+    path = save_checkpoint(tmp_path / "m.pt", cfg, mods, {"windows": {"past": 15}, "note": "x"})
+    raw = torch.load(path, weights_only=True)
+    assert raw["config"]["n_agents"] == 3 and raw["config"]["pos_scale"] == 33.0
+    ck = load_checkpoint(path, n_agents=3, kind="mtp")
+    assert ck.config == cfg and ck.meta["note"] == "x"
+    xy, ec, dn = scene(3, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(ck.modules["trajectory"](xy[:, :, :15], ec, dn),
+                                   mods["trajectory"].eval()(xy[:, :, :15], ec, dn))
+    with pytest.raises(CheckpointError, match="trained for 3 agents, but the data has 2 agents"):
+        load_checkpoint(path, n_agents=2)
+    with pytest.raises(CheckpointError, match="holds a 'mtp' model, expected 'mfp'"):
+        load_checkpoint(path, kind="mfp")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not an mtp-sumo checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = torch.load(path, weights_only=True)
+    bad["config"]["hidden"] = 31
+    torch.save(bad, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="do not fit the config"):
+        load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_batch_schedule_depends_on_the_step_only():
+    a = BatchSchedule(50, 8, seed=3)
+    b = BatchSchedule(50, 8, seed=3)
+    seen = np.concatenate([a.indices(k) for k in range(6)])
+    assert len(np.unique(seen[:48])) == 48  # an epoch is a permutation
+    np.testing.assert_array_equal(a.indices(9), b.indices(9))
+    assert all(len(a.indices(k)) == 8 for k in range(20))
+
+
+@pytest.fixture
+def fake_store(tmp_path, monkeypatch):
+    monkeypatch.setenv("MTP_SUMO_CACHE", str(tmp_path / "cache"))
+    return write_fake_store(tmp_path / "data", n_agents=2, episodes=50, steps=60)
+
+
+def run_cli(argv):
+    parser = argparse.ArgumentParser(prog="mtp-sumo")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parsers(sub)
+    args = parser.parse_args(argv)
+    args.command_line = "mtp-sumo " + " ".join(argv)
+    return args.func(args)
+
+
+def test_train_cli_best_checkpoint_and_resume(fake_store, tmp_path, capsys):
+    out = tmp_path / "gru.pt"
+    argv = ["train", "--data", str(fake_store), "--model", "gru", "--out", str(out), "--steps", "6",
+            "--batch-size", "16", "--eval-every", "3", "--val-windows", "20", "--quiet"]
+    assert run_cli(argv) == 0
+    assert "wrote" in capsys.readouterr().out
+    ck = load_checkpoint(out, n_agents=2, kind="gru")
+    train_meta = ck.meta["train"]
+    assert train_meta["steps_done"] == 6 and [h["step"] for h in train_meta["history"]] == [3, 6]
+    assert train_meta["command"].startswith("mtp-sumo train --data")
+    assert ck.meta["windows"]["past"] == 15 and ck.config.pos_scale > 1.0
+    assert (tmp_path / "gru.pt.last.pt").is_file()
+    argv[argv.index("6")] = "9"
+    assert run_cli(argv + ["--resume"]) == 0
+    ck = load_checkpoint(out)
+    assert ck.meta["train"]["steps_done"] == 9
+    assert [h["step"] for h in ck.meta["train"]["history"]] == [3, 6, 9]
+
+
+def test_train_reduces_validation_loss(fake_store, tmp_path):
+    summary = train(fake_store, tmp_path / "fc.pt", TrainConfig(model="gru", steps=200, batch_size=32,
+                                                                eval_every=100, val_windows=40, lr=3e-3),
+                    progress=False, log=lambda s: None)
+    h = summary["history"]
+    assert h[-1]["val_trajectory"] < 0.5 * h[0]["val_trajectory"] or h[-1]["val_trajectory"] < 0.05
+
+
+def test_cli_errors_are_one_line(fake_store, tmp_path, capsys):
+    assert run_cli(["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "manifest.json" in err[0]
+    cfg = ModelConfig(kind="mtp", n_agents=3)
+    save_checkpoint(tmp_path / "three.pt", cfg, build_modules(cfg), {})
+    assert run_cli(["evaluate-prediction", "--data", str(fake_store), "--checkpoints", str(tmp_path / "three.pt"),
+                    "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trained for 3 agents, but the data has 2 agents" in err[0]
+
+
+def test_evaluate_prediction_cli_writes_table_csv_json_figure(fake_store, tmp_path, capsys):
+    paths = []
+    for kind in ("mtp", "gru", "mfp"):
+        cfg = ModelConfig(kind=kind, n_agents=2, pos_scale=30.0, disp_scale=0.6, mfp_encoder=16, mfp_decoder=16)
+        paths.append(str(save_checkpoint(tmp_path / f"{kind}.pt", cfg, build_modules(cfg), {})))
+    js = tmp_path / "res.json"
+    out = tmp_path / "ev"
+    assert run_cli(["evaluate-prediction", "--data", str(fake_store), "--checkpoints", *paths, "--windows", "30",
+                    "--samples", "20", "--json", str(js), "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "| **MTP** |" in text and "| CV |" in text
+    res = json.loads(js.read_text())
+    assert set(res["models"]) == {"MTP", "GRU", "MFP", "CV"}
+    for entry in res["models"].values():
+        assert set(entry) == {"minADE_mean", "minADE_std", "minFDE_mean", "minFDE_std", "windows"}
+        assert entry["windows"] == 30 and entry["minFDE_mean"] >= 0
+    assert set(res["wilcoxon_vs_MTP"]) == {"GRU", "MFP", "CV"}
+    for name in ("table.md", "table.csv", "per_window.csv", "example.png"):
+        assert (out / name).stat().st_size > 100

@@ -1,0 +1,176 @@
+"""Distinct-mode sampling, filtering and the Predictor, on hand-made logits and small models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mtp_sumo.model import build_modules
+from mtp_sumo.model.checkpoint import BUNDLED_DIR, Checkpoint, load_checkpoint, save_checkpoint
+from mtp_sumo.model.graph import CompleteGraph
+from mtp_sumo.model.mtp import ModelConfig
+from mtp_sumo.predict import Predictor, distinct_modes, fallback_modes
+from mtp_sumo.topology import ordered_pairs
+
+torch.set_num_threads(1)
+BIG = 50.0
+
+
+def logits_for(edge_classes, destinations):
+    """One-hot-like logits ``(B, S, E, 2)``, ``(B, S, N, 4)`` whose argmax are the given classes."""
+    ec = torch.as_tensor(edge_classes)
+    dn = torch.as_tensor(destinations)
+    return (torch.nn.functional.one_hot(ec, 2).float() * BIG, torch.nn.functional.one_hot(dn, 4).float() * BIG)
+
+
+def test_distinct_modes_counts_filters_and_renormalises():
+    graph = CompleteGraph(2)  # edges (0,1), (1,0)
+    origins = torch.tensor([[0, 1]])
+    samples_e = [[1, 1], [1, 1], [0, 0], [1, 0], [1, 1], [0, 0], [1, 1], [0, 0]]
+    samples_d = [[2, 3], [2, 3], [2, 3], [2, 3], [0, 3], [2, 3], [2, 2], [1, 3]]
+    # kept: 0, 1 (mode A: +, D=2,3), 2, 5 (mode B: -, D=2,3), 6 (mode C: +, D=2,2);
+    # dropped: 3 (w01 != w10), 4 (agent 0 destination = origin), 7 (ego destination 1 != known 2)
+    el, nl = logits_for([samples_e], [samples_d])
+    window, ec, dn, prob, kept = distinct_modes(el, nl, origins, torch.tensor([2]), graph)
+    assert kept.tolist() == [5]
+    assert window.tolist() == [0, 0, 0]
+    modes = [(tuple(e), tuple(d)) for e, d in zip(ec.tolist(), dn.tolist())]
+    assert set(modes[:2]) == {((1, 1), (2, 3)), ((0, 0), (2, 3))}  # tied at 0.4, before C
+    assert set(modes) == {((1, 1), (2, 3)), ((0, 0), (2, 3)), ((1, 1), (2, 2))}
+    np.testing.assert_allclose(prob.numpy(), [0.4, 0.4, 0.2])
+    assert prob[:2].tolist() == sorted(prob[:2].tolist(), reverse=True)
+    # without the ego filter sample 7 counts too
+    _, _, _, prob2, kept2 = distinct_modes(el, nl, origins, torch.tensor([-1]), graph)
+    assert kept2.tolist() == [6] and abs(prob2.sum().item() - 1.0) < 1e-9
+
+
+def test_distinct_modes_batched_over_scenes():
+    graph = CompleteGraph(3)
+    e = len(ordered_pairs(3))
+    b, s = 4, 30
+    g = torch.Generator().manual_seed(0)
+    el = torch.randn(b, s, e, 2, generator=g)
+    nl = torch.randn(b, s, 3, 4, generator=g)
+    origins = torch.tensor([[0, 1, 2]] * b)
+    window, ec, dn, prob, kept = distinct_modes(el, nl, origins, torch.full((b,), -1), graph)
+    for w in range(b):
+        rows = (window == w).nonzero().flatten()
+        if kept[w] == 0:
+            assert len(rows) == 0
+            continue
+        assert abs(prob[rows].sum().item() - 1.0) < 1e-9
+        codes = {(tuple(ec[r].tolist()), tuple(dn[r].tolist())) for r in rows.tolist()}
+        assert len(codes) == len(rows)  # unique
+        assert (dn[rows] != origins[w]).all()
+        assert (ec[rows] == ec[rows][:, graph.reverse]).all()
+        # the batched answer equals the scene on its own
+        _, ec1, dn1, prob1, _ = distinct_modes(el[w:w + 1], nl[w:w + 1], origins[w:w + 1], torch.tensor([-1]), graph)
+        assert torch.equal(ec1, ec[rows]) and torch.equal(dn1, dn[rows]) and torch.allclose(prob1, prob[rows])
+
+
+def test_fallback_mode_respects_the_constraints():
+    graph = CompleteGraph(2)
+    el = torch.tensor([[[0.0, 3.0], [2.0, 0.0]]])  # (0,1) says +, (1,0) says - but weaker
+    nl = torch.tensor([[[9.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]]])  # agent 0 prefers its origin 0
+    nl[0, 1, 1] = 5.0  # agent 1 prefers its origin 1
+    ec, dn = fallback_modes(el, nl, torch.tensor([[0, 1]]), torch.tensor([3]), graph)
+    assert ec.tolist() == [[1, 1]]
+    assert dn[0, 0] == 3  # the known ego destination
+    assert dn[0, 1] != 1
+
+
+def _random_checkpoint(kind: str, n: int) -> Checkpoint:
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind=kind, n_agents=n, pos_scale=30.0, disp_scale=0.5)
+    mods = build_modules(cfg)
+    for m in mods.values():
+        m.eval()
+    return Checkpoint(cfg, mods, {})
+
+
+def history(n: int, steps: int = 15) -> np.ndarray:
+    arms = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    h = np.zeros((n, steps, 4), dtype=np.float32)
+    for i in range(n):
+        d = 40.0 - 0.8 * np.arange(steps)
+        h[i, :, :2] = arms[i][None] * d[:, None]
+        h[i, :, 2] = np.arctan2(-arms[i][1], -arms[i][0])
+        h[i, :, 3] = 8.0
+    return h
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_predictor_returns_distinct_valid_modes(n):
+    pred = Predictor(_random_checkpoint("mtp", n), samples=100, seed=1)
+    origins = list(range(n))
+    out = pred.predict(history(n), origins)
+    m = len(out)
+    assert m >= 1 and out.trajectories.shape == (m, n, 25, 2)
+    assert abs(out.probabilities.sum() - 1.0) < 1e-9
+    assert np.all(np.diff(out.probabilities) <= 1e-12)
+    keys = {(md.destinations, md.windings) for md in out.modes}
+    assert len(keys) == m
+    for md in out.modes:
+        assert md.origins == tuple(origins)
+        assert all(d != o for d, o in zip(md.destinations, md.origins))
+    ego = pred.predict(history(n), origins, ego_destination=2)
+    assert all(md.destinations[0] == 2 for md in ego.modes)
+
+
+def test_predictor_jit_matches_eager_and_batch_matches_single():
+    ck = _random_checkpoint("mtp", 3)
+    h = history(3)
+    a = Predictor(ck, seed=4, jit=True).predict(h, [0, 1, 2])
+    b = Predictor(ck, seed=4, jit=False).predict(h, [0, 1, 2])
+    assert [md for md in a.modes] == [md for md in b.modes]
+    np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-4)
+    # the reconstruction of a mode does not depend on the other scenes in the batch
+    p = Predictor(ck, seed=4)
+    batch = p.predict_batch(np.stack([h[:, :, :2], h[:, :, :2] + 1.0]), np.array([[0, 1, 2]] * 2))
+    first = batch.scene(0, np.array([0, 1, 2]))
+    direct = p.reconstruct(torch.from_numpy(h[None, :, :, :2]).expand(len(first), -1, -1, -1),
+                           torch.from_numpy(batch.edge_classes[batch.window == 0]),
+                           torch.from_numpy(batch.destinations[batch.window == 0]))
+    np.testing.assert_allclose(first.trajectories, direct.numpy(), atol=1e-4)
+
+
+def test_predictor_uses_the_last_15_steps_and_checks_shapes():
+    p = Predictor(_random_checkpoint("mtp", 2), seed=0)
+    long = history(2, steps=30)
+    a = p.predict(long, [0, 1])
+    p2 = Predictor(_random_checkpoint("mtp", 2), seed=0)
+    b = p2.predict(long[:, -15:], [0, 1])
+    np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-5)
+    with pytest.raises(ValueError, match="history must be"):
+        p.predict(history(3), [0, 1, 2])
+
+
+def test_predictor_mfp_and_constant_velocity():
+    mfp = Predictor(_random_checkpoint("mfp", 2))
+    out = mfp.predict(history(2), [0, 1])
+    assert out.modes is None and out.trajectories.shape == (3, 2, 25, 2)
+    assert abs(out.probabilities.sum() - 1.0) < 1e-6
+    cv = Predictor.constant_velocity(2).predict(history(2), [0, 1])
+    assert len(cv) == 1 and out.trajectories.shape[1:] == cv.trajectories.shape[1:]
+    np.testing.assert_allclose(cv.trajectories[0, 0, 0], history(2)[0, -1, :2] + [0.0, 0.8], atol=1e-4)
+
+
+def test_saved_checkpoint_predicts_like_the_modules(tmp_path):
+    ck = _random_checkpoint("mtp-fc", 3)
+    path = save_checkpoint(tmp_path / "fc.pt", ck.config, ck.modules, {})
+    a = Predictor(path, seed=2).predict(history(3), [0, 1, 2])
+    b = Predictor(ck, seed=2).predict(history(3), [0, 1, 2])
+    np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_bundled_models_load_and_predict(n):
+    path = BUNDLED_DIR / f"mtp-{n}agents.pt"
+    assert path.is_file(), f"bundled model {path} missing"
+    assert path.stat().st_size < 1_000_000
+    assert load_checkpoint(path).n_agents == n
+    p = Predictor.bundled(n)
+    out = p.predict(history(n), list(range(n)), ego_destination=2)
+    assert len(out) >= 1 and abs(out.probabilities.sum() - 1) < 1e-9
+    assert all(md.destinations[0] == 2 for md in out.modes)
