@@ -59,7 +59,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         raise ConfigError("--workers", f"must be at least 1, got {args.workers}")
     reference = args.reference or ("mtpnav" if "mtpnav" in controllers else controllers[-1])
     summary = run_benchmark([Path(p) for p in args.scenarios], controllers, args.trials, args.seed,
-                            Path(args.out), workers=args.workers, reference=reference, progress=not args.quiet)
+                            Path(args.out), workers=args.workers, reference=reference, progress=not args.quiet,
+                            executor=args.executor, ray_address=args.ray_address)
     print(markdown_table(summary, reference), end="")
     print(f"wrote {Path(args.out) / 'summary.csv'}, table.md, summary.png in {summary.attrs['wall_s']:.0f} s")
     return 0
@@ -160,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--controllers", default="autopilot,mpc", help="comma-separated")
     bench.add_argument("--seed", type=int, default=2020)
     bench.add_argument("--workers", type=int, default=1, help="processes (one SUMO each)")
+    bench.add_argument("--executor", choices=["local", "ray"], default="local")
+    bench.add_argument("--ray-address", help="Ray cluster to join (default: a local Ray instance)")
     bench.add_argument("--reference", help="controller the others are tested against (default: mtpnav, "
                                            "else the last one listed)")
     bench.add_argument("--out", default="runs/benchmark")

@@ -13,9 +13,11 @@ Both executors have one interface::
             ...                                        # result, or a TaskFailed
 
 ``fn`` must be a module-level function (it is pickled by reference) and should catch its own
-errors; a task whose worker process dies is run once more on a fresh worker, and if that dies
-too it comes back as :class:`TaskFailed` with the reason. Results arrive in completion order;
-``index`` is the item's position in ``items``.
+errors. A task whose worker process dies is run once more, alone (on local processes a dead
+worker breaks the whole pool, so every task then in flight is suspect and each reruns by itself;
+on Ray only the tasks of that actor are), and if it kills its worker again it comes back as
+:class:`TaskFailed` with the reason: a crash never fails the tasks that merely ran beside it.
+Results arrive in completion order; ``index`` is the item's position in ``items``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import signal
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -33,7 +36,6 @@ from typing import Any, Callable, Iterable, Iterator
 
 #: tasks in flight per worker (one running, one queued so the worker never waits on the parent)
 IN_FLIGHT_PER_WORKER = 2
-TASK_ATTEMPTS = 2
 
 _LOCAL: dict[str, tuple[Any, Any]] = {}
 
@@ -151,7 +153,7 @@ class LocalExecutor(Executor):
             self._pool = None
 
     def warmup(self, fn, arg) -> None:
-        for _ in range(TASK_ATTEMPTS):
+        for _ in range(2):
             pool = self._get_pool()
             try:
                 for f in [pool.submit(_warm, fn, arg, 0.3) for _ in range(self.workers)]:
@@ -164,48 +166,44 @@ class LocalExecutor(Executor):
     def imap_unordered(self, fn, items):
         items = list(items)
         pending = list(range(len(items)))[::-1]  # a stack: pop() gives the lowest index first
-        attempts = [0] * len(items)
+        suspects: deque[int] = deque()  # lost in a crash together with others: rerun one at a time
         limit = self.workers * IN_FLIGHT_PER_WORKER
-        futures: dict[Any, int] = {}
-        while pending or futures:
+        futures: dict[Any, tuple[int, bool]] = {}  # future -> (item index, ran alone)
+        while pending or suspects or futures:
             pool = self._get_pool()
             broken = False
-            while pending and len(futures) < limit:
-                i = pending.pop()
-                attempts[i] += 1
-                try:
-                    futures[pool.submit(fn, items[i])] = i
-                except BrokenProcessPool:
-                    pending.append(i)
-                    attempts[i] -= 1
-                    broken = True
-                    break
-            if not broken:
+            try:
+                if suspects:  # a dead worker breaks the whole pool: suspects run alone, nothing beside them
+                    if not futures:
+                        i = suspects.popleft()
+                        futures[pool.submit(fn, items[i])] = (i, True)
+                else:
+                    while pending and len(futures) < limit:
+                        i = pending[-1]
+                        futures[pool.submit(fn, items[i])] = (i, False)
+                        pending.pop()
+            except BrokenProcessPool:
+                broken = True
+            if not broken and futures:
                 done, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = futures.pop(fut)
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
+                for fut in sorted(done, key=lambda f: futures[f][0]):
+                    if fut.exception() is not None and isinstance(fut.exception(), BrokenProcessPool):
                         broken = True
-                        futures[fut] = i  # handled below with the others in flight
                         continue
-                    yield i, result
+                    i, _ = futures.pop(fut)
+                    yield i, fut.result()
             if broken:
-                # a worker died: the tasks in flight that did not finish get one more attempt on a fresh pool
-                lost = []
-                for fut, i in sorted(futures.items(), key=lambda kv: kv[1]):
+                # a worker died: finished tasks still count; the others are rerun alone, and one that
+                # kills its worker when it runs alone is the culprit
+                for fut, (i, alone) in sorted(futures.items(), key=lambda kv: kv[1][0]):
                     if fut.done() and not fut.cancelled() and fut.exception() is None:
                         yield i, fut.result()
+                    elif alone:
+                        yield i, TaskFailed("worker process died (twice: with other tasks, then alone)")
                     else:
-                        lost.append(i)
+                        suspects.append(i)
                 futures.clear()
                 self._restart()
-                for i in reversed(lost):
-                    if attempts[i] >= TASK_ATTEMPTS:
-                        yield i, TaskFailed(f"worker process died ({attempts[i]} attempts)")
-                    else:
-                        pending.append(i)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -246,8 +244,7 @@ class RayExecutor(Executor):
 
     kind = "ray"
 
-    def __init__(self, workers: int, address: str | None = None):
-        super().__init__(workers)
+    def __init__(self, workers: int | None, address: str | None = None):
         try:
             import ray
         except ImportError:
@@ -260,10 +257,12 @@ class RayExecutor(Executor):
             if address:
                 ray.init(address=address, **kwargs)
             else:
-                ray.init(num_cpus=workers, **kwargs)
+                ray.init(num_cpus=workers or available_cpus(), **kwargs)
             self._owns_ray = True
+        # default: one actor per CPU of the cluster (or of the local instance)
+        super().__init__(workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
         self._actor_cls = ray.remote(num_cpus=1)(_RayWorkerImpl)
-        self._actors = [self._actor_cls.remote() for _ in range(workers)]
+        self._actors = [self._actor_cls.remote() for _ in range(self.workers)]
 
     def warmup(self, fn, arg) -> None:
         self._ray.get([a.warm.remote(fn, arg) for a in self._actors])
@@ -274,28 +273,39 @@ class RayExecutor(Executor):
 
         items = list(items)
         pending = list(range(len(items)))[::-1]
-        attempts = [0] * len(items)
-        refs: dict[Any, tuple[int, int]] = {}  # ref -> (item index, actor slot)
+        suspects: deque[int] = deque()  # lost with an actor that died: rerun alone on a fresh actor
+        refs: dict[Any, tuple[int, int, bool]] = {}  # ref -> (item index, actor slot, ran alone)
         load = [0] * len(self._actors)
-        while pending or refs:
+        alone_on = [False] * len(self._actors)
+        while pending or suspects or refs:
             for slot in range(len(self._actors)):
+                if alone_on[slot]:
+                    continue
+                if suspects and load[slot] == 0:
+                    i = suspects.popleft()
+                    refs[self._actors[slot].call.remote(fn, items[i])] = (i, slot, True)
+                    load[slot] += 1
+                    alone_on[slot] = True
+                    continue
                 while pending and load[slot] < IN_FLIGHT_PER_WORKER:
                     i = pending.pop()
-                    attempts[i] += 1
-                    refs[self._actors[slot].call.remote(fn, items[i])] = (i, slot)
+                    refs[self._actors[slot].call.remote(fn, items[i])] = (i, slot, False)
                     load[slot] += 1
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
-                i, slot = refs.pop(ref)
+                i, slot, alone = refs.pop(ref)
                 load[slot] -= 1
+                alone_on[slot] = False
                 try:
                     result = ray.get(ref)
                 except (RayActorError, WorkerCrashedError) as exc:
-                    self._actors[slot] = self._actor_cls.remote()  # a fresh process
-                    if attempts[i] >= TASK_ATTEMPTS:
-                        yield i, TaskFailed(f"Ray worker died ({attempts[i]} attempts): {type(exc).__name__}")
+                    if self._actors[slot] is not None:
+                        self._actors[slot] = self._actor_cls.remote()  # a fresh process
+                    if alone:
+                        yield i, TaskFailed(f"Ray worker died (twice: with other tasks, then alone): "
+                                            f"{type(exc).__name__}")
                     else:
-                        pending.append(i)
+                        suspects.append(i)
                     continue
                 yield i, result
 
@@ -312,11 +322,11 @@ class RayExecutor(Executor):
 
 
 def make_executor(kind: str = "local", workers: int | None = None, ray_address: str | None = None) -> Executor:
-    workers = workers or available_cpus()
+    """``workers`` default: the CPUs available to this process (local), or of the Ray cluster (ray)."""
     if kind == "local":
         if ray_address:
             raise ValueError("--ray-address needs --executor ray")
-        return LocalExecutor(workers)
+        return LocalExecutor(workers or available_cpus())
     if kind == "ray":
         return RayExecutor(workers, ray_address)
     raise ValueError(f"unknown executor {kind!r} (expected local or ray)")

@@ -167,7 +167,7 @@ class Predictor:
         self.graph = CompleteGraph(self.config.n_agents)
         self._jit = False
         if jit:  # trace the per-step networks once; eager mode if tracing is not possible
-            compiled = [m.compile() for m in self.ckpt.modules.values() if hasattr(m, "compile")]
+            compiled = [m.trace_steps() for m in self.ckpt.modules.values() if hasattr(m, "trace_steps")]
             self._jit = any(compiled)
         self._cv = ConstantVelocity(self.config.future)
 

@@ -33,3 +33,14 @@ def test_benchmark_writes_paired_summary(tmp_path, capsys):
     assert "| autopilot | T (s) |" in table and "C (%)" in table
     assert (out / "summary.png").stat().st_size > 10_000
     assert "two_agent_hard" in capsys.readouterr().out
+
+
+def test_benchmark_on_a_local_ray_instance_matches_local(tmp_path):
+    """--executor ray (a local Ray instance) gives byte-identical results to the local process pool."""
+    args = [str(ROOT / "scenarios/two_agent_easy.yaml"), "--trials", "3", "--controllers", "autopilot,mpc",
+            "--workers", "2", "--seed", "4", "--quiet"]
+    assert main(["benchmark", *args, "--out", str(tmp_path / "local")]) == 0
+    assert main(["benchmark", *args, "--executor", "ray", "--out", str(tmp_path / "ray")]) == 0
+    for c in ("autopilot", "mpc"):
+        local = (tmp_path / "local/two_agent_easy" / c / "results.csv").read_bytes()
+        assert local == (tmp_path / "ray/two_agent_easy" / c / "results.csv").read_bytes()

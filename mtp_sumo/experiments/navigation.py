@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,23 +142,31 @@ def plot_summary(summary: pd.DataFrame, path: Path) -> None:
 
 
 def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: int, seed: int, out_dir: Path,
-                  workers: int = 1, reference: str | None = None, progress: bool = True) -> pd.DataFrame:
-    """Run every (scenario, controller) pair (in ``workers`` processes) and write the summary."""
+                  workers: int = 1, reference: str | None = None, progress: bool = True, executor: str = "local",
+                  ray_address: str | None = None) -> pd.DataFrame:
+    """Run every (scenario, controller) pair on ``workers`` processes (``executor`` local or ray, one
+    SUMO per process) and write the summary."""
+    from mtp_sumo.parallel import TaskFailed, make_executor
+
     out_dir = Path(out_dir)
     names = [load_scenario(p).name for p in scenario_paths]  # validates every scenario up front
-    jobs = [_Job(str(p), c, trials, seed, str(out_dir / name / c))
+    jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / name / c).resolve()))
             for p, name in zip(scenario_paths, names) for c in controllers]
     runs: dict[tuple[str, str], Path] = {}
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="benchmark", unit="run", disable=not progress)
-    if workers <= 1:
+    if workers <= 1 and executor == "local":
         for job in jobs:
             s, c, d = _run_job(job)
             runs[(s, c)] = Path(d)
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for s, c, d in pool.map(_run_job, jobs):
+        with make_executor(executor, workers, ray_address) as pool:
+            for index, result in pool.imap_unordered(_run_job, jobs):
+                if isinstance(result, TaskFailed):
+                    job = jobs[index]
+                    raise RuntimeError(f"{job.scenario_path} with {job.controller} failed: {result.reason}")
+                s, c, d = result
                 runs[(s, c)] = Path(d)
                 bar.update()
     bar.close()

@@ -182,7 +182,7 @@ class MTPTrajectory(nn.Module):
         self.step = MTPStep(cfg, recurrent)
         self._fast: dict = {}  # the traced step (not a submodule: no state-dict entries)
 
-    def compile(self) -> bool:
+    def trace_steps(self) -> bool:
         """Trace the step for inference (``forward(..., fast=True)``); False if tracing failed."""
         cfg = self.cfg
         n, e, r, c = cfg.n_agents, self.graph.n_edges, cfg.recurrent if self.recurrent else 0, cfg.cond_embed
@@ -244,10 +244,10 @@ class ModePredictor(nn.Module):
 
     def latent_steps(self, xy: Tensor, first: int, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
         """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``.
-        ``fast``: use the traced step of :meth:`compile` if there is one."""
+        ``fast``: use the traced step of :meth:`trace_steps` if there is one."""
         raise NotImplementedError
 
-    def compile(self) -> bool:
+    def trace_steps(self) -> bool:
         """Trace the per-step computation for inference; False if there is nothing to trace or it failed."""
         return False
 
@@ -315,7 +315,7 @@ class MTPModePredictor(ModePredictor):
         self.edge_cn = mlp(z, h, N_WIND)  # F_cn for winding signs
         self._fast: dict = {}
 
-    def compile(self) -> bool:
+    def trace_steps(self) -> bool:
         if not self.recurrent:
             return False
         n, e, r = self.cfg.n_agents, self.graph.n_edges, self.cfg.recurrent
