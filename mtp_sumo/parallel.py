@@ -13,10 +13,10 @@ Both executors have one interface::
             ...                                        # result, or a TaskFailed
 
 ``fn`` must be a module-level function (it is pickled by reference) and should catch its own
-errors. A task whose worker process dies is run once more, alone (on local processes a dead
-worker breaks the whole pool, so every task then in flight is suspect and each reruns by itself;
-on Ray only the tasks of that actor are), and if it kills its worker again it comes back as
-:class:`TaskFailed` with the reason: a crash never fails the tasks that merely ran beside it.
+errors. A task whose worker process dies is rerun alone (on local processes a dead worker breaks
+the whole pool, so every task then in flight is suspect and each reruns by itself; on Ray only
+the tasks of that actor are); one that kills its worker twice while running alone comes back as
+:class:`TaskFailed` with the reason. A crash never fails the tasks that merely ran beside it.
 Results arrive in completion order; ``index`` is the item's position in ``items``.
 """
 
@@ -36,6 +36,8 @@ from typing import Any, Callable, Iterable, Iterator
 
 #: tasks in flight per worker (one running, one queued so the worker never waits on the parent)
 IN_FLIGHT_PER_WORKER = 2
+#: a task fails once it has killed its worker this many times while running alone
+ALONE_ATTEMPTS = 2
 
 _LOCAL: dict[str, tuple[Any, Any]] = {}
 
@@ -167,6 +169,7 @@ class LocalExecutor(Executor):
         items = list(items)
         pending = list(range(len(items)))[::-1]  # a stack: pop() gives the lowest index first
         suspects: deque[int] = deque()  # lost in a crash together with others: rerun one at a time
+        crashed_alone = [0] * len(items)
         limit = self.workers * IN_FLIGHT_PER_WORKER
         futures: dict[Any, tuple[int, bool]] = {}  # future -> (item index, ran alone)
         while pending or suspects or futures:
@@ -198,8 +201,10 @@ class LocalExecutor(Executor):
                 for fut, (i, alone) in sorted(futures.items(), key=lambda kv: kv[1][0]):
                     if fut.done() and not fut.cancelled() and fut.exception() is None:
                         yield i, fut.result()
-                    elif alone:
-                        yield i, TaskFailed("worker process died (twice: with other tasks, then alone)")
+                        continue
+                    crashed_alone[i] += alone
+                    if crashed_alone[i] >= ALONE_ATTEMPTS:
+                        yield i, TaskFailed(f"worker process died running this task alone, {ALONE_ATTEMPTS} times")
                     else:
                         suspects.append(i)
                 futures.clear()
@@ -248,7 +253,7 @@ class RayExecutor(Executor):
         try:
             import ray
         except ImportError:
-            raise RuntimeError("--executor ray needs Ray: pip install 'ray>=2.40'") from None
+            raise RuntimeError("--executor ray needs Ray: pip install 'ray>=2.61'") from None
         self._ray = ray
         self._owns_ray = False
         if not ray.is_initialized():
@@ -274,6 +279,7 @@ class RayExecutor(Executor):
         items = list(items)
         pending = list(range(len(items)))[::-1]
         suspects: deque[int] = deque()  # lost with an actor that died: rerun alone on a fresh actor
+        crashed_alone = [0] * len(items)
         refs: dict[Any, tuple[int, int, bool]] = {}  # ref -> (item index, actor slot, ran alone)
         load = [0] * len(self._actors)
         alone_on = [False] * len(self._actors)
@@ -301,9 +307,10 @@ class RayExecutor(Executor):
                 except (RayActorError, WorkerCrashedError) as exc:
                     if self._actors[slot] is not None:
                         self._actors[slot] = self._actor_cls.remote()  # a fresh process
-                    if alone:
-                        yield i, TaskFailed(f"Ray worker died (twice: with other tasks, then alone): "
-                                            f"{type(exc).__name__}")
+                    crashed_alone[i] += alone
+                    if crashed_alone[i] >= ALONE_ATTEMPTS:
+                        yield i, TaskFailed(f"Ray worker died running this task alone, {ALONE_ATTEMPTS} times "
+                                            f"({type(exc).__name__})")
                     else:
                         suspects.append(i)
                     continue

@@ -16,6 +16,7 @@ sees the same batches as an uninterrupted one.
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
@@ -136,6 +137,26 @@ def last_path(out: Path) -> Path:
     return out.with_name(out.name + ".last.pt")
 
 
+def card_path(out: Path) -> Path:
+    return out.with_suffix(".json")
+
+
+def write_card(out: Path, mcfg: ModelConfig, meta: dict) -> Path:
+    """``OUT.json`` beside the checkpoint: the exact command, the dataset config, sizes, training record."""
+    manifest = meta["dataset"]["manifest"]
+    card = {"checkpoint": out.name, "model": mcfg.kind, "n_agents": mcfg.n_agents,
+            "command": meta["train"]["command"],
+            "dataset": {"path": meta["dataset"]["path"],
+                        **{k: manifest[k] for k in ("config", "config_hash", "limit", "grid_size", "selected",
+                                                     "episodes", "pruned_collisions", "timeouts") if k in manifest}},
+            "model_config": mcfg.to_dict(), "windows": meta["windows"],
+            "train": {k: v for k, v in meta["train"].items() if k != "history"},
+            "validation_history": meta["train"]["history"]}
+    path = card_path(out)
+    path.write_text(json.dumps(card, indent=2) + "\n")
+    return path
+
+
 def train(data_dir: Path | str, out: Path | str, cfg: TrainConfig, resume: bool = False, progress: bool = True,
           command: str | None = None, log: Callable[[str], None] | None = None) -> dict:
     """Train one model; returns a summary dict (also stored as the checkpoint's ``meta["train"]``)."""
@@ -216,6 +237,7 @@ def train(data_dir: Path | str, out: Path | str, cfg: TrainConfig, resume: bool 
                             "elapsed_s": elapsed, "best": best, "best_state": best_state,
                             "train_config": asdict(cfg), "torch_rng": torch.get_rng_state()}}
         save_checkpoint(resume_file, mcfg, modules, meta(), extra)
+        write_card(out, mcfg, meta())
 
     def validate() -> dict[str, float]:
         for m in modules.values():

@@ -420,3 +420,39 @@ def test_cli_generate_with_env_injection(tmp_path):
     assert "1 failed" in proc.stdout
     manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
     assert [f["episode_id"] for f in manifest["failed"]["episodes"]] == [ids[0]]
+
+
+# ----------------------------------------------------------------------------- executors
+def _crashy(arg):
+    """Kills its worker process for x == 3 always, for x == 5 the first time only (marker file)."""
+    x, marker_dir = arg
+    if x == 3:
+        os._exit(1)
+    if x == 5:
+        marker = Path(marker_dir) / "five"
+        if not marker.exists():
+            marker.write_text("crashed once")
+            os._exit(1)
+    time.sleep(0.05)
+    return x * 10
+
+
+@pytest.mark.parametrize("kind", ["local", "ray"])
+def test_a_task_that_kills_its_worker_fails_alone_and_the_rest_complete(kind, tmp_path):
+    from mtp_sumo.parallel import TaskFailed, make_executor
+
+    if kind == "ray":
+        ray = pytest.importorskip("ray")
+        from ray import cloudpickle
+
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])  # Ray workers cannot import tests/
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    try:
+        with make_executor(kind, workers=2) as ex:
+            results = dict(ex.imap_unordered(_crashy, [(x, str(tmp_path)) for x in range(12)]))
+    finally:
+        if kind == "ray":
+            ray.shutdown()
+            cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+    assert isinstance(results.pop(3), TaskFailed)
+    assert results == {x: x * 10 for x in range(12) if x != 3}  # 5 recovered, bystanders unharmed

@@ -62,10 +62,30 @@ def test_mfp_shapes_and_probabilities(n):
     assert torch.isfinite(loss) and metrics["min_ade_m"] > 0
 
 
+def untied(model: torch.nn.Module) -> torch.nn.Module:
+    """Give the zero-initialised output heads random weights (an untrained model is constant velocity)."""
+    with torch.no_grad():
+        for p in model.parameters():
+            if not p.abs().sum():
+                p.normal_(0.0, 0.1)
+    return model
+
+
+def test_untrained_reconstruction_is_constant_velocity():
+    xy = torch.arange(40.0)[None, None, :, None] * torch.tensor([0.5, -0.3]) + torch.tensor([-20.0, 30.0])
+    xy = xy.expand(2, 3, 40, 2).clone()
+    xy[:, 1] += 5.0
+    for kind in ("mtp", "mtp-fc", "gru"):
+        model = build_modules(ModelConfig(kind=kind, n_agents=3))["trajectory"]
+        with torch.no_grad():
+            pred = model(xy[:, :, :15], torch.zeros(2, 6, dtype=torch.long), torch.ones(2, 3, dtype=torch.long))
+        torch.testing.assert_close(pred, xy[:, :, 15:], atol=1e-4, rtol=1e-5)
+
+
 @pytest.mark.parametrize("kind", ["mtp", "mtp-fc", "gru"])
 def test_mode_conditioning_changes_the_prediction(kind):
     torch.manual_seed(0)
-    model = build_modules(ModelConfig(kind=kind, n_agents=3))["trajectory"].eval()
+    model = untied(build_modules(ModelConfig(kind=kind, n_agents=3))["trajectory"]).eval()
     xy, ec, dn = scene(4, 3)
     past = xy[:, :, :15]
     with torch.no_grad():
@@ -82,7 +102,7 @@ def test_mtp_is_permutation_equivariant():
     """Relabelling the agents relabels the prediction: the graph blocks have no agent order."""
     torch.manual_seed(1)
     n = 3
-    model = MTPTrajectory(ModelConfig(kind="mtp", n_agents=n)).eval()
+    model = untied(MTPTrajectory(ModelConfig(kind="mtp", n_agents=n))).eval()
     xy, ec, dn = scene(2, n)
     perm = [2, 0, 1]  # new agent a is old agent perm[a]
     pairs = ordered_pairs(n)
@@ -138,18 +158,27 @@ def test_trajectory_training_reduces_the_loss():
 
 
 def test_mode_predictor_training_reduces_the_loss():
+    """Labels that are a function of the motion (destination: the arm the velocity points to;
+    edge class: which agent of the pair is further east) can be learnt."""
     torch.manual_seed(0)
-    mode = build_modules(ModelConfig(kind="mtp", n_agents=2))["mode"]
-    xy, ec, dn = scene(32, 2, seed=6)
+    n = 2
+    mode = build_modules(ModelConfig(kind="mtp", n_agents=n, pos_scale=20.0, disp_scale=1.0))["mode"]
+    xy, _, _ = scene(64, n, seed=6)
+    vel = xy[:, :, -1] - xy[:, :, -2]
+    arms = torch.tensor([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    dn = (vel @ arms.T).argmax(-1)
+    graph = CompleteGraph(n)
+    ec = (xy[:, graph.senders, 0, 0] > xy[:, graph.receivers, 0, 0]).long()
     opt = torch.optim.Adam(mode.parameters(), lr=3e-3)
     losses = []
-    for _ in range(80):
-        loss, _ = mode.loss(xy, ec, dn)
+    for _ in range(100):
+        loss, metrics = mode.loss(xy, ec, dn)
         losses.append(loss.item())
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert np.mean(losses[-10:]) < 0.7 * np.mean(losses[:5])
+    assert np.mean(losses[-10:]) < 0.6 * np.mean(losses[:5])
+    assert metrics["acc_nodes_hp"] > 0.6
 
 
 def test_mfp_em_training_reduces_the_loss():

@@ -198,6 +198,11 @@ def test_open_refuses_a_shard_that_changed_after_the_manifest(dataset_dir, tmp_p
     shard.unlink()
     with pytest.raises(StoreError, match="missing shard"):
         open_dataset(out)
+    shutil.copy(dataset_dir / "shards" / "shard-00002.parquet", shard)
+    open_dataset(out)
+    shutil.copy(shard, out / "shards" / "extra.parquet")
+    with pytest.raises(StoreError, match=r"extra\.parquet: not listed in the manifest"):
+        open_dataset(out)
 
 
 def test_open_refuses_folders_that_are_not_finished_datasets(tmp_path):

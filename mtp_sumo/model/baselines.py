@@ -73,6 +73,8 @@ class GRUTrajectory(nn.Module):
         self.embed = mlp(n * NODE_DIM + d_cond, h, h)
         self.gru = nn.GRUCell(h + d_cond, cfg.recurrent)
         self.decode = mlp(cfg.recurrent + d_cond, h, n * 2)
+        nn.init.zeros_(self.decode[-1].weight)  # residual output (change of displacement), as in MTP
+        nn.init.zeros_(self.decode[-1].bias)
         self.graph = CompleteGraph(n)
 
     def _step(self, state: Tensor, hidden: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
@@ -91,7 +93,8 @@ class GRUTrajectory(nn.Module):
         states = _flat_nodes(past_xy, cfg)
         hidden = past_xy.new_zeros(b, cfg.recurrent)
         for t in range(past_xy.shape[2]):
-            disp, hidden = self._step(states[:, t], hidden, cond)
+            delta, hidden = self._step(states[:, t], hidden, cond)
+        disp = states[:, -1].reshape(b, cfg.n_agents, NODE_DIM)[..., 2:] + delta  # residual, as in MTP
         pos = past_xy[:, :, -1]
         out = []
         for k in range(future):
@@ -100,7 +103,8 @@ class GRUTrajectory(nn.Module):
             if k + 1 == future:
                 break
             state = torch.cat([pos / cfg.pos_scale, disp], -1).reshape(b, -1)
-            disp, hidden = self._step(state, hidden, cond)
+            delta, hidden = self._step(state, hidden, cond)
+            disp = disp + delta
         return torch.stack(out, 2)
 
     def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, Tensor]:

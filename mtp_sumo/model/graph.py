@@ -96,6 +96,27 @@ def mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, hidden), nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, d_out))
 
 
+class EdgeInput(nn.Module):
+    """The first linear layer of an edge update over ``(e_k, v_sk, v_rk, u, w_k)``, computed without
+    materialising the concatenation: the sender / receiver parts are projected once per node
+    (N rows instead of N(N-1)) and gathered, the global part once per graph. The same function as
+    ``Linear(cat(e, v_s, v_r, u, w))``."""
+
+    def __init__(self, graph: CompleteGraph, de: int, dv: int, du: int, ce: int, d_out: int):
+        super().__init__()
+        self.graph = graph
+        self.d_out = d_out
+        self.edge = nn.Linear(de + ce, d_out)
+        self.node = nn.Linear(dv, 2 * d_out, bias=False)
+        self.glob = nn.Linear(du, d_out, bias=False)
+
+    def forward(self, edges: Tensor, nodes: Tensor, globals_: Tensor, ce: Tensor | None) -> Tensor:
+        x = self.edge(torch.cat([edges, ce], -1) if ce is not None else edges)
+        pv = self.node(nodes)
+        ps, pr = self.graph.gather(pv)
+        return x + ps[..., :self.d_out] + pr[..., self.d_out:] + self.glob(globals_).unsqueeze(1)
+
+
 class GraphNetBlock(nn.Module):
     """Edge, node and global updates with residuals (Eq. 3); attribute sizes are preserved.
 
@@ -107,18 +128,16 @@ class GraphNetBlock(nn.Module):
     def __init__(self, graph: CompleteGraph, de: int, dv: int, du: int, ce: int, cv: int, hidden: int):
         super().__init__()
         self.graph = graph
-        self.phi_e = mlp(de + 2 * dv + du + ce, hidden, de)
+        # phi_e = Linear(e, v_s, v_r, u, w) -> LayerNorm -> ReLU -> Linear
+        self.phi_e_in = EdgeInput(graph, de, dv, du, ce, hidden)
+        self.phi_e_out = nn.Sequential(nn.LayerNorm(hidden), nn.ReLU(), nn.Linear(hidden, de))
         self.phi_v = mlp(de + dv + du + cv, hidden, dv)
         self.phi_u = mlp(de + dv + du, hidden, du)
 
     def forward(self, g: Graph, ce: Tensor | None = None, cv: Tensor | None = None) -> Graph:
-        b, e = g.edges.shape[:2]
         n = g.nodes.shape[1]
-        vs, vr = self.graph.gather(g.nodes)
-        ue = g.globals.unsqueeze(1).expand(b, e, -1)
-        edge_in = [g.edges, vs, vr, ue] + ([ce] if ce is not None else [])
-        edges = g.edges + self.phi_e(torch.cat(edge_in, -1))
-        uv = g.globals.unsqueeze(1).expand(b, n, -1)
+        edges = g.edges + self.phi_e_out(self.phi_e_in(g.edges, g.nodes, g.globals, ce))
+        uv = g.globals.unsqueeze(1).expand(-1, n, -1)
         node_in = [self.graph.aggregate(edges), g.nodes, uv] + ([cv] if cv is not None else [])
         nodes = g.nodes + self.phi_v(torch.cat(node_in, -1))
         glob = g.globals + self.phi_u(torch.cat([edges.mean(1), nodes.mean(1), g.globals], -1))
@@ -140,19 +159,32 @@ class GraphEncoder(nn.Module):
         return self.block(Graph(self.embed_v(nodes), self.embed_e(edges), glob), ce, cv)
 
 
+def gru_update(gates_in: Tensor, h: Tensor, hh: nn.Linear) -> Tensor:
+    """A GRU cell (Cho et al. 2014) from precomputed input gates ``(..., 3H)`` (r, z, n order)."""
+    gh = hh(h)
+    ir, iz, i_n = gates_in.chunk(3, -1)
+    hr, hz, h_n = gh.chunk(3, -1)
+    r = torch.sigmoid(ir + hr)
+    z = torch.sigmoid(iz + hz)
+    cand = torch.tanh(i_n + r * h_n)
+    return cand + z * (h - cand)
+
+
 class RecurrentGraphBlock(nn.Module):
     """G_re: the GraphNet update with separate GRU cells as phi_e, phi_v, phi_u.
 
     The hidden graph ``g_h`` (size ``recurrent``) is the GRUs' state; the output ``g_l1`` is the new
     hidden graph. Inputs per element follow Eq. 3 (edge: e, v_s, v_r, u, w; node: mean incoming
-    updated edges, v, u, d; global: mean edges, mean nodes, u).
+    updated edges, v, u, d; global: mean edges, mean nodes, u). The edge GRU's input gates use
+    :class:`EdgeInput` (no concatenation per edge).
     """
 
     def __init__(self, graph: CompleteGraph, hidden: int, recurrent: int, ce: int, cv: int):
         super().__init__()
         self.graph = graph
         self.recurrent = recurrent
-        self.gru_e = nn.GRUCell(3 * hidden + hidden + ce, recurrent)
+        self.gru_e_in = EdgeInput(graph, hidden, hidden, hidden, ce, 3 * recurrent)
+        self.gru_e_hh = nn.Linear(recurrent, 3 * recurrent)
         self.gru_v = nn.GRUCell(recurrent + hidden + hidden + cv, recurrent)
         self.gru_u = nn.GRUCell(2 * recurrent + hidden, recurrent)
 
@@ -162,12 +194,9 @@ class RecurrentGraphBlock(nn.Module):
         return Graph(like.new_zeros(b, n, r), like.new_zeros(b, e, r), like.new_zeros(b, r))
 
     def forward(self, g: Graph, h: Graph, ce: Tensor | None = None, cv: Tensor | None = None) -> Graph:
-        b, e, _ = g.edges.shape
-        n = g.nodes.shape[1]
-        vs, vr = self.graph.gather(g.nodes)
-        edge_in = [g.edges, vs, vr, g.globals.unsqueeze(1).expand(b, e, -1)] + ([ce] if ce is not None else [])
-        he = self.gru_e(torch.cat(edge_in, -1).reshape(b * e, -1), h.edges.reshape(b * e, -1)).reshape(b, e, -1)
-        node_in = [self.graph.aggregate(he), g.nodes, g.globals.unsqueeze(1).expand(b, n, -1)]
+        b, n = g.nodes.shape[:2]
+        he = gru_update(self.gru_e_in(g.edges, g.nodes, g.globals, ce), h.edges, self.gru_e_hh)
+        node_in = [self.graph.aggregate(he), g.nodes, g.globals.unsqueeze(1).expand(-1, n, -1)]
         node_in += [cv] if cv is not None else []
         hv = self.gru_v(torch.cat(node_in, -1).reshape(b * n, -1), h.nodes.reshape(b * n, -1)).reshape(b, n, -1)
         hu = self.gru_u(torch.cat([he.mean(1), hv.mean(1), g.globals], -1), h.globals)
@@ -175,7 +204,8 @@ class RecurrentGraphBlock(nn.Module):
 
 
 class GraphDecoder(nn.Module):
-    """G_de: embed the latent graph to ``hidden``, one :class:`GraphNetBlock`, a node head of size ``d_out``."""
+    """G_de: embed the latent graph to ``hidden``, one :class:`GraphNetBlock`, a node head of size ``d_out``
+    (zero-initialised: it is a residual on the node attributes)."""
 
     def __init__(self, graph: CompleteGraph, d_in: int, hidden: int, ce: int, cv: int, d_out: int):
         super().__init__()
@@ -184,6 +214,8 @@ class GraphDecoder(nn.Module):
         self.embed_u = nn.Linear(d_in, hidden)
         self.block = GraphNetBlock(graph, hidden, hidden, hidden, ce, cv, hidden)
         self.head = nn.Linear(hidden, d_out)
+        nn.init.zeros_(self.head.weight)  # the residual output starts at zero
+        nn.init.zeros_(self.head.bias)
 
     def forward(self, g: Graph, ce: Tensor | None = None, cv: Tensor | None = None) -> tuple[Tensor, Graph]:
         out = self.block(Graph(self.embed_v(g.nodes), self.embed_e(g.edges), self.embed_u(g.globals)), ce, cv)

@@ -13,9 +13,11 @@ Shapes (B windows, N agents, E = N(N-1) ordered edges, P = 15 past, F = 25 futur
 
 Trajectory reconstruction (:class:`MTPTrajectory`). Per step: encoder G_en -> recurrent G_re
 (GRU cells for edges, nodes, global) -> decoder G_de, the mode embedded and concatenated into
-every edge and node update. The decoder's node output is the next per-step displacement
-(normalised); the next graph is built from the integrated positions (nodes x, y, dx, dy and
-edges the relative positions) and fed back (student forcing). During the 15 history steps the
+every edge and node update. The decoder's node update is residual on the input graph's node
+attributes: its head (initialised to zero) gives the change of the per-step displacement, so the
+untrained model is constant velocity; next displacement = current + change, next position =
+position + next displacement. The next graph is built from these (nodes x, y, dx, dy and edges
+the relative positions) and fed back (student forcing). During the 15 history steps the
 input is the true graph and the outputs are discarded, except the last, which is the first
 future step. Loss: MSE of the 25 future positions (m^2).
 
@@ -140,8 +142,8 @@ class MTPStep(nn.Module):
 
     Tensors in and out so that it can be traced: node ``(B, N, 4)`` and edge ``(B, E, 2)`` attributes,
     the hidden graph (``(B, N, R)``, ``(B, E, R)``, ``(B, R)``; size 0 without recurrence), the
-    embedded mode ``(B, E, C)``, ``(B, N, C)``. Returns the normalised displacement ``(B, N, 2)`` and the
-    new hidden graph.
+    embedded mode ``(B, E, C)``, ``(B, N, C)``. Returns the change of the normalised per-step
+    displacement ``(B, N, 2)`` and the new hidden graph.
     """
 
     def __init__(self, cfg: ModelConfig, recurrent: bool):
@@ -207,7 +209,9 @@ class MTPTrajectory(nn.Module):
         # MTP-fc has no state: only the last history graph influences the rollout
         first = 0 if self.recurrent else past_xy.shape[2] - 1
         for t in range(first, past_xy.shape[2]):
-            disp, hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu, ce, cv)
+            delta, hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu, ce, cv)
+        # residual node update of the decoder: next displacement = current displacement + delta
+        disp = nodes[:, -1, :, 2:] + delta
         pos = past_xy[:, :, -1]
         out = []
         for k in range(future):
@@ -217,7 +221,8 @@ class MTPTrajectory(nn.Module):
                 break
             node_in = torch.cat([pos / cfg.pos_scale, disp], -1)
             edge_in = self.graph.relative(pos) / cfg.pos_scale
-            disp, hv, he, hu = step(node_in, edge_in, hv, he, hu, ce, cv)
+            delta, hv, he, hu = step(node_in, edge_in, hv, he, hu, ce, cv)
+            disp = disp + delta
         return torch.stack(out, 2)
 
     def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, Tensor]:

@@ -10,7 +10,7 @@ import numpy as np
 from mtp_sumo.data.store import open_dataset
 from mtp_sumo.network import ARM_NAMES, resolve_intersection
 from mtp_sumo.topology import unordered_pairs, winding_angle_increments
-from mtp_sumo.viz.plots import _plt, draw_intersection
+from mtp_sumo.viz.plots import _plt, draw_intersection, save_figure
 
 
 def _intersection(ds):
@@ -66,12 +66,7 @@ def plot_episode(root: Path, episode_id: int, out: Path, pair: tuple[int, int] |
     ax.set_ylabel("winding number")
     ax.legend(fontsize=8)
     ax.set_title("winding numbers (clockwise = right-side passing > 0)")
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_dataset(root: Path, out: Path, samples: int = 150, top_modes: int = 30) -> Path:
@@ -100,9 +95,4 @@ def plot_dataset(root: Path, out: Path, samples: int = 150, top_modes: int = 30)
     ax.set_xlabel("speed (m/s)")
     ax.set_ylabel("agent-steps")
     ax.set_title("speeds at 10 Hz")
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

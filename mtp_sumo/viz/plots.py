@@ -19,6 +19,18 @@ def _plt():
     return plt
 
 
+def save_figure(fig, out: Path, dpi: int = 110) -> Path:
+    """Lay out, write (creating the folder) and close a figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
 def draw_intersection(ax, intersection: Intersection, extent_m: float = 45.0) -> None:
     """Lane centrelines of every movement, in light grey, around the centre."""
     for movement in intersection.movements.values():
@@ -93,9 +105,4 @@ def plot_trial(run_dir: Path, trial: int, out: Path, intersection: Intersection)
         ax.set_xlabel("time (s)")
         ax.set_title("chosen mode (colour: its probability)")
         fig.colorbar(sc, ax=ax)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

@@ -1,0 +1,131 @@
+"""Latency of one prediction call of the MTP Predictor, on one CPU thread.
+
+One call = what the MTPnav planner does every control step: the last 15 steps of n agents ->
+100 latent samples of the mode predictor -> distinct, filtered modes -> every mode reconstructed
+by the trajectory model in one batch (``mtp_sumo.predict.Predictor.predict``).
+
+    python benchmarks/prediction_latency.py                      # bundled MTP models, 2/3/4 agents
+    python benchmarks/prediction_latency.py --data data/three    # histories from real test windows
+    python benchmarks/prediction_latency.py --checkpoint 3=path.pt --agents 3
+
+Prints p50 / p95 / mean (ms) and the mean number of modes per agent count; the last line is one
+JSON object. Target: p95 <= 20 ms for three agents.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mtp_sumo.model.checkpoint import bundled_mtp  # noqa: E402
+from mtp_sumo.predict import Predictor  # noqa: E402
+
+TARGET_P95_MS_3 = 20.0
+ARMS = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+
+
+def synthetic_scenes(n: int, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """Agents on distinct arms (agent 0 south) approaching the centre at 3-11 m/s, 10-55 m out.
+
+    Returns (history (n, 15, 4), origins (n,), ego destination) per scene.
+    """
+    rng = np.random.default_rng(seed)
+    scenes = []
+    for _ in range(count):
+        origins = np.array([0] + list(rng.choice([1, 2, 3], size=n - 1, replace=False)))
+        h = np.zeros((n, 15, 4), dtype=np.float32)
+        for i, o in enumerate(origins):
+            u = ARMS[o]
+            right = np.array([-u[1], u[0]])  # right of the inbound direction -u
+            speed = rng.uniform(3.0, 11.0)
+            d = rng.uniform(10.0, 55.0) + speed * 0.1 * np.arange(14, -1, -1)
+            h[i, :, :2] = u[None] * d[:, None] + 1.6 * right[None]
+            h[i, :, 2] = np.arctan2(-u[1], -u[0])
+            h[i, :, 3] = speed
+        scenes.append((h, origins, int(rng.choice([a for a in range(4) if a != 0]))))
+    return scenes
+
+
+def data_scenes(data_dir: Path, n: int, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    from mtp_sumo.data.windows import load_splits
+
+    episodes, splits = load_splits(data_dir)
+    if episodes.n_agents != n:
+        raise SystemExit(f"{data_dir} has {episodes.n_agents} agents, not {n}")
+    test = splits["test"]
+    idx = np.sort(np.random.default_rng(seed).choice(len(test), size=min(count, len(test)), replace=False))
+    b = test.batch(idx)
+    out = []
+    for k in range(len(idx)):
+        h = np.zeros((n, 15, 4), dtype=np.float32)
+        h[:, :, :2] = b.xy[k, :, :15]
+        h[:, :, 2] = b.heading[k, :, :15]
+        out.append((h, b.origins[k], int(b.destinations[k, 0])))
+    return out
+
+
+def measure(predictor: Predictor, scenes, calls: int, warmup: int) -> dict:
+    times, modes = [], []
+    for k in range(warmup + calls):
+        h, origins, ego = scenes[k % len(scenes)]
+        t0 = time.perf_counter()
+        out = predictor.predict(h, origins, ego_destination=ego)
+        dt = time.perf_counter() - t0
+        if k >= warmup:
+            times.append(dt * 1e3)
+            modes.append(len(out))
+    t = np.array(times)
+    return {"p50_ms": round(float(np.percentile(t, 50)), 2), "p95_ms": round(float(np.percentile(t, 95)), 2),
+            "mean_ms": round(float(t.mean()), 2), "max_ms": round(float(t.max()), 2),
+            "modes_mean": round(float(np.mean(modes)), 2), "modes_max": int(np.max(modes)), "calls": calls}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, nargs="+", default=[2, 3, 4])
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="N=PATH",
+                    help="checkpoint for N agents (default: the bundled MTP model)")
+    ap.add_argument("--data", type=Path, help="take histories from this dataset's test windows (one agent count)")
+    ap.add_argument("--calls", type=int, default=300)
+    ap.add_argument("--warmup", type=int, default=30)
+    ap.add_argument("--samples", type=int, default=100)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-jit", action="store_true", help="eager PyTorch (no traced steps)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    paths = {int(k): Path(v) for k, v in (c.split("=", 1) for c in args.checkpoint)}
+    results = {}
+    for n in args.agents:
+        path = paths.get(n) or bundled_mtp(n)
+        t0 = time.perf_counter()
+        predictor = Predictor(path, samples=args.samples, seed=args.seed, jit=not args.no_jit)
+        setup_ms = (time.perf_counter() - t0) * 1e3
+        scenes = data_scenes(args.data, n, 200, args.seed) if args.data else synthetic_scenes(n, 200, args.seed)
+        r = measure(predictor, scenes, args.calls, args.warmup)
+        r["setup_ms"] = round(setup_ms, 1)
+        r["checkpoint"] = str(path)
+        results[str(n)] = r
+        print(f"{n} agents: p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  mean {r['mean_ms']:.2f} ms  "
+              f"modes {r['modes_mean']:.1f} (max {r['modes_max']})  setup {setup_ms:.0f} ms", flush=True)
+    out = {"benchmark": "prediction_latency", "threads": args.threads, "samples": args.samples,
+           "jit": not args.no_jit, "histories": str(args.data) if args.data else "synthetic",
+           "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "results": results}
+    if "3" in results:
+        out["target_p95_ms_3_agents"] = TARGET_P95_MS_3
+        out["target_met"] = results["3"]["p95_ms"] <= TARGET_P95_MS_3
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
