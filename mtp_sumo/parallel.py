@@ -178,8 +178,9 @@ class LocalExecutor(Executor):
             try:
                 if suspects:  # a dead worker breaks the whole pool: suspects run alone, nothing beside them
                     if not futures:
-                        i = suspects.popleft()
+                        i = suspects[0]
                         futures[pool.submit(fn, items[i])] = (i, True)
+                        suspects.popleft()
                 else:
                     while pending and len(futures) < limit:
                         i = pending[-1]
@@ -197,7 +198,7 @@ class LocalExecutor(Executor):
                     yield i, fut.result()
             if broken:
                 # a worker died: finished tasks still count; the others are rerun alone, and one that
-                # kills its worker when it runs alone is the culprit
+                # kills its worker twice while running alone is the culprit
                 for fut, (i, alone) in sorted(futures.items(), key=lambda kv: kv[1][0]):
                     if fut.done() and not fut.cancelled() and fut.exception() is None:
                         yield i, fut.result()

@@ -9,7 +9,9 @@
       -> Prediction: modes, probabilities (sum 1), joint trajectories (M, n, 25, 2)
 
 Positions are metres in the intersection frame (x east, y north, centre at the origin); arms
-0 south, 1 east, 2 north, 3 west. If no sample survives the filters, the single mode built from
+0 south, 1 east, 2 north, 3 west. The models were trained with agent 0 (the ego) on arm 0; a scene
+whose agent 0 comes from another arm is turned by quarter turns so that it does, and the answer
+turned back (``canonical=True``, for the symmetric bundled cross). If no sample survives the filters, the single mode built from
 the latent means under the same constraints is returned with probability 1.
 
 For the MFP checkpoint the K joint futures are returned (``modes`` is None, probabilities the
@@ -35,6 +37,9 @@ from mtp_sumo.model.mtp import ModelConfig
 from mtp_sumo.topology import Mode, ordered_pairs, unordered_pairs
 
 MODE_KINDS = ("mtp", "mtp-fc", "gru")
+#: counterclockwise rotations by 0, 1, 2, 3 quarter turns (exact); arm a + k = arm a turned by k
+QUARTER_TURNS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]],
+                         dtype=np.float32)
 
 
 @dataclass
@@ -202,24 +207,52 @@ class Predictor:
             raise ValueError("history needs at least 2 steps")
 
     def predict(self, history: np.ndarray, origins, ego_destination: int | None = None,
-                ego_index: int = 0) -> Prediction:
-        """One scene: ``history (n, P, 4)`` [x, y, heading, speed] (P = 15), origin arms ``(n,)``."""
+                ego_index: int = 0, canonical: bool = True) -> Prediction:
+        """One scene: ``history (n, P, 4)`` [x, y, heading, speed] (the last 15 steps are used), origin arms
+        ``(n,)``, the ego's destination arm if known. See :meth:`predict_batch` for ``canonical``."""
         history = np.asarray(history, dtype=np.float32)
-        if history.ndim != 3 or history.shape[0] != self.n_agents:
+        if history.ndim != 3 or history.shape[0] != self.n_agents or history.shape[2] < 2:
             raise ValueError(f"history must be ({self.n_agents}, 15, 4), got {history.shape}")
         origins = np.asarray(origins, dtype=np.int64).reshape(1, -1)
         ego = np.array([-1 if ego_destination is None else int(ego_destination)])
-        out = self.predict_batch(history[None, :, :, :2], origins, ego, heading=history[None, :, :, 2],
-                                 ego_index=ego_index)
+        heading = history[None, :, :, 2] if history.shape[2] > 2 else None
+        out = self.predict_batch(history[None, :, :, :2], origins, ego, heading=heading, ego_index=ego_index,
+                                 canonical=canonical)
         return out.scene(0, origins[0])
 
-    @torch.inference_mode()
     def predict_batch(self, past_xy: np.ndarray, origins: np.ndarray, ego_destinations: np.ndarray | None = None,
-                      heading: np.ndarray | None = None, ego_index: int = 0) -> BatchPrediction:
+                      heading: np.ndarray | None = None, ego_index: int = 0, canonical: bool = True
+                      ) -> BatchPrediction:
         """B scenes at once. ``past_xy (B, n, P, 2)`` m; ``origins (B, n)``; ``ego_destinations (B,)`` arm or
-        -1 (None: all unknown); ``heading (B, n, P)`` rad (MFP only; else unused)."""
+        -1 (None: all unknown); ``heading (B, n, P)`` rad (MFP only; else unused).
+
+        ``canonical``: the models were trained with agent 0 on arm 0 (south); a scene whose agent 0 comes
+        from another arm is turned by quarter turns about the centre so that it does (arms relabelled,
+        windings unchanged: a rotation keeps orientation), predicted, and turned back. This assumes the
+        four arms are alike under quarter turns, as on the bundled cross.
+        """
         past_xy = np.asarray(past_xy, dtype=np.float32)
         self._check(past_xy)
+        b, n = past_xy.shape[:2]
+        origins = np.asarray(origins, dtype=np.int64).reshape(b, n)
+        ego = (np.full(b, -1, dtype=np.int64) if ego_destinations is None
+               else np.asarray(ego_destinations, dtype=np.int64).reshape(b))
+        turns = origins[:, 0] % 4 if canonical else np.zeros(b, dtype=np.int64)
+        if not turns.any():
+            return self._predict(past_xy, origins, ego, heading, ego_index)
+        past_xy = np.einsum("bij,bntj->bnti", QUARTER_TURNS[-turns % 4], past_xy).astype(np.float32)
+        if heading is not None:
+            heading = np.asarray(heading, dtype=np.float32) - (turns * (np.pi / 2)).astype(np.float32)[:, None, None]
+        out = self._predict(past_xy, (origins - turns[:, None]) % 4, np.where(ego >= 0, (ego - turns) % 4, -1),
+                            heading, ego_index)
+        back = turns[out.window]
+        out.trajectories = np.einsum("mij,mntj->mnti", QUARTER_TURNS[back], out.trajectories).astype(np.float32)
+        out.destinations = np.where(out.destinations >= 0, (out.destinations + back[:, None]) % 4, out.destinations)
+        return out
+
+    @torch.inference_mode()
+    def _predict(self, past_xy: np.ndarray, origins: np.ndarray, ego: np.ndarray, heading: np.ndarray | None,
+                 ego_index: int) -> BatchPrediction:
         b = past_xy.shape[0]
         xy = torch.from_numpy(np.ascontiguousarray(past_xy[:, :, -self.config.past:]))
         kind = self.kind
@@ -237,11 +270,8 @@ class Predictor:
                                    mean.reshape(b * k, *mean.shape[2:]).numpy(),
                                    -np.ones((b * k, self.graph.n_edges), np.int64),
                                    -np.ones((b * k, self.n_agents), np.int64), np.zeros(b, np.int64))
-        origins_t = torch.as_tensor(np.asarray(origins, dtype=np.int64)).reshape(b, self.n_agents)
-        if ego_destinations is None:
-            ego_t = torch.full((b,), -1, dtype=torch.long)
-        else:
-            ego_t = torch.as_tensor(np.asarray(ego_destinations, dtype=np.int64)).reshape(b)
+        origins_t = torch.from_numpy(origins)
+        ego_t = torch.from_numpy(ego)
         mode = self.ckpt.modules["mode"]
         pairs = mode.history_params(xy, fast=self._jit)
         zs = []

@@ -109,6 +109,7 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
     handback_s = ego_path.s_at_distance_after_centre(scenario.ego.takeover_radius_m)
     arrival_s = ego_path.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
     params = {v.vehicle_id: v.params for v in spec.vehicles}
+    origin_arms = {v.vehicle_id: v.movement[0] for v in spec.vehicles}
 
     session.reset(spec.seed)
     for vehicle in spec.vehicles:
@@ -129,6 +130,10 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
                 if h is None:
                     h = history[vid] = deque(maxlen=HISTORY_STEPS)
                 h.append((st.x_m, st.y_m, st.heading_rad, st.speed_mps))
+            for vid, h in history.items():  # a car that left the network drives on at constant velocity
+                if vid not in states:
+                    x, y, heading, v = h[-1]
+                    h.append((x + v * step_s * math.cos(heading), y + v * step_s * math.sin(heading), heading, v))
         if record:
             result.trajectory.extend((t, vid, st.x_m, st.y_m, st.heading_rad, st.speed_mps, st.controlled_by)
                                      for vid, st in states.items())
@@ -172,8 +177,9 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
         if phase == "controlled":
             obs = Observation(
                 time_s=t, step_s=step_s, ego=ego, others=tuple(s for v, s in states.items() if v != EGO_ID),
-                history={vid: np.asarray(h) for vid, h in history.items() if vid in states},
-                ego_movement=ego_path, ego_params=ego_spec.params, intersection=intersection)
+                history={vid: np.asarray(h) for vid, h in history.items()},
+                origin_arms=origin_arms, ego_movement=ego_path, ego_params=ego_spec.params,
+                intersection=intersection)
             command = controller.step(obs)
             if command.pose is not None:
                 session.move_to(EGO_ID, *command.pose, speed_mps=command.speed_mps)

@@ -174,3 +174,20 @@ def test_bundled_models_load_and_predict(n):
     out = p.predict(history(n), list(range(n)), ego_destination=2)
     assert len(out) >= 1 and abs(out.probabilities.sum() - 1) < 1e-9
     assert all(md.destinations[0] == 2 for md in out.modes)
+
+
+def test_a_scene_from_another_arm_is_predicted_turned():
+    """Agent 0 from the east: the scene is turned so that it comes from the south, and back."""
+    ck = _random_checkpoint("mtp", 3)
+    h = history(3)  # agents on arms 0, 1, 2
+    turn = np.array([[0.0, -1.0], [1.0, 0.0]], dtype=np.float32)  # a quarter turn counterclockwise
+    h_turned = h.copy()
+    h_turned[:, :, :2] = h[:, :, :2] @ turn.T
+    a = Predictor(ck, seed=3).predict(h, [0, 1, 2], ego_destination=2)
+    b = Predictor(ck, seed=3).predict(h_turned, [1, 2, 3], ego_destination=3)
+    assert len(a) == len(b)
+    np.testing.assert_allclose(a.probabilities, b.probabilities)
+    np.testing.assert_allclose(b.trajectories, a.trajectories @ turn.T, atol=1e-4)
+    for ma, mb in zip(a.modes, b.modes):
+        assert mb.origins == (1, 2, 3) and mb.windings == ma.windings
+        assert mb.destinations == tuple((d + 1) % 4 for d in ma.destinations)

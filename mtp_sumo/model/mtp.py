@@ -28,10 +28,12 @@ Mode predictor (:class:`MTPModePredictor`). The same encoder + G_re over the gro
 sequence (no mode input). From the latent graph at step t a Gaussian ``z ~ N(mu, sigma)`` of size
 ``latent`` per node and per edge; ``F_cn`` (an MLP) turns each node's z into destination logits
 (4) and each edge's z into winding logits (2). Trained on the whole window (past + true future),
-with cross-entropy at every step t >= P (the last history step onward) plus ``beta`` times the KL
-divergence to N(0, I) (beta = 8; the KL is averaged over latent dimensions and elements, like the
-cross-entropy over elements). At test time only the history is fed and step P's distribution is
-sampled.
+with the cross-entropy of the mode at every step t >= P (the last history step onward) plus
+``beta`` times the KL divergence to N(0, I) (beta = 8). Normalisation (the paper does not give it):
+the cross-entropy is summed over the mode's E + N parts and the KL averaged over latent dimensions
+and elements; with the KL summed instead (or the cross-entropy averaged), beta = 8 stops the
+winding signs from being learnt at all (measured: edge cross-entropy stays at the marginal's).
+At test time only the history is fed and step P's distribution is sampled.
 """
 
 from __future__ import annotations
@@ -172,6 +174,25 @@ class MTPStep(nn.Module):
         return disp, h_nodes, h_edges, h_globals
 
 
+class _RolloutStep(nn.Module):
+    """One future step: the graph of the current positions (m) and normalised displacements ->
+    :class:`MTPStep` -> next displacement (current + change) and position. Built on the fly around
+    the model's step (shares its parameters); traced as a whole for inference."""
+
+    def __init__(self, step: MTPStep, graph: CompleteGraph, pos_scale: float, disp_scale: float):
+        super().__init__()
+        self.step, self.graph = step, graph
+        self.pos_scale, self.disp_scale = pos_scale, disp_scale
+
+    def forward(self, pos: Tensor, disp: Tensor, h_nodes: Tensor, h_edges: Tensor, h_globals: Tensor,
+                ce: Tensor, cv: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        node_in = torch.cat([pos / self.pos_scale, disp], -1)
+        edge_in = self.graph.relative(pos) / self.pos_scale
+        delta, h_nodes, h_edges, h_globals = self.step(node_in, edge_in, h_nodes, h_edges, h_globals, ce, cv)
+        disp = disp + delta
+        return pos + disp * self.disp_scale, disp, h_nodes, h_edges, h_globals
+
+
 class MTPTrajectory(nn.Module):
     """Mode-conditioned trajectory reconstruction (MTP; MTP-fc with ``recurrent=False``)."""
 
@@ -185,15 +206,21 @@ class MTPTrajectory(nn.Module):
         self._fast: dict = {}  # the traced step (not a submodule: no state-dict entries)
 
     def trace_steps(self) -> bool:
-        """Trace the step for inference (``forward(..., fast=True)``); False if tracing failed."""
+        """Trace the history step and the rollout step for inference (``forward(..., fast=True)``);
+        False if tracing failed (eager mode then)."""
         cfg = self.cfg
         n, e, r, c = cfg.n_agents, self.graph.n_edges, cfg.recurrent if self.recurrent else 0, cfg.cond_embed
-        example = (torch.zeros(2, n, NODE_DIM), torch.zeros(2, e, EDGE_DIM), torch.zeros(2, n, r),
-                   torch.zeros(2, e, r), torch.zeros(2, r), torch.zeros(2, e, c), torch.zeros(2, n, c))
-        traced = _trace(self.step, example)
-        if traced is not None:
-            self._fast["step"] = traced
-        return traced is not None
+        hidden = (torch.zeros(2, n, r), torch.zeros(2, e, r), torch.zeros(2, r))
+        cond = (torch.zeros(2, e, c), torch.zeros(2, n, c))
+        step = _trace(self.step, (torch.zeros(2, n, NODE_DIM), torch.zeros(2, e, EDGE_DIM), *hidden, *cond))
+        roll = _trace(self._rollout_step(), (torch.zeros(2, n, 2), torch.zeros(2, n, 2), *hidden, *cond))
+        if step is None or roll is None:
+            return False
+        self._fast.update(step=step, roll=roll)
+        return True
+
+    def _rollout_step(self) -> "_RolloutStep":
+        return _RolloutStep(self.step, self.graph, self.cfg.pos_scale, self.cfg.disp_scale)
 
     def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor,
                 future: int | None = None, fast: bool = False) -> Tensor:
@@ -201,7 +228,10 @@ class MTPTrajectory(nn.Module):
         cfg = self.cfg
         future = future or cfg.future
         b, n = past_xy.shape[:2]
-        step = self._fast.get("step", self.step) if fast else self.step
+        if fast and "step" in self._fast:
+            step, roll = self._fast["step"], self._fast["roll"]
+        else:
+            step, roll = self.step, self._rollout_step()
         ce, cv = self.cond(edge_classes, destinations)
         nodes, edges = graph_sequence(past_xy, self.graph, cfg.pos_scale, cfg.disp_scale)
         r = cfg.recurrent if self.recurrent else 0
@@ -212,17 +242,11 @@ class MTPTrajectory(nn.Module):
             delta, hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu, ce, cv)
         # residual node update of the decoder: next displacement = current displacement + delta
         disp = nodes[:, -1, :, 2:] + delta
-        pos = past_xy[:, :, -1]
-        out = []
-        for k in range(future):
-            pos = pos + disp * cfg.disp_scale
+        pos = past_xy[:, :, -1] + disp * cfg.disp_scale
+        out = [pos]
+        for _ in range(future - 1):
+            pos, disp, hv, he, hu = roll(pos, disp, hv, he, hu, ce, cv)
             out.append(pos)
-            if k + 1 == future:
-                break
-            node_in = torch.cat([pos / cfg.pos_scale, disp], -1)
-            edge_in = self.graph.relative(pos) / cfg.pos_scale
-            delta, hv, he, hu = step(node_in, edge_in, hv, he, hu, ce, cv)
-            disp = disp + delta
         return torch.stack(out, 2)
 
     def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, Tensor]:
@@ -261,7 +285,9 @@ class ModePredictor(nn.Module):
         raise NotImplementedError
 
     def loss(self, xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> tuple[Tensor, dict]:
-        """Whole windows -> (CE_edges + CE_nodes + beta * KL, metrics). Cross-entropy at every step >= P."""
+        """Whole windows -> (loss, metrics). Cross-entropy at every step >= P (the last history step on),
+        summed over the mode's edges and nodes (the mode's negative log-likelihood); + beta * KL, the KL
+        averaged over latent dimensions and elements. Metrics: mean cross-entropies, KL, accuracies at P."""
         first = self.cfg.past - 1
         params = self.latent_steps(xy, first)
         zs = [mu + torch.randn_like(mu) * (0.5 * lv).exp() for mu, lv in params]
@@ -272,7 +298,9 @@ class ModePredictor(nn.Module):
         ce_v = F.cross_entropy(node_logits.reshape(-1, N_DEST),
                                destinations.unsqueeze(1).expand(-1, s, -1).reshape(-1))
         kl = torch.stack([gaussian_kl(mu, lv).mean() for mu, lv in params]).mean()
-        loss = ce_e + ce_v + self.cfg.beta * kl
+        # the mode's log-likelihood: cross-entropy summed over its E + N categorical parts
+        n = node_logits.shape[-2]
+        loss = edge_logits.shape[-2] * ce_e + n * ce_v + self.cfg.beta * kl
         with torch.no_grad():
             acc_e = (edge_logits[:, 0].argmax(-1) == edge_classes).float().mean()
             acc_v = (node_logits[:, 0].argmax(-1) == destinations).float().mean()

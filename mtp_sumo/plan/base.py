@@ -29,8 +29,10 @@ class Observation:
     step_s: float
     ego: VehicleState
     others: tuple[VehicleState, ...]
-    #: per vehicle id, the last steps (oldest first) as an (H, 4) array of x_m, y_m, heading_rad, speed_mps
+    #: per vehicle id, the last steps (oldest first) as an (H, 4) array of x_m, y_m, heading_rad, speed_mps;
+    #: every vehicle seen so far (one that has left the network continues at constant velocity)
     history: Mapping[str, np.ndarray]
+    origin_arms: Mapping[str, int]  #: every vehicle's origin arm (observable: the lane it came from)
     ego_movement: Movement  #: the ego's path (it knows its own destination)
     ego_params: DriverParams  #: the ego's limits and target speed
     intersection: Intersection

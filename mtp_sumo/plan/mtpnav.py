@@ -33,23 +33,18 @@ class ModePredictor(Protocol):
         and ``trajectories`` (M, n, T, 2)."""
 
 
-def _speed_profile_along(path, ego_xy: np.ndarray, s_now_front: float, v_now: float, dt: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """Project predicted centre positions (T, 2) onto the path: front-bumper arc length and speed per step."""
-    centre_now = s_now_front - 0.5 * CAR_LENGTH_M
-    dense_s = np.arange(max(0.0, centre_now - 2.0), min(path.length_m, centre_now + 60.0), 0.1)
-    dense = path.position(dense_s)
-    d2 = ((ego_xy[:, None, :] - dense[None]) ** 2).sum(axis=-1)
-    s_centre = dense_s[d2.argmin(axis=1)]
-    s_centre = np.maximum.accumulate(np.maximum(s_centre, centre_now))  # never backwards
-    speeds = np.diff(np.concatenate([[centre_now], s_centre])) / dt
+def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Project predicted centre positions (T, 2) onto the path: front-bumper arc length and speed per step
+    (speeds from the predicted points themselves, so an offset of the first point does not matter)."""
+    s_centre = np.maximum.accumulate(path.project(ego_xy))  # never backwards
+    speeds = np.diff(s_centre, prepend=s_centre[0] - (s_centre[1] - s_centre[0] if len(s_centre) > 1 else 0.0)) / dt
     return s_centre + 0.5 * CAR_LENGTH_M, speeds
 
 
 class MTPnav(Planner):
     name = "mtpnav"
 
-    def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 3):
+    def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5):
         super().__init__()
         self.predictor = predictor
         self.weights = weights or CostWeights()
@@ -59,8 +54,9 @@ class MTPnav(Planner):
 
     def _scene(self, obs: Observation) -> tuple[np.ndarray, list[int], list[str]]:
         """(n, H, 4) history with the ego first and the others in id order, their origin arms, their ids."""
-        others = sorted(obs.others, key=lambda o: o.vehicle_id)
-        ids = [obs.ego.vehicle_id] + [o.vehicle_id for o in others]
+        ego_id = obs.ego.vehicle_id
+        others = sorted(vid for vid in obs.history if vid != ego_id)  # present or gone, not yet departed: absent
+        ids = [ego_id] + others
         n_model = self.predictor.n_agents
         if len(ids) != n_model:
             raise ValueError(f"the MTP model predicts {n_model} agents but the scene has {len(ids)} "
@@ -71,7 +67,7 @@ class MTPnav(Planner):
             h = obs.history[vid]
             hist[k, steps - len(h):] = h
             hist[k, : steps - len(h)] = h[0]  # a car that just appeared: pad with its first state
-        origins = [obs.ego.movement[0]] + [o.movement[0] for o in others]
+        origins = [obs.ego.movement[0]] + [obs.origin_arms[vid] for vid in others]
         return hist, origins, ids
 
     def compute_trajectory(self, obs: Observation) -> PlannedTrajectory:
@@ -85,11 +81,9 @@ class MTPnav(Planner):
         costs = mode_costs(ego_xy, others_xy, pred.probabilities, obs.ego_movement, obs.step_s, self.weights,
                            float(history[0, -1, 2]), others_heading)
         best = int(np.argmin(costs["total"]))
-        s_front, speeds = _speed_profile_along(obs.ego_movement, ego_xy[best], obs.ego.s_m, obs.ego.speed_mps,
-                                               obs.step_s)
+        s_front, speeds = _speed_profile_along(obs.ego_movement, ego_xy[best], obs.step_s)
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
-        speeds = speeds.copy()
-        speeds[0] = float(speeds[:k].mean())
+        speeds[0] = float(speeds[:k].mean())  # the tracker follows the mean of the first k planned steps
         self._last = (pred.trajectories, np.asarray(pred.probabilities, dtype=float), best)
         self.log.append({"time_s": obs.time_s, "mode_keys": mode_keys,
                          "probabilities": pred.probabilities.astype(float).tolist(),

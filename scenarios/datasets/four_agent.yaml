@@ -41,7 +41,7 @@ accels_mps2: {start: 1.0, stop: 5.0, num: 3}
 decel_floor_mps2: 3.0
 start_distance_m: [35, 65]
 end_distance_m: 30
-time_limit_s: 60
+time_limit_s: 90          # four agents at 2.8 m/s crossing one after another need just over 60 s
 step_s: 0.1
 shard_size: 1000
 expected_episodes: 531441
