@@ -12,12 +12,10 @@ from pathlib import Path
 
 from mtp_sumo.config import ConfigError, Controller, load_scenario
 from mtp_sumo.data import cli as data_cli
-from mtp_sumo.data.store import StoreError
-from mtp_sumo.network import GeometryError, NetworkError
-from mtp_sumo.sim.session import DisplayError
+from mtp_sumo.errors import UserError
 
 
-class UsageError(Exception):
+class UsageError(UserError):
     """A user-facing error: printed as one line, exit status 2."""
 
 
@@ -213,12 +211,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
-        print(f"mtp-sumo: error: {exc}", file=sys.stderr)
-    except (GeometryError, NetworkError, DisplayError, StoreError, UsageError) as exc:
-        print(f"mtp-sumo: error: {exc}", file=sys.stderr)
+    except UserError as exc:
+        print(f"mtp-sumo: error: {' '.join(str(exc).split())}", file=sys.stderr)
     except KeyboardInterrupt:
-        print("mtp-sumo: interrupted", file=sys.stderr)
+        resume = "; rerun the same command to resume" if args.command == "generate" else ""
+        print(f"mtp-sumo: interrupted{resume}", file=sys.stderr)
         return 130
     return 2
 

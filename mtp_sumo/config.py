@@ -18,10 +18,11 @@ from typing import Annotated, Any, Optional, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
+from mtp_sumo.errors import UserError
 from mtp_sumo.network.geometry import ARM_NAMES
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A bad configuration: ``field`` is the dotted path, ``problem`` what is wrong."""
 
     def __init__(self, field: str, problem: str):

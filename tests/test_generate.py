@@ -249,7 +249,7 @@ def test_inject_env_var_parses():
 
 # ----------------------------------------------------------------------------- resume
 def _cli(*args, **kw):
-    return [sys.executable, "-m", "mtp_sumo.data.cli", "generate", *map(str, args)]
+    return [sys.executable, "-m", "mtp_sumo.cli", "generate", *map(str, args)]
 
 
 def _wait_for_shards(out: Path, n: int, proc: subprocess.Popen, timeout: float = 120.0) -> None:

@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from mtp_sumo.errors import UserError
 from mtp_sumo.model import build_modules
 from mtp_sumo.model.mtp import DISPLAY_NAMES, MODEL_KINDS, ModelConfig
 
@@ -31,7 +32,7 @@ VERSION = 1
 BUNDLED_DIR = Path(__file__).resolve().parent.parent / "models"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint that is missing, unreadable, or does not fit the data / the model asked for."""
 
 

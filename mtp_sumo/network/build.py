@@ -16,6 +16,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from mtp_sumo.errors import UserError
 from mtp_sumo.sumo_tools import sumo_binary
 from xml.sax.saxutils import quoteattr
 
@@ -28,7 +29,7 @@ DEFAULT_JUNCTION = "C"
 _NETCONVERT_FLAGS = ["--no-turnarounds", "true", "--offset.disable-normalization", "true"]
 
 
-class NetworkError(ValueError):
+class NetworkError(UserError, ValueError):
     """A network that cannot be built or converted; the message is one line."""
 
 

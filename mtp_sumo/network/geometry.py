@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mtp_sumo.errors import UserError
+
 ARM_NAMES: tuple[str, ...] = ("south", "east", "north", "west")
 #: Lateral distance (m) between two paths' centrelines under which cars on them can touch.
 CONFLICT_DISTANCE_M = 2.6
@@ -35,7 +37,7 @@ CONFLICT_DISTANCE_M = 2.6
 _SAMPLE_M = 0.25
 
 
-class GeometryError(ValueError):
+class GeometryError(UserError, ValueError):
     """The junction does not have the shape the harness needs; the message is one line."""
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import traci.constants as tc
 
+from mtp_sumo.errors import UserError
 from mtp_sumo.network import Intersection
 from mtp_sumo.sumo_tools import sumo_binary
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_sumo_angle
@@ -36,7 +37,7 @@ class SumoError(RuntimeError):
     """SUMO failed during a trial (wraps TraCIException / FatalTraCIError)."""
 
 
-class DisplayError(RuntimeError):
+class DisplayError(UserError, RuntimeError):
     """sumo-gui was asked for without a display."""
 
 

@@ -1,0 +1,84 @@
+"""MTPnav in the loop: cost terms on literal trajectories, the planner with the bundled model in SUMO."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mtp_sumo.network import resolve_intersection
+from mtp_sumo.plan.costs import CostWeights, collision, headings_from_positions, mode_costs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _straight(x0, y0, vx, vy, steps=25, dt=0.1):
+    t = dt * np.arange(1, steps + 1)
+    return np.stack([x0 + vx * t, y0 + vy * t], axis=-1)
+
+
+def test_collision_term_counts_only_the_colliding_mode():
+    """Two modes with the same ego path: in mode 0 the other car crosses with it, in mode 1 it waits."""
+    ego = _straight(1.6, -8.0, 0.0, 8.0)  # north through the centre in 2.5 s
+    crossing = _straight(-8.0, -1.6, 8.0, 0.0)  # east, reaches the ego's lane together with it
+    waiting = np.repeat(np.array([[-15.0, -1.6]]), 25, axis=0)
+    ego_xy = np.stack([ego, ego])
+    others = np.stack([crossing[None], waiting[None]])
+    h_ego = headings_from_positions(ego_xy, np.full(2, np.pi / 2))
+    h_oth = headings_from_positions(others, np.zeros((2, 1)))
+    c = collision(ego_xy, h_ego, others, h_oth, discount=1.0, margin_m=0.0)
+    assert c[0] > 0 and c[1] == 0
+
+
+def test_mode_costs_prefer_the_safe_likely_mode():
+    """J picks the collision-free mode even when the colliding one is more probable."""
+    path = resolve_intersection(None, "C").movement("south", "north")
+    ego = _straight(1.6, -8.0, 0.0, 8.0)
+    crossing = _straight(-8.0, -1.6, 8.0, 0.0)
+    waiting = np.repeat(np.array([[-15.0, -1.6]]), 25, axis=0)
+    costs = mode_costs(np.stack([ego, ego]), np.stack([crossing[None], waiting[None]]), np.array([0.7, 0.3]),
+                       path, 0.1, CostWeights(), np.pi / 2, np.zeros(1))
+    assert costs["total"][1] < costs["total"][0]
+    assert costs["probability"][0] == pytest.approx(1 / 0.7)
+    assert costs["reference"][1] < 1e-6  # the ego drives exactly on its lane centre
+
+
+def test_mtpnav_drives_the_ego_with_the_bundled_model(tmp_path):
+    """`run --controller mtpnav` on the bundled two-agent model: the ego is taken over and handed back,
+    the planning log and latency are written."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "mtp_sumo.cli", "run", str(ROOT / "scenarios/two_agent_hard.yaml"),
+                           "--controller", "mtpnav", "--trials", "2", "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = pd.read_csv(out / "results.csv")
+    assert (results["controller"] == "mtpnav").all()
+    assert results["takeover_time_s"].notna().all()
+    traj = pd.read_parquet(out / "trajectories.parquet")
+    assert (traj["controlled_by"] == "mtpnav").any()
+    planning = pd.read_parquet(out / "planning.parquet")
+    for col in ["trial", "time_s", "mode_keys", "probabilities", "cost_smooth", "cost_reference",
+                "cost_collision", "cost_probability", "cost_total", "chosen", "runtime_ms"]:
+        assert col in planning.columns
+    assert all(abs(sum(p) - 1.0) < 1e-5 for p in planning["probabilities"])
+    assert (pd.read_csv(out / "timing.csv")["planning_calls"] > 0).all()
+
+
+def test_checkpoint_for_another_agent_count_is_one_error_line(tmp_path):
+    """A three-agent scenario with the two-agent checkpoint: exit 2, one line naming the mismatch."""
+    from mtp_sumo.model.checkpoint import bundled_mtp
+
+    scenario = tmp_path / "s.yaml"
+    text = (ROOT / "scenarios/three_agent_hard.yaml").read_text()
+    text = text.replace("  arrival_distance_m: 40\n",
+                        f"  arrival_distance_m: 40\n  mtpnav:\n    checkpoint: {bundled_mtp(2)}\n")
+    scenario.write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "mtp_sumo.cli", "run", str(scenario), "--controller", "mtpnav",
+                           "--trials", "1", "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("mtp-sumo: error:") and "agents" in lines[0], proc.stderr
