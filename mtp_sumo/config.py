@@ -148,6 +148,9 @@ class MTPnavConfig(_Frozen):
     w_col: Float = Field(10000.0, ge=0.0)
     w_p: Float = Field(1.0, ge=0.0)
     samples: Int = Field(100, ge=1, le=10000)  #: latent samples per prediction
+    #: "mode": J_col of mode i against the others in mode i (the paper); "all": against every mode's
+    #: others, weighted by their probabilities
+    collision_against: str = Field("mode", pattern="^(mode|all)$")
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
 
 

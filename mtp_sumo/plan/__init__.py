@@ -46,7 +46,7 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
             raise CheckpointError(f"the MTP model predicts {predictor.n_agents} agents, the scenario has {n_agents}")
         predictor.generator.manual_seed(int(seed))
         weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
-        return Controller(name, MTPnav(predictor, weights), tracker)
+        return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against), tracker)
     raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
 
 

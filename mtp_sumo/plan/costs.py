@@ -82,15 +82,40 @@ def collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray
     return (hit * discount ** np.arange(hit.shape[1])).sum(axis=1)
 
 
+def expected_collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray,
+                       others_heading: np.ndarray, probabilities: np.ndarray, discount: float, margin_m: float
+                       ) -> np.ndarray:
+    """J_col of mode i's ego trajectory against the others' trajectories of EVERY mode j, weighted by
+    p_j (M,): the ego can choose its own behaviour, not the other drivers' intentions."""
+    m = ego_xy.shape[0]
+    if others_xy.shape[1] == 0:
+        return np.zeros(m)
+    ego_c = circle_centres(ego_xy, ego_heading)[:, None, None]  # (M, 1, 1, T, 3, 2)
+    oth_c = circle_centres(others_xy, others_heading)[None]  # (1, M, K, T, 3, 2)
+    hit = circle_collisions(ego_c, oth_c, margin_m).any(axis=2)  # (M, M, T)
+    per_pair = (hit * discount ** np.arange(hit.shape[-1])).sum(axis=-1)  # (M_ego, M_others)
+    return per_pair @ (probabilities / probabilities.sum())
+
+
 def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndarray, path: Movement, dt: float,
-               weights: CostWeights, ego_heading_now: float, others_heading_now: np.ndarray) -> dict[str, np.ndarray]:
-    """Every term (unweighted) and the weighted total, each (M,)."""
+               weights: CostWeights, ego_heading_now: float, others_heading_now: np.ndarray,
+               collision_against: str = "mode") -> dict[str, np.ndarray]:
+    """Every term (unweighted) and the weighted total, each (M,).
+
+    ``collision_against``: "mode" (the paper: the ego of mode i against the others of mode i) or
+    "all" (the expectation over every mode's others, see :func:`expected_collision`).
+    """
     ego_h = headings_from_positions(ego_xy, np.full(ego_xy.shape[0], ego_heading_now))
     oth_h = headings_from_positions(others_xy, np.broadcast_to(others_heading_now, others_xy.shape[:2]))
+    if collision_against == "all":
+        col = expected_collision(ego_xy, ego_h, others_xy, oth_h, probabilities, weights.discount,
+                                 weights.collision_margin_m)
+    else:
+        col = collision(ego_xy, ego_h, others_xy, oth_h, weights.discount, weights.collision_margin_m)
     terms = {
         "smooth": smoothness(ego_xy, dt, weights.discount),
         "reference": cross_track(ego_xy, ego_h, path, weights.discount),
-        "collision": collision(ego_xy, ego_h, others_xy, oth_h, weights.discount, weights.collision_margin_m),
+        "collision": col,
         "probability": 1.0 / np.maximum(probabilities, 1e-6),
     }
     terms["total"] = (weights.smooth * terms["smooth"] + weights.reference * terms["reference"]

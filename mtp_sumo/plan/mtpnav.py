@@ -44,9 +44,11 @@ def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarra
 class MTPnav(Planner):
     name = "mtpnav"
 
-    def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5):
+    def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5,
+                 collision_against: str = "mode"):
         super().__init__()
         self.predictor = predictor
+        self.collision_against = collision_against
         self.weights = weights or CostWeights()
         self.speed_smoothing_steps = speed_smoothing_steps
         #: one entry per call: time, modes, probabilities, costs per term, chosen index
@@ -79,7 +81,7 @@ class MTPnav(Planner):
         others_xy = pred.trajectories[:, 1:]
         others_heading = history[1:, -1, 2]
         costs = mode_costs(ego_xy, others_xy, pred.probabilities, obs.ego_movement, obs.step_s, self.weights,
-                           float(history[0, -1, 2]), others_heading)
+                           float(history[0, -1, 2]), others_heading, self.collision_against)
         best = int(np.argmin(costs["total"]))
         s_front, speeds = _speed_profile_along(obs.ego_movement, ego_xy[best], obs.step_s)
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
