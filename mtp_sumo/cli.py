@@ -12,6 +12,7 @@ from pathlib import Path
 
 from mtp_sumo.config import ConfigError, Controller, load_scenario
 from mtp_sumo.data import cli as data_cli
+from mtp_sumo.model import cli as model_cli
 from mtp_sumo.errors import UserError
 
 
@@ -185,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     pds.set_defaults(func=_cmd_plot_dataset)
 
     data_cli.add_parsers(sub)  # generate
+    model_cli.add_parsers(sub)  # train, evaluate-prediction
     dataset = sub.add_parser("dataset", help="inspect datasets")
     dataset_sub = dataset.add_subparsers(dest="dataset_command", required=True)
     dinfo = dataset_sub.add_parser("info", help="counts, mode distribution, speed statistics")

@@ -314,3 +314,15 @@ def test_evaluate_prediction_cli_writes_table_csv_json_figure(fake_store, tmp_pa
     assert set(res["wilcoxon_vs_MTP"]) == {"GRU", "MFP", "CV"}
     for name in ("table.md", "table.csv", "per_window.csv", "example.png"):
         assert (out / name).stat().st_size > 100
+
+
+def test_the_same_command_reproduces_the_same_weights(fake_store, tmp_path):
+    cfg = TrainConfig(model="mtp", steps=3, batch_size=8, eval_every=3, val_windows=10)
+    for name in ("a.pt", "b.pt"):
+        train(fake_store, tmp_path / name, cfg, progress=False, log=lambda s: None)
+    a, b = (torch.load(tmp_path / name, weights_only=True)["state"] for name in ("a.pt", "b.pt"))
+    for module in a:
+        for key in a[module]:
+            assert torch.equal(a[module][key], b[module][key]), (module, key)
+    card = json.loads((tmp_path / "a.json").read_text())
+    assert card["model"] == "mtp" and card["n_agents"] == 2 and card["model_config"]["beta"] == 8.0

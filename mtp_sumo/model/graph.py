@@ -173,16 +173,22 @@ def gru_update(gates_in: Tensor, h: Tensor, hh: nn.Linear) -> Tensor:
 class RecurrentGraphBlock(nn.Module):
     """G_re: the GraphNet update with separate GRU cells as phi_e, phi_v, phi_u.
 
-    The hidden graph ``g_h`` (size ``recurrent``) is the GRUs' state; the output ``g_l1`` is the new
-    hidden graph. Inputs per element follow Eq. 3 (edge: e, v_s, v_r, u, w; node: mean incoming
+    The hidden graph ``g_h`` (size ``recurrent``) is the GRUs' state. The block "modifies g_l0 into
+    g_l1" (paper): with ``residual`` (default) ``g_l1 = g_l0 + Linear(g_h')``, the residual pattern of
+    every other update; else ``g_l1 = g_h'``. Inputs per element follow Eq. 3 (edge: e, v_s, v_r, u, w; node: mean incoming
     updated edges, v, u, d; global: mean edges, mean nodes, u). The edge GRU's input gates use
     :class:`EdgeInput` (no concatenation per edge).
     """
 
-    def __init__(self, graph: CompleteGraph, hidden: int, recurrent: int, ce: int, cv: int):
+    def __init__(self, graph: CompleteGraph, hidden: int, recurrent: int, ce: int, cv: int, residual: bool = True):
         super().__init__()
         self.graph = graph
         self.recurrent = recurrent
+        self.residual = residual
+        if residual:  # g_l1 = g_l0 + Linear(new hidden), per edge / node / global
+            self.read_e = nn.Linear(recurrent, hidden)
+            self.read_v = nn.Linear(recurrent, hidden)
+            self.read_u = nn.Linear(recurrent, hidden)
         self.gru_e_in = EdgeInput(graph, hidden, hidden, hidden, ce, 3 * recurrent)
         self.gru_e_hh = nn.Linear(recurrent, 3 * recurrent)
         self.gru_v = nn.GRUCell(recurrent + hidden + hidden + cv, recurrent)
@@ -201,6 +207,18 @@ class RecurrentGraphBlock(nn.Module):
         hv = self.gru_v(torch.cat(node_in, -1).reshape(b * n, -1), h.nodes.reshape(b * n, -1)).reshape(b, n, -1)
         hu = self.gru_u(torch.cat([he.mean(1), hv.mean(1), g.globals], -1), h.globals)
         return Graph(hv, he, hu)
+
+    @property
+    def out_size(self) -> int:
+        """Size of the attributes of :meth:`modify`'s output graph."""
+        return self.read_e.out_features if self.residual else self.recurrent
+
+    def modify(self, g: Graph, h: Graph) -> Graph:
+        """The output g_l1 from the input g_l0 and the new hidden graph: ``g_l0 + Linear(h)`` (residual,
+        like every other update), or ``h`` itself with ``residual=False``."""
+        if not self.residual:
+            return h
+        return Graph(g.nodes + self.read_v(h.nodes), g.edges + self.read_e(h.edges), g.globals + self.read_u(h.globals))
 
 
 class GraphDecoder(nn.Module):

@@ -12,8 +12,9 @@ Shapes (B windows, N agents, E = N(N-1) ordered edges, P = 15 past, F = 25 futur
 * predictions ``(B, N, F, 2)`` in metres.
 
 Trajectory reconstruction (:class:`MTPTrajectory`). Per step: encoder G_en -> recurrent G_re
-(GRU cells for edges, nodes, global) -> decoder G_de, the mode embedded and concatenated into
-every edge and node update. The decoder's node update is residual on the input graph's node
+(GRU cells for edges, nodes, global, whose new hidden graph modifies the latent graph residually:
+g_l1 = g_l0 + Linear(g_h)) -> decoder G_de, the mode embedded and concatenated into every edge and
+node update. The decoder's node update is residual on the input graph's node
 attributes: its head (initialised to zero) gives the change of the per-step displacement, so the
 untrained model is constant velocity; next displacement = current + change, next position =
 position + next displacement. The next graph is built from these (nodes x, y, dx, dy and edges
@@ -73,6 +74,8 @@ class ModelConfig:
         pos_scale, disp_scale: normalisation of positions (m) and per-step displacements (m).
         hidden: MLP width (30). recurrent: GRU size (20). latent: z size (20). cond_embed: size of the
         destination / winding-sign embeddings. beta: KL weight of the mode predictor (8).
+        residual_recurrent: G_re's output is ``g_l0 + Linear(new hidden)`` (True) or the new hidden
+        graph itself (False); see :class:`~mtp_sumo.model.graph.RecurrentGraphBlock`.
         mfp_*: MFP sizes (the paper's: 3 modes, encoder 64, decoder 128, neighbour encoding 8,
         attention embedding 20).
     """
@@ -94,6 +97,7 @@ class ModelConfig:
     mfp_decoder: int = 128
     mfp_neighbour: int = 8
     mfp_attention: int = 20
+    residual_recurrent: bool = True
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS + ("cv",):
@@ -155,8 +159,8 @@ class MTPStep(nn.Module):
         self.graph = CompleteGraph(cfg.n_agents)
         self.encoder = GraphEncoder(self.graph, EDGE_DIM, NODE_DIM, h, c, c)
         if recurrent:
-            self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, c, c)
-            d_core = cfg.recurrent
+            self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, c, c, cfg.residual_recurrent)
+            d_core = self.core.out_size
         else:
             self.core = GraphNetBlock(self.graph, h, h, h, c, c, h)
             d_core = h
@@ -166,8 +170,9 @@ class MTPStep(nn.Module):
                 ce: Tensor, cv: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         g0 = self.encoder(nodes, edges, ce, cv)
         if self.recurrent:
-            g1 = self.core(g0, Graph(h_nodes, h_edges, h_globals), ce, cv)
-            h_nodes, h_edges, h_globals = g1.nodes, g1.edges, g1.globals
+            h = self.core(g0, Graph(h_nodes, h_edges, h_globals), ce, cv)
+            g1 = self.core.modify(g0, h)
+            h_nodes, h_edges, h_globals = h.nodes, h.edges, h.globals
         else:
             g1 = self.core(g0, ce, cv)
         disp, _ = self.decoder(g1, ce, cv)
@@ -337,8 +342,8 @@ class MTPModePredictor(ModePredictor):
         self.graph = CompleteGraph(cfg.n_agents)
         self.encoder = GraphEncoder(self.graph, EDGE_DIM, NODE_DIM, h, 0, 0)
         if recurrent:
-            self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, 0, 0)
-            d = cfg.recurrent
+            self.core = RecurrentGraphBlock(self.graph, h, cfg.recurrent, 0, 0, cfg.residual_recurrent)
+            d = self.core.out_size
         else:
             self.core = GraphNetBlock(self.graph, h, h, h, 0, 0, h)
             d = h
@@ -371,10 +376,10 @@ class MTPModePredictor(ModePredictor):
             hv, he, hu = xy.new_zeros(b, n, r), xy.new_zeros(b, self.graph.n_edges, r), xy.new_zeros(b, r)
             outs_v, outs_e = [], []
             for t in range(t_len):
-                hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu)
+                hv, he, hu, lv_, le_ = step(nodes[:, t], edges[:, t], hv, he, hu)
                 if t >= first:
-                    outs_v.append(hv)
-                    outs_e.append(he)
+                    outs_v.append(lv_)
+                    outs_e.append(le_)
             hv, he = torch.stack(outs_v, 1), torch.stack(outs_e, 1)
         else:  # no state: every step is independent, so all steps go through as one batch
             s = t_len - first
@@ -399,6 +404,9 @@ class _ModeStep(nn.Module):
         self.encoder, self.core = encoder, core
 
     def forward(self, nodes: Tensor, edges: Tensor, h_nodes: Tensor, h_edges: Tensor, h_globals: Tensor
-                ) -> tuple[Tensor, Tensor, Tensor]:
-        g = self.core(self.encoder(nodes, edges), Graph(h_nodes, h_edges, h_globals))
-        return g.nodes, g.edges, g.globals
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """-> the new hidden graph (nodes, edges, global) and the latent graph g_l1's nodes and edges."""
+        g0 = self.encoder(nodes, edges)
+        h = self.core(g0, Graph(h_nodes, h_edges, h_globals))
+        g1 = self.core.modify(g0, h)
+        return h.nodes, h.edges, h.globals, g1.nodes, g1.edges
