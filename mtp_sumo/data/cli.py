@@ -1,0 +1,69 @@
+"""The ``generate`` verb: ``mtp-sumo generate DATASET.yaml --out DIR [--workers N] [--executor local|ray]
+[--ray-address ADDR] [--limit N] [--quiet]``.
+
+``add_parsers(subparsers)`` registers the verb on ``mtp_sumo.cli``'s parser, which turns a user
+error into one line on stderr and exit status 2, and Ctrl-C into exit status 130 (rerun the same
+command to resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from mtp_sumo.data.config import load_dataset_config
+    from mtp_sumo.data.generate import generate
+    from mtp_sumo.data.store import StoreError
+
+    config = load_dataset_config(args.dataset)
+    if args.ray_address and args.executor != "ray":
+        raise _usage("--ray-address needs --executor ray")
+    try:
+        summary = generate(config, Path(args.out), workers=args.workers, executor=args.executor,
+                           ray_address=args.ray_address, limit=args.limit, progress=not args.quiet)
+    except StoreError as exc:
+        raise _usage(str(exc)) from None
+    except RuntimeError as exc:
+        if "needs Ray" in str(exc):
+            raise _usage(str(exc)) from None
+        raise
+    print(summary.line())
+    print(f"wrote {Path(args.out) / 'manifest.json'}")
+    return 0
+
+
+def _usage(message: str) -> Exception:
+    from mtp_sumo.cli import UsageError
+
+    return UsageError(message)
+
+
+def add_parsers(subparsers) -> None:
+    """Register ``generate`` on an ``argparse`` subparsers object."""
+    gen = subparsers.add_parser("generate", help="generate a trajectory dataset (Parquet shards) from SUMO",
+                                description="Run every episode of a dataset grid in SUMO with the coordinated "
+                                            "drivers and write Parquet shards plus manifest.json. Rerunning "
+                                            "the same command resumes an interrupted run.")
+    gen.add_argument("dataset", help="dataset YAML, e.g. scenarios/datasets/three_agent.yaml")
+    gen.add_argument("--out", required=True, help="output folder (created; resumed if it holds this dataset)")
+    gen.add_argument("--workers", type=_positive, help="worker processes (default: the CPUs available)")
+    gen.add_argument("--executor", choices=["local", "ray"], default="local",
+                     help="local process pool (default) or Ray actors")
+    gen.add_argument("--ray-address", help="Ray cluster to join, e.g. auto or ray://head:10001 "
+                                           "(default: start a local Ray instance)")
+    gen.add_argument("--limit", type=_positive,
+                     help="generate a reproducible subset of this many episodes (the same ids every time)")
+    gen.add_argument("--quiet", action="store_true", help="no progress bar")
+    gen.set_defaults(func=_cmd_generate)

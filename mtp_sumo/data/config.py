@@ -1,0 +1,231 @@
+"""Typed, validated dataset configuration (``scenarios/datasets/*.yaml``).
+
+A dataset YAML names the grid of the paper's appendix "Data generation": the number of
+agents, the target speeds and the accelerations each agent takes (every combination
+over agents), and the per-episode draws and limits of the simulation. It is parsed into
+a frozen pydantic model; every problem becomes one :class:`~mtp_sumo.config.ConfigError`
+naming the field. Units are in the field names (``_m`` metres, ``_s`` seconds, ``_mps``
+m/s, ``_mps2`` m/s^2).
+
+A list-of-values field (``target_speeds_mps``, ``accels_mps2``) takes either a list of
+numbers or ``{start: a, stop: b, num: n}``, which means ``numpy.linspace(a, b, n)``.
+
+``config_hash`` is the SHA-256 of the validated config as canonical JSON: two YAMLs that
+differ only in layout or comments hash alike; any change of a value changes it. Every
+shard and the manifest carry it, so a shard of another config is never mixed in.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import yaml
+from pydantic import Field, ValidationError, field_validator, model_validator
+
+from mtp_sumo.config import ConfigError, Float, Int, NetworkConfig, _format_validation_error, _Frozen, range_field
+
+
+def _values(value: Any) -> tuple[float, ...]:
+    """A list of numbers, or {start, stop, num} -> numpy.linspace(start, stop, num)."""
+    if isinstance(value, dict):
+        if set(value) != {"start", "stop", "num"}:
+            raise ValueError("expected a list of numbers or {start, stop, num}")
+        start, stop, num = value["start"], value["stop"], value["num"]
+        for v in (start, stop):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError("start and stop must be numbers")
+        if isinstance(num, bool) or not isinstance(num, int) or num < 1:
+            raise ValueError("num must be a positive integer")
+        return tuple(float(v) for v in np.linspace(float(start), float(stop), num))
+    if isinstance(value, (list, tuple)) and value and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        return tuple(float(v) for v in value)
+    raise ValueError("expected a non-empty list of numbers or {start, stop, num}")
+
+
+def _bounded_values(lo: float, hi: float):
+    def check(value: Any) -> tuple[float, ...]:
+        values = _values(value)
+        for v in values:
+            if not lo <= v <= hi:
+                raise ValueError(f"{v:g} is outside [{lo:g}, {hi:g}]")
+        if len(set(values)) != len(values):
+            raise ValueError("values must be distinct")
+        return values
+
+    return check
+
+
+class DatasetConfig(_Frozen):
+    """One dataset: the grid (configurations x target speeds x accelerations) and how an episode runs.
+
+    Attributes:
+        name: a label (written into the manifest).
+        network: the net and junction; ``net_file: null`` is the bundled cross.
+        arm_length_m: with the bundled cross only: rebuild it with arms of this length (m) instead of
+            100 m. The junction (shape, lanes, internal lanes) and the frame are unchanged; agents that
+            finish early then drive on along their exit arm instead of reaching its end while a slow
+            agent is still crossing (see :mod:`mtp_sumo.data.episode`). ``null``: the net as it is.
+        n_agents: 2, 3 or 4 agents; agent 0 always starts on arm 0 (south).
+        seed: dataset seed; episode ``k``'s seed is derived from (seed, k) with numpy's SeedSequence.
+        target_speeds_mps: the values one agent's target speed takes; the grid has every combination
+            over agents (``len ** n_agents``). An agent's target speed is its vType maxSpeed and its
+            departure speed.
+        accels_mps2: likewise for acceleration (vType accel); its deceleration is
+            ``max(accel, decel_floor_mps2)``.
+        decel_floor_mps2: the lowest deceleration (m/s^2), see ``accels_mps2``.
+        start_distance_m: [low, high]: each agent's start (front bumper) distance from the centre is
+            drawn uniformly from it with the episode's seed, so that orders of arrival vary.
+        end_distance_m: an agent has finished once its front bumper is this far past the centre on its
+            exit arm; the episode ends at the first step where every agent has finished.
+        time_limit_s: an episode not finished by then is recorded as failed (``timeout``).
+        step_s: the simulation and recording step (0.1 s = 10 Hz, as in the paper).
+        shard_size: episodes per Parquet shard (see :mod:`mtp_sumo.data.store`).
+        expected_episodes: if given, the grid's size must equal it (guards the paper's totals).
+    """
+
+    name: str = "dataset"
+    network: NetworkConfig = NetworkConfig()
+    arm_length_m: Optional[Float] = Field(None, ge=100.0, le=5000.0)
+    n_agents: Int = Field(ge=2, le=4)
+    seed: Int = Field(0, ge=0, lt=2**31)
+    target_speeds_mps: tuple[float, ...]
+    accels_mps2: tuple[float, ...]
+    decel_floor_mps2: Float = Field(3.0, ge=0.0, le=12.0)
+    start_distance_m: tuple[float, float] = (35.0, 65.0)
+    end_distance_m: Float = Field(30.0, gt=0.0, le=500.0)
+    time_limit_s: Float = Field(60.0, gt=0.0, le=3600.0)
+    step_s: Float = Field(0.1, gt=0.0, le=1.0)
+    shard_size: Int = Field(1000, ge=1, le=1_000_000)
+    expected_episodes: Optional[Int] = Field(None, ge=1)
+
+    _speeds = field_validator("target_speeds_mps", mode="before")(_bounded_values(0.5, 50.0))
+    _accels = field_validator("accels_mps2", mode="before")(_bounded_values(0.1, 10.0))
+    _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> "DatasetConfig":
+        from mtp_sumo.data.grid import grid_size
+
+        if self.arm_length_m is not None and self.network.net_file is not None:
+            raise ValueError("arm_length_m: only for the bundled network (network.net_file: null)")
+        if self.expected_episodes is not None:
+            size = grid_size(self)
+            if size != self.expected_episodes:
+                raise ValueError(f"expected_episodes: the grid has {size} episodes, not {self.expected_episodes}")
+        return self
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    @property
+    def config_hash(self) -> str:
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+    def decel_of(self, accel_mps2: float) -> float:
+        return max(float(accel_mps2), float(self.decel_floor_mps2))
+
+
+def parse_dataset(data: Any, base_dir: Path | None = None) -> DatasetConfig:
+    """Validate a dataset mapping; a relative network path resolves against ``base_dir``."""
+    if not isinstance(data, dict):
+        raise ConfigError("", "a dataset config must be a YAML mapping")
+    try:
+        config = DatasetConfig.model_validate(data)
+    except ValidationError as err:
+        raise _format_validation_error(err) from None
+    net = config.network.net_file
+    if net is not None and not net.is_absolute() and base_dir is not None:
+        config = config.model_copy(update={"network": config.network.model_copy(
+            update={"net_file": (base_dir / net).resolve()})})
+    return config
+
+
+def load_dataset_config(path: Path | str) -> DatasetConfig:
+    """Read and validate a dataset YAML, including that its network, starts and ends fit the junction."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("", f"dataset config not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark else ""
+        raise ConfigError("", f"{path.name} is not valid YAML{where}") from None
+    config = parse_dataset(data, base_dir=path.parent)
+    check_geometry(config)
+    return config
+
+
+def long_arm_net(arm_length_m: float) -> Path:
+    """The bundled cross rebuilt with arms of ``arm_length_m`` (cached, byte-identical when rebuilt)."""
+    import re
+    import tempfile
+
+    from mtp_sumo.network.build import DEFAULT_SOURCES, NETWORKS_DIR, build_network
+
+    sources = {ext: (NETWORKS_DIR / f"{DEFAULT_SOURCES}.{ext}.xml").read_text() for ext in ("nod", "edg", "con")}
+
+    def scale(m: re.Match) -> str:
+        x, y = float(m.group(2)), float(m.group(3))
+        norm = max(abs(x), abs(y))
+        if norm > 0:
+            x, y = x / norm * arm_length_m, y / norm * arm_length_m
+        return f'{m.group(1)}x="{x:.1f}" y="{y:.1f}"'
+
+    sources["nod"] = re.sub(r'(<node id="[^"]+" )x="([-0-9.]+)" y="([-0-9.]+)"', scale, sources["nod"])
+    digest = hashlib.sha256("\0".join(sources[e] for e in ("nod", "edg", "con")).encode()).hexdigest()[:16]
+    cache = Path(tempfile.gettempdir()) / "mtp_sumo_cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    out = cache / f"{DEFAULT_SOURCES}_arms{arm_length_m:g}.{digest}.net.xml"
+    if not out.is_file():
+        with tempfile.TemporaryDirectory(dir=cache) as tmp:
+            for ext, text in sources.items():
+                (Path(tmp) / f"{DEFAULT_SOURCES}.{ext}.xml").write_text(text)
+            built = build_network(Path(tmp), DEFAULT_SOURCES, Path(tmp) / out.name)
+            os.replace(built, out)
+    return out
+
+
+def dataset_intersection(config: DatasetConfig):
+    """The :class:`~mtp_sumo.network.Intersection` a dataset's episodes run on."""
+    from mtp_sumo.network import resolve_intersection
+
+    if config.arm_length_m is not None:
+        return resolve_intersection(long_arm_net(config.arm_length_m), config.network.junction)
+    return resolve_intersection(config.network.net_file, config.network.junction)
+
+
+def check_geometry(config: DatasetConfig) -> None:
+    """Raise ConfigError unless every movement of the grid fits the start and end distances."""
+    from mtp_sumo.data.grid import configurations
+    from mtp_sumo.network import GeometryError, NetworkError
+
+    net = config.network.net_file
+    if net is not None and not Path(net).is_file():
+        raise ConfigError("network.net_file", f"file not found: {net}")
+    try:
+        intersection = dataset_intersection(config)
+    except GeometryError as exc:
+        field = "network.junction" if "junction" in str(exc) else "network.net_file"
+        raise ConfigError(field, str(exc)) from None
+    except NetworkError as exc:
+        raise ConfigError("network.net_file", str(exc)) from None
+    keys = {(o, d) for origins, dests in configurations(config.n_agents) for o, d in zip(origins, dests)}
+    for o, d in sorted(keys):
+        if (o, d) not in intersection.movements:
+            raise ConfigError("network", f"junction {config.network.junction} has no movement from arm {o} to {d}")
+        movement = intersection.movements[(o, d)]
+        try:
+            movement.s_at_distance_before_centre(config.start_distance_m[1])
+        except GeometryError as exc:
+            raise ConfigError("start_distance_m", str(exc)) from None
+        try:
+            movement.s_at_distance_after_centre(config.end_distance_m)
+        except GeometryError as exc:
+            raise ConfigError("end_distance_m", str(exc)) from None

@@ -1,0 +1,261 @@
+"""One dataset episode in a :class:`~mtp_sumo.sim.session.SumoSession`: run, record, check, label.
+
+    reset SUMO (restore the empty t = 0 snapshot, :class:`SnapshotSession`) -> insert every agent
+    at its start, at its target speed -> every step: SUMO step -> states -> record (x, y, heading,
+    speed) -> collisions (SUMO's junction checks and the project's own boxes) -> finished?
+    -> coordinated yielding commands (until every agent is past its stop line: from then on the
+       drivers would release everyone anyway, so they are no longer asked)
+
+The episode ends at the first step at which every agent's front bumper is ``end_distance_m``
+past the centre on its exit arm (status ``ok``), at the first collision (``collision``; the
+episode is pruned, its rows are not kept), or at ``time_limit_s`` (``timeout``).
+
+Agents that finish early drive on along their exit arm. The dataset YAMLs run on the bundled
+cross rebuilt with 500 m arms (``arm_length_m``), so that they do not reach the end of the net
+while a slow agent is still crossing. As a fallback, so that no agent ever leaves the network
+(SUMO removes a vehicle at the end of its route, which would leave a hole in the recording),
+every agent has a stop placed 1 m before the end of its exit lane, where it would brake and wait.
+
+Recording: one sample per agent per step, the state after each SUMO step (the first at
+``t = step_s``), positions the footprint centre (m), heading counterclockwise from +x (rad),
+speed (m/s). Label: the winding number of every unordered pair over the whole recorded
+episode (:func:`mtp_sumo.topology.pairwise_winding_numbers`, clockwise positive) and the mode
+``(S, D, W)`` (:func:`mtp_sumo.topology.episode_mode`).
+
+Layering note: :class:`SnapshotSession` talks to libsumo through ``SumoSession.sumo`` (it imports
+only ``traci.constants``); it belongs in :mod:`mtp_sumo.sim.session` once that module takes it.
+
+The coordinated drivers do not use the gap-acceptance, reaction and ignore parameters of
+:class:`~mtp_sumo.trial.DriverParams`; they are set to neutral values (gap 0 s, ignore 0,
+reaction 1 s, which the session maps to SUMO's ``tau`` = 1 s, the bundled vType's own).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import traci.constants as tc
+
+from mtp_sumo.collisions import colliding_pairs
+from mtp_sumo.data.config import DatasetConfig
+from mtp_sumo.data.grid import EpisodeSpec
+from mtp_sumo.network import Intersection
+from mtp_sumo.sim.drivers import make_drivers
+from mtp_sumo.sim.session import SumoError, SumoSession
+from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
+from mtp_sumo.trial import DriverParams, VehicleSpec
+
+#: neutral values of the parameters the coordinated drivers do not use
+NEUTRAL_GAP_ACCEPTANCE_S = 0.0
+NEUTRAL_REACTION_TIME_S = 1.0
+NEUTRAL_IGNORE_PROB = 0.0
+#: the stop that keeps a finished agent in the network sits this far before its exit lane's end (m)
+PARKING_MARGIN_M = 1.0
+
+STATUS_OK = "ok"
+STATUS_COLLISION = "collision"
+STATUS_TIMEOUT = "timeout"
+
+
+class InjectedFailure(RuntimeError):
+    """Raised by the test hook (``inject_failures``) to exercise the retry path."""
+
+
+@dataclass
+class EpisodeResult:
+    """What one episode produced. ``traj``: (n_agents, T, 4) [x_m, y_m, heading_rad, speed_mps]."""
+
+    spec: EpisodeSpec
+    status: str
+    reason: str = ""
+    traj: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 4)))
+    time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    windings: tuple[float, ...] = ()
+    winding_signs: tuple[int, ...] = ()
+    mode_key: str = ""
+
+
+def agent_id(i: int) -> str:
+    return f"a{i}"
+
+
+def vehicle_specs(spec: EpisodeSpec, intersection: Intersection) -> list[VehicleSpec]:
+    out = []
+    for i in range(spec.n_agents):
+        movement = intersection.movements[(spec.origins[i], spec.destinations[i])]
+        params = DriverParams(
+            profile="grid", target_speed_mps=spec.target_speeds_mps[i], accel_mps2=spec.accels_mps2[i],
+            decel_mps2=spec.decels_mps2[i], gap_acceptance_s=NEUTRAL_GAP_ACCEPTANCE_S,
+            reaction_time_s=NEUTRAL_REACTION_TIME_S, ignore_conflict_prob=NEUTRAL_IGNORE_PROB)
+        out.append(VehicleSpec(
+            vehicle_id=agent_id(i), is_ego=False, movement=movement.key, params=params,
+            start_s=movement.s_at_distance_before_centre(spec.start_distances_m[i]),
+            start_distance_m=spec.start_distances_m[i], depart_time_s=0.0))
+    return out
+
+
+class SnapshotSession(SumoSession):
+    """A :class:`SumoSession` whose ``reset`` restores a snapshot of the empty network at t = 0.
+
+    ``simulation.loadState`` of that snapshot takes about 0.6 ms where ``simulation.load`` takes
+    about 4 ms (most of a bare episode). The snapshot is taken once per SUMO instance, right after
+    a full reset with the fixed seed ``snapshot_seed``, with SUMO's random-number state saved in it
+    (``--save-state.rng``); every episode starts from that same state, so what an episode does
+    never depends on the episodes the instance ran before it (tests/test_generate.py checks that
+    episodes come out identical in any order and as with a full reload). The per-episode seed is
+    not given to SUMO: the bundled vType has ``sigma=0`` and ``speedDev=0``, so SUMO draws nothing
+    that changes a trajectory; the episode's randomness (start distances) is drawn in Python.
+    """
+
+    def __init__(self, *args, snapshot_seed: int = 0, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.snapshot_seed = int(snapshot_seed)
+        self._snapshot: str | None = None
+
+    def _args(self, seed: int) -> list[str]:
+        return [*super()._args(seed), "--save-state.rng", "true"]
+
+    def reset(self, seed: int) -> None:
+        if self.gui:
+            super().reset(seed)
+            return
+        if not self._running or self._snapshot is None:
+            super().reset(self.snapshot_seed)
+            self._snapshot = str(self._tmp / "t0.state.xml")
+            self.sumo.simulation.saveState(self._snapshot)
+        try:
+            # subscriptions of vehicles that loadState removes would go stale (a new vehicle of the
+            # same id then reads frozen values): drop them first
+            vids = self.sumo.vehicle.getIDList()
+            for vid in vids:
+                self.sumo.vehicle.unsubscribe(vid)
+                self.sumo.vehicle.remove(vid)
+            if vids:
+                self.sumo.simulationStep()
+            self.sumo.simulation.loadState(self._snapshot)
+            # loadState drops subscriptions: SumoSession.step reads departures from this one
+            self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
+        except self.errors as exc:
+            self.abandon()
+            raise SumoError(str(exc)) from exc
+        # the bookkeeping SumoSession.reset clears (vehicles and their vTypes went with the state)
+        self._specs.clear()
+        self._length.clear()
+        self._controlled_by.clear()
+        self._speed_cmd.clear()
+        self.time_s = 0.0
+
+    def abandon(self) -> None:
+        super().abandon()
+        self._snapshot = None
+
+
+class EpisodeRunner:
+    """Runs episodes of one dataset config in one session (one per worker process)."""
+
+    def __init__(self, config: DatasetConfig, session: SumoSession):
+        self.config = config
+        self.session = session
+        self.intersection = session.intersection
+        self._end_s: dict[tuple[int, int], float] = {}
+        self._park: dict[tuple[int, int], tuple[str, float]] = {}
+        for key, movement in self.intersection.movements.items():
+            self._end_s[key] = movement.s_at_distance_after_centre(config.end_distance_m)
+            exit_length = movement.length_m - movement.lane_offsets_m[movement.lanes[-1]]
+            self._park[key] = (movement.edges[1], max(0.0, exit_length - PARKING_MARGIN_M))
+
+    def close(self) -> None:
+        self.session.close()
+
+    def run(self, spec: EpisodeSpec) -> EpisodeResult:
+        config, session = self.config, self.session
+        step_s = config.step_s
+        n = spec.n_agents
+        vehicles = vehicle_specs(spec, self.intersection)
+        ids = [v.vehicle_id for v in vehicles]
+        end_s = [self._end_s[v.movement] for v in vehicles]
+        # past this arc length (front bumper) an agent is inside or beyond the junction: the drivers
+        # never make it yield again, so once every agent is past it the drivers are not asked any more
+        free_s = [self.intersection.movements[v.movement].stop_line_s for v in vehicles]
+        all_free = False
+        params = {v.vehicle_id: v.params for v in vehicles}
+
+        session.reset(spec.seed)
+        for v in vehicles:
+            session.add_vehicle(v)
+            edge, pos = self._park[v.movement]
+            session.sumo.vehicle.setStop(v.vehicle_id, edge, pos=pos, laneIndex=0, duration=1e6)
+        drivers = make_drivers("coordinated", self.intersection, params, step_s, spec.seed)
+
+        n_steps = int(round(config.time_limit_s / step_s))
+        samples: list[tuple[float, ...]] = []  # per step: x, y, heading, speed of agent 0, then agent 1, ...
+        times: list[float] = []
+        commands = drivers.commands
+        set_speed = session.set_speed
+        agents = list(zip(ids, end_s, free_s))
+        for _ in range(n_steps):
+            session.step()
+            t = session.time_s
+            states = session.states()
+            if len(states) != n:
+                missing = [vid for vid in ids if vid not in states]
+                raise RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
+            times.append(t)
+            done = free = True
+            sample: list[float] = []
+            for vid, s_end, s_free in agents:
+                st = states[vid]
+                sample += (st.x_m, st.y_m, st.heading_rad, st.speed_mps)
+                if st.s_m < s_end:
+                    done = False
+                if st.s_m <= s_free:
+                    free = False
+            samples.append(sample)
+            hits = session.collisions()
+            if hits:
+                c = hits[0]
+                return EpisodeResult(spec, STATUS_COLLISION, f"sumo {c.kind} collision {c.collider}-{c.victim} "
+                                                             f"at t={t:.1f} s")
+            pairs = colliding_pairs(states)
+            if pairs:
+                a, b = pairs[0]
+                return EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
+            if done:
+                traj = np.asarray(samples, dtype=float).reshape(len(samples), n, 4).transpose(1, 0, 2)
+                return self._label(spec, traj, np.asarray(times))
+            if all_free:
+                continue
+            for vid, speed in commands(states, t).items():
+                set_speed(vid, speed)
+            all_free = free
+        late = [vid for vid, s_end in zip(ids, end_s) if states[vid].s_m < s_end]
+        return EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not {config.end_distance_m:g} m "
+                                                   f"past the centre after {config.time_limit_s:g} s")
+
+    def _label(self, spec: EpisodeSpec, traj: np.ndarray, times: np.ndarray) -> EpisodeResult:
+        lam = pairwise_winding_numbers(traj[:, :, :2])
+        mode = episode_mode(traj[:, :, :2], spec.origins, spec.destinations)
+        pairs = unordered_pairs(spec.n_agents)
+        return EpisodeResult(spec, STATUS_OK, traj=np.ascontiguousarray(traj), time_s=times.copy(),
+                             windings=tuple(float(lam[i, j]) for i, j in pairs), winding_signs=mode.windings,
+                             mode_key=mode_to_key(mode))
+
+
+def run_with_retry(runner: EpisodeRunner, spec: EpisodeSpec, inject_failures: int = 0,
+                   attempts: int = 2) -> EpisodeResult:
+    """Run an episode; on an exception drop the SUMO instance and try once more, then record the failure.
+
+    ``inject_failures``: the first that many attempts raise :class:`InjectedFailure` (tests).
+    Outcomes (ok / collision / timeout) are deterministic, so only exceptions are retried.
+    """
+    reason = ""
+    for attempt in range(attempts):
+        try:
+            if attempt < inject_failures:
+                raise InjectedFailure(f"injected failure (attempt {attempt + 1})")
+            return runner.run(spec)
+        except Exception as exc:  # noqa: BLE001 - any failure of one episode must not stop the run
+            runner.session.abandon()
+            reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    return EpisodeResult(spec, "failed", f"failed after {attempts} attempts: {reason}")

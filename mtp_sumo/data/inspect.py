@@ -1,0 +1,67 @@
+"""``mtp-sumo dataset info``: what a dataset holds (counts, modes, speeds)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from mtp_sumo.data.store import open_dataset
+
+
+def dataset_info(root: Path, top_modes: int = 10) -> dict:
+    """Counts, the mode distribution and speed statistics of a dataset folder."""
+    ds = open_dataset(root, verify=False)
+    m = ds.manifest
+    episodes = ds.episodes_table()
+    modes = Counter(episodes["mode_key"])
+    n_pairs = ds.n_agents * (ds.n_agents - 1) // 2
+    signs = np.array([list(s) for s in episodes["winding_signs"]], dtype=float).reshape(-1, n_pairs)
+    speeds = ds.read(columns=["speed_mps"])["speed_mps"].to_numpy(float)
+    steps = ds.read(columns=["episode_id", "agent", "step"])
+    per_episode_steps = steps[steps["agent"] == 0].groupby("episode_id")["step"].max().to_numpy() + 1
+    target = np.array([v for row in episodes["target_speeds_mps"] for v in row], dtype=float)
+    failed = m.get("failed", {})
+    return {
+        "root": str(Path(root)),
+        "name": m["config"]["name"],
+        "n_agents": ds.n_agents,
+        "episodes": int(m["episodes"]),
+        "pruned_collisions": int(m["pruned_collisions"]),
+        "failed": int(failed["count"]) if isinstance(failed, dict) else int(failed),
+        "shards": len(m["shards"]),
+        "distinct_modes": len(modes),
+        "top_modes": [{"mode": k, "episodes": v, "share": v / max(1, len(episodes))}
+                      for k, v in modes.most_common(top_modes)],
+        "positive_winding_share_per_pair": (signs > 0).mean(axis=0).round(4).tolist() if len(signs) else [],
+        "speed_mps": _stats(speeds),
+        "target_speed_mps": _stats(target),
+        "episode_duration_s": _stats(per_episode_steps * float(m["config"]["step_s"])),
+    }
+
+
+def _stats(values: np.ndarray) -> dict:
+    if len(values) == 0:
+        return {}
+    p5, p50, p95 = np.percentile(values, [5, 50, 95])
+    return {"mean": round(float(values.mean()), 3), "std": round(float(values.std()), 3),
+            "min": round(float(values.min()), 3), "p5": round(float(p5), 3), "p50": round(float(p50), 3),
+            "p95": round(float(p95), 3), "max": round(float(values.max()), 3)}
+
+
+def format_info(info: dict) -> str:
+    lines = [f"{info['root']}: {info['name']}, {info['n_agents']} agents",
+             f"  episodes {info['episodes']}, pruned (collisions) {info['pruned_collisions']}, "
+             f"failed {info['failed']}, shards {info['shards']}",
+             f"  distinct modes {info['distinct_modes']}; most common:"]
+    for row in info["top_modes"]:
+        lines.append(f"    {row['mode']:32s} {row['episodes']:8d}  {100 * row['share']:5.1f}%")
+    lines.append(f"  share of positive windings per pair: {info['positive_winding_share_per_pair']}")
+    for key, label in [("speed_mps", "speed (m/s)"), ("target_speed_mps", "target speed (m/s)"),
+                       ("episode_duration_s", "episode duration (s)")]:
+        s = info[key]
+        if s:
+            lines.append(f"  {label:22s} mean {s['mean']:.2f} ± {s['std']:.2f}, p5 {s['p5']:.2f}, "
+                         f"median {s['p50']:.2f}, p95 {s['p95']:.2f}, max {s['max']:.2f}")
+    return "\n".join(lines)

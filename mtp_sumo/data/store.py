@@ -1,0 +1,500 @@
+"""The dataset on disk: Parquet shards and a manifest, written atomically, verified on read.
+
+Layout of a dataset folder ``DIR``::
+
+    DIR/manifest.json                 written last, when every shard is complete
+    DIR/shards/shard-00000.parquet    episodes 0 .. shard_size-1 of the sorted selection
+    DIR/shards/shard-00001.parquet    ...
+
+Shard ``k`` holds the ``k``-th block of ``shard_size`` ids of the run's sorted episode ids (the
+whole grid, or the ``--limit`` subset), so which episode lands in which shard depends on the
+config and the limit only, never on the workers. (Blocks are taken over the *selected* ids, not
+over grid indices: with ``--limit 60000`` of 1.3M grid indices, blocks of grid indices would give
+1,296 shards of about 46 episodes each.)
+
+Rows: one per agent per step of every kept episode, sorted by (episode_id, agent, step):
+
+==================  ==============  =====================================================
+column              type            meaning
+==================  ==============  =====================================================
+episode_id          int64           grid index (:mod:`mtp_sumo.data.grid`)
+agent               int8            0 .. n_agents-1 (agent 0 starts on arm 0, south)
+step                int16           0 .. T-1 (10 Hz; step 0 is the state after the first SUMO step)
+time_s              float32         simulation time of the sample (s), ``(step + 1) * step_s``
+x_m, y_m            float32         footprint centre (m), SUMO's frame, junction centre at (0, 0)
+heading_rad         float32         counterclockwise from +x (east), in [-pi, pi)
+speed_mps           float32         m/s
+n_agents            int8            agents in the episode
+configuration       int32           configuration index (:func:`grid.configurations`)
+seed                int64           the episode's seed
+origin              int8            this agent's origin arm (0 south, 1 east, 2 north, 3 west)
+destination         int8            this agent's destination arm
+target_speed_mps    float32         this agent's target speed (vType maxSpeed, departure speed)
+accel_mps2          float32         this agent's acceleration
+decel_mps2          float32         this agent's deceleration
+start_distance_m    float32         this agent's start (front bumper) distance from the centre
+mode_key            string          :func:`mtp_sumo.topology.mode_to_key`, e.g. ``S=0,1,2;D=2,3,0;W=+-+``
+windings            list<float32>   winding number per unordered pair, ``unordered_pairs(n)`` order
+winding_signs       list<int8>      +1 / -1 per pair, same order (``topology.winding_sign``)
+collided            bool            always false (episodes with a collision are not kept)
+==================  ==============  =====================================================
+
+Pruned (collision) and failed (exception after a retry, or timeout) episodes have no rows; they
+are listed in the shard's own Parquet key-value metadata under ``mtp_sumo`` (JSON), which is
+written in the same file as the rows, so the counts survive a resume with no second file to
+keep in step::
+
+    {"schema_version": 1, "config_hash": "...", "limit": null, "shard": 3,
+     "episode_ids": [...], "kept": 998, "rows": 734112,
+     "pruned": [{"episode_id": 3012, "reason": "..."}], "failed": [{"episode_id": ..., "reason": ...}],
+     "mode_counts": {"S=0,1,2;D=1,2,3;W=+-+": 17, ...}}
+
+Every Parquet page carries a CRC (``write_page_checksum``) and is verified when read; the
+manifest keeps each shard's SHA-256. A shard whose footer or pages do not read, whose bytes do
+not match the manifest, or whose metadata names another config is a :class:`StoreError` naming
+the file, never read silently.
+
+``manifest.json``: ``schema_version``, ``config_hash``, ``config``, ``limit``, ``grid_size``,
+``selected``, ``shard_size``, ``episodes`` (kept), ``pruned_collisions``, ``timeouts``,
+``failed`` (``{"count", "episodes": [{"episode_id", "reason"}]}``, timeouts included), ``mode_counts``
+and ``shards`` (``[{"file", "shard", "first_episode_id", "last_episode_id", "episodes", "pruned",
+"failed", "rows", "sha256"}]``). It holds no timestamps: the same config gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from mtp_sumo.errors import UserError
+
+SCHEMA_VERSION = 1
+META_KEY = b"mtp_sumo"
+SHARDS_DIR = "shards"
+MANIFEST = "manifest.json"
+SHARD_RE = re.compile(r"^shard-(\d{5})\.parquet$")
+#: rows per Parquet row group: small enough that reading one episode skips most of a shard
+ROW_GROUP_ROWS = 65536
+TRAJECTORY_COLUMNS = ["x_m", "y_m", "heading_rad", "speed_mps"]
+
+SCHEMA = pa.schema([
+    ("episode_id", pa.int64()), ("agent", pa.int8()), ("step", pa.int16()), ("time_s", pa.float32()),
+    ("x_m", pa.float32()), ("y_m", pa.float32()), ("heading_rad", pa.float32()), ("speed_mps", pa.float32()),
+    ("n_agents", pa.int8()), ("configuration", pa.int32()), ("seed", pa.int64()), ("origin", pa.int8()),
+    ("destination", pa.int8()), ("target_speed_mps", pa.float32()), ("accel_mps2", pa.float32()),
+    ("decel_mps2", pa.float32()), ("start_distance_m", pa.float32()), ("mode_key", pa.string()),
+    ("windings", pa.list_(pa.float32())), ("winding_signs", pa.list_(pa.int8())), ("collided", pa.bool_()),
+])
+
+
+class StoreError(UserError, ValueError):
+    """A dataset folder or shard that cannot be trusted; the message is one line naming the file."""
+
+
+def shard_name(k: int) -> str:
+    return f"shard-{k:05d}.parquet"
+
+
+def shard_path(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / SHARDS_DIR / shard_name(k)
+
+
+def atomic_write(path: Path, write) -> None:
+    """``write(tmp_path)`` then rename onto ``path``: readers see the old file or the whole new one.
+
+    The temporary file is a hidden ``.NAME.*.tmp`` beside ``path``; a killed run may leave one,
+    which :func:`remove_stale_temporaries` deletes and nothing reads.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def remove_stale_temporaries(folder: Path) -> int:
+    n = 0
+    if Path(folder).is_dir():
+        for p in Path(folder).iterdir():
+            if p.name.startswith(".") and p.name.endswith(".tmp"):
+                p.unlink(missing_ok=True)
+                n += 1
+    return n
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- building rows
+def episode_rows(results: Sequence) -> pa.Table:
+    """The rows of kept episodes (``EpisodeResult`` with status ok), in the given order."""
+    from mtp_sumo.topology import unordered_pairs
+
+    if not results:
+        return SCHEMA.empty_table()
+    cols: dict[str, list[np.ndarray]] = {
+        name: [] for name in SCHEMA.names if name not in ("windings", "winding_signs", "mode_key")}
+    wind_vals, sign_vals, n_pairs_per_row, mode_keys, mode_rows = [], [], [], [], []
+    for r in results:
+        s = r.spec
+        n, T = r.traj.shape[0], r.traj.shape[1]
+        rows = n * T
+        cols["episode_id"].append(np.full(rows, s.episode_id, np.int64))
+        cols["agent"].append(np.repeat(np.arange(n, dtype=np.int8), T))
+        cols["step"].append(np.tile(np.arange(T, dtype=np.int16), n))
+        cols["time_s"].append(np.tile(r.time_s.astype(np.float32), n))
+        for j, name in enumerate(TRAJECTORY_COLUMNS):
+            cols[name].append(r.traj[:, :, j].astype(np.float32).ravel())
+        cols["n_agents"].append(np.full(rows, n, np.int8))
+        cols["configuration"].append(np.full(rows, s.configuration, np.int32))
+        cols["seed"].append(np.full(rows, s.seed, np.int64))
+        for name, values, dtype in (("origin", s.origins, np.int8), ("destination", s.destinations, np.int8),
+                                    ("target_speed_mps", s.target_speeds_mps, np.float32),
+                                    ("accel_mps2", s.accels_mps2, np.float32),
+                                    ("decel_mps2", s.decels_mps2, np.float32),
+                                    ("start_distance_m", s.start_distances_m, np.float32)):
+            cols[name].append(np.repeat(np.asarray(values, dtype=dtype), T))
+        cols["collided"].append(np.zeros(rows, bool))
+        n_pairs = len(unordered_pairs(n))
+        wind_vals.append(np.tile(np.asarray(r.windings, np.float32), rows))
+        sign_vals.append(np.tile(np.asarray(r.winding_signs, np.int8), rows))
+        n_pairs_per_row.append(np.full(rows, n_pairs, np.int32))
+        mode_keys.append(r.mode_key)
+        mode_rows.append(rows)
+    arrays = {name: np.concatenate(v) for name, v in cols.items()}
+    offsets = np.concatenate([[0], np.cumsum(np.concatenate(n_pairs_per_row))]).astype(np.int32)
+    codes = np.repeat(np.arange(len(mode_keys), dtype=np.int32), mode_rows)
+    mode_col = pa.DictionaryArray.from_arrays(pa.array(codes), pa.array(mode_keys, pa.string())).cast(pa.string())
+    columns = []
+    for field in SCHEMA:
+        if field.name == "windings":
+            columns.append(pa.ListArray.from_arrays(pa.array(offsets), pa.array(np.concatenate(wind_vals))))
+        elif field.name == "winding_signs":
+            columns.append(pa.ListArray.from_arrays(pa.array(offsets), pa.array(np.concatenate(sign_vals))))
+        elif field.name == "mode_key":
+            columns.append(mode_col)
+        else:
+            columns.append(pa.array(arrays[field.name], type=field.type))
+    return pa.Table.from_arrays(columns, schema=SCHEMA)
+
+
+# ----------------------------------------------------------------------------- shards
+@dataclass(frozen=True)
+class ShardInfo:
+    """A shard's own metadata (from its Parquet footer)."""
+
+    path: Path
+    shard: int
+    config_hash: str
+    limit: int | None
+    episode_ids: tuple[int, ...]
+    kept: int
+    rows: int
+    pruned: tuple[dict, ...]
+    failed: tuple[dict, ...]
+    mode_counts: dict[str, int]
+    sha256: str = ""
+
+    def entry(self) -> dict:
+        return {"file": f"{SHARDS_DIR}/{self.path.name}", "shard": self.shard,
+                "first_episode_id": self.episode_ids[0] if self.episode_ids else None,
+                "last_episode_id": self.episode_ids[-1] if self.episode_ids else None,
+                "episodes": self.kept, "pruned": len(self.pruned), "failed": len(self.failed),
+                "rows": self.rows, "sha256": self.sha256}
+
+
+def write_shard(path: Path, table: pa.Table, meta: dict) -> str:
+    """Write one shard atomically with its metadata; returns its SHA-256."""
+    meta = {"schema_version": SCHEMA_VERSION, **meta, "rows": table.num_rows}
+    table = table.replace_schema_metadata({META_KEY: json.dumps(meta, sort_keys=True).encode()})
+
+    def write(tmp: str) -> None:
+        pq.write_table(table, tmp, compression="zstd", compression_level=3, row_group_size=ROW_GROUP_ROWS,
+                       write_page_checksum=True, write_statistics=["episode_id"])
+
+    atomic_write(path, write)
+    return sha256_file(path)
+
+
+def _short(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:200] or type(exc).__name__
+
+
+def read_shard_info(path: Path, verify_pages: bool = False) -> ShardInfo:
+    """Read and check a shard's footer (and, with ``verify_pages``, every page's CRC)."""
+    path = Path(path)
+    try:
+        pf = pq.ParquetFile(path, page_checksum_verification=verify_pages)
+        raw = (pf.schema_arrow.metadata or {}).get(META_KEY)
+        if verify_pages:
+            for i in range(pf.num_row_groups):
+                pf.read_row_group(i)
+        num_rows = pf.metadata.num_rows
+    except (OSError, pa.ArrowException) as exc:
+        raise StoreError(f"{path}: corrupt shard, not readable as Parquet ({_short(exc)})") from None
+    if raw is None:
+        raise StoreError(f"{path}: not an mtp-sumo shard (no {META_KEY.decode()} metadata)")
+    try:
+        meta = json.loads(raw)
+    except ValueError:
+        raise StoreError(f"{path}: corrupt shard metadata (not JSON)") from None
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise StoreError(f"{path}: schema version {meta.get('schema_version')} is not {SCHEMA_VERSION}")
+    if pf.schema_arrow.remove_metadata() != SCHEMA:
+        raise StoreError(f"{path}: columns differ from the mtp-sumo schema version {SCHEMA_VERSION}")
+    if meta.get("rows") != num_rows:
+        raise StoreError(f"{path}: holds {num_rows} rows, its metadata says {meta.get('rows')}")
+    return ShardInfo(path=path, shard=int(meta["shard"]), config_hash=str(meta["config_hash"]),
+                     limit=meta.get("limit"), episode_ids=tuple(int(i) for i in meta["episode_ids"]),
+                     kept=int(meta["kept"]), rows=num_rows, pruned=tuple(meta["pruned"]),
+                     failed=tuple(meta["failed"]), mode_counts=dict(meta["mode_counts"]))
+
+
+def check_shard_belongs(info: ShardInfo, config_hash: str, limit: int | None, shard: int,
+                        episode_ids: Iterable[int]) -> None:
+    """Raise StoreError unless the shard is block ``shard`` of this config and limit."""
+    name = info.path
+    if info.config_hash != config_hash:
+        raise StoreError(f"{name}: belongs to another dataset (config hash {info.config_hash[:12]}, "
+                         f"this config {config_hash[:12]}); use another --out or delete the folder")
+    if info.limit != limit:
+        raise StoreError(f"{name}: was generated with --limit {info.limit}, this run has --limit {limit}; "
+                         "use the same --limit or another --out")
+    if info.shard != shard or list(info.episode_ids) != [int(i) for i in episode_ids]:
+        raise StoreError(f"{name}: holds other episodes than shard {shard} of this config")
+    if info.kept + len(info.pruned) + len(info.failed) != len(info.episode_ids):
+        raise StoreError(f"{name}: kept, pruned and failed do not add up to its episodes")
+
+
+# ----------------------------------------------------------------------------- manifest
+def build_manifest(config, limit: int | None, grid_size: int, selected: int, shards: list[ShardInfo]) -> dict:
+    shards = sorted(shards, key=lambda s: s.shard)
+    failed = [f for s in shards for f in s.failed]
+    modes: dict[str, int] = {}
+    for s in shards:
+        for key, count in s.mode_counts.items():
+            modes[key] = modes.get(key, 0) + int(count)
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "config_hash": config.config_hash,
+        "config": config.model_dump(mode="json"),
+        "limit": limit,
+        "grid_size": grid_size,
+        "selected": selected,
+        "shard_size": config.shard_size,
+        "episodes": sum(s.kept for s in shards),
+        "pruned_collisions": sum(len(s.pruned) for s in shards),
+        "timeouts": sum(1 for f in failed if f["reason"].startswith("timeout")),
+        "failed": {"count": len(failed), "episodes": failed},
+        "rows": sum(s.rows for s in shards),
+        "mode_counts": dict(sorted(modes.items())),
+        "shards": [s.entry() for s in shards],
+    }
+
+
+def write_manifest(out_dir: Path, manifest: dict) -> None:
+    text = json.dumps(manifest, indent=1, sort_keys=False) + "\n"
+    atomic_write(Path(out_dir) / MANIFEST, lambda p: Path(p).write_text(text))
+
+
+# ----------------------------------------------------------------------------- reader
+class Dataset:
+    """A verified dataset folder. Use :func:`open_dataset`."""
+
+    def __init__(self, root: Path, manifest: dict):
+        self.root = Path(root)
+        self.manifest = manifest
+        self.n_agents = int(manifest["config"]["n_agents"])
+        self._shards = manifest["shards"]
+        self._first = np.array([s["first_episode_id"] if s["first_episode_id"] is not None else -1
+                                for s in self._shards], dtype=np.int64)
+        self._episodes: pd.DataFrame | None = None
+
+    def __repr__(self) -> str:
+        m = self.manifest
+        return (f"Dataset({self.root}, {m['config']['name']}, {m['episodes']} episodes, "
+                f"{len(self._shards)} shards)")
+
+    def _path(self, entry: dict) -> Path:
+        return self.root / entry["file"]
+
+    def _read(self, entry: dict, columns=None, filters=None) -> pa.Table:
+        path = self._path(entry)
+        try:
+            return pq.read_table(path, columns=columns, filters=filters, page_checksum_verification=True)
+        except (OSError, pa.ArrowException) as exc:
+            raise StoreError(f"{path}: corrupt shard, not readable ({_short(exc)})") from None
+
+    def read(self, columns: list[str] | None = None, episode_ids: Iterable[int] | None = None) -> pd.DataFrame:
+        """Rows (one per agent per step) as a DataFrame; all columns unless ``columns``."""
+        if columns is not None:
+            unknown = [c for c in columns if c not in SCHEMA.names]
+            if unknown:
+                raise KeyError(f"unknown columns {unknown}; known: {SCHEMA.names}")
+        entries = self._shards
+        filters = None
+        if episode_ids is not None:
+            ids = np.unique(np.asarray(list(episode_ids), dtype=np.int64))
+            entries = [self._shards[k] for k in sorted({self._shard_of(i) for i in ids} - {None})]
+            filters = [("episode_id", "in", ids.tolist())]
+        cols = columns
+        if cols is not None and filters is not None and "episode_id" not in cols:
+            cols = ["episode_id", *cols]
+        tables = [self._read(e, cols, filters) for e in entries]
+        if not tables:
+            return SCHEMA.empty_table().select(columns or SCHEMA.names).to_pandas()
+        frame = pa.concat_tables(tables).to_pandas()
+        return frame[columns] if columns is not None else frame
+
+    def _shard_of(self, episode_id: int) -> int | None:
+        k = int(np.searchsorted(self._first, episode_id, side="right")) - 1
+        if k < 0:
+            return None
+        last = self._shards[k]["last_episode_id"]
+        return k if last is not None and episode_id <= last else None
+
+    def episodes_table(self) -> pd.DataFrame:
+        """One row per kept episode: episode_id, configuration, seed, origins, destinations, mode_key,
+        windings, winding_signs, and per-agent target_speeds_mps, accels_mps2,
+        start_distances_m (tuples in agent order)."""
+        if self._episodes is None:
+            cols = ["episode_id", "agent", "configuration", "seed", "origin", "destination", "mode_key",
+                    "windings", "winding_signs", "target_speed_mps", "accel_mps2", "start_distance_m"]
+            tables = [self._read(e, cols, filters=[("step", "=", 0)]) for e in self._shards]
+            t = pa.concat_tables(tables) if tables else SCHEMA.empty_table().select(cols)
+            n = self.n_agents
+            # shards are sorted by (episode_id, agent, step): step-0 rows come n per episode, agent order
+            eid = t.column("episode_id").to_numpy().reshape(-1, n)
+            agent = t.column("agent").to_numpy().reshape(-1, n)
+            if len(eid) and (np.any(eid != eid[:, :1]) or np.any(agent != np.arange(n))):
+                raise StoreError(f"{self.root}: rows are not sorted by episode and agent")
+
+            def per_agent(name, kind):
+                values = t.column(name).to_numpy().astype(kind)
+                if kind is np.float64:  # float32 in the file: 2.8 rather than 2.799999952316284
+                    values = np.round(values, 5)
+                return [tuple(row) for row in values.reshape(-1, n).tolist()]
+
+            first = slice(None, None, n)
+            self._episodes = pd.DataFrame({
+                "episode_id": eid[:, 0].astype(np.int64),
+                "configuration": t.column("configuration").to_numpy()[first].astype(np.int64),
+                "seed": t.column("seed").to_numpy()[first].astype(np.int64),
+                "origins": per_agent("origin", np.int64),
+                "destinations": per_agent("destination", np.int64),
+                "mode_key": t.column("mode_key").to_numpy(zero_copy_only=False)[first].astype(str),
+                "windings": [tuple(w) for w in t.column("windings").to_pylist()[first]],
+                "winding_signs": [tuple(w) for w in t.column("winding_signs").to_pylist()[first]],
+                "target_speeds_mps": per_agent("target_speed_mps", np.float64),
+                "accels_mps2": per_agent("accel_mps2", np.float64),
+                "start_distances_m": per_agent("start_distance_m", np.float64),
+            })
+        return self._episodes
+
+    def trajectories(self, episode_id: int) -> np.ndarray:
+        """(n_agents, T, 4) float32: [x_m, y_m, heading_rad, speed_mps] per agent per step."""
+        k = self._shard_of(int(episode_id))
+        if k is None:
+            raise KeyError(f"episode {episode_id} is not in {self.root}")
+        t = self._read(self._shards[k], ["agent", "step", *TRAJECTORY_COLUMNS],
+                       filters=[("episode_id", "=", int(episode_id))])
+        if t.num_rows == 0:
+            raise KeyError(f"episode {episode_id} is not kept in {self.root} (pruned or failed)")
+        return _to_array(t, self.n_agents)
+
+    def iter_trajectories(self) -> Iterator[tuple[int, np.ndarray]]:
+        """Every kept episode in id order as (episode_id, (n_agents, T, 4) array), one shard at a time."""
+        for e in self._shards:
+            t = self._read(e, ["episode_id", "agent", "step", *TRAJECTORY_COLUMNS])
+            ids = t.column("episode_id").to_numpy()
+            if len(ids) == 0:
+                continue
+            bounds = np.flatnonzero(np.diff(ids)) + 1
+            starts = np.concatenate([[0], bounds])
+            ends = np.concatenate([bounds, [len(ids)]])
+            for a, b in zip(starts, ends):
+                yield int(ids[a]), _to_array(t.slice(a, b - a), self.n_agents)
+
+    def pruned(self) -> list[dict]:
+        """Pruned (collision) episodes: [{episode_id, reason}] from the shards' metadata."""
+        return [p for e in self._shards for p in read_shard_info(self._path(e)).pruned]
+
+
+def _to_array(t: pa.Table, n_agents: int) -> np.ndarray:
+    agent = t.column("agent").to_numpy()
+    step = t.column("step").to_numpy()
+    T = int(step.max()) + 1
+    out = np.full((n_agents, T, 4), np.nan, dtype=np.float32)
+    for j, name in enumerate(TRAJECTORY_COLUMNS):
+        out[agent, step, j] = t.column(name).to_numpy()
+    return out
+
+
+def open_dataset(root: Path | str, verify: bool = True) -> Dataset:
+    """Open a complete dataset folder; checks every shard's SHA-256 and metadata against the manifest.
+
+    ``verify=False`` skips the SHA-256 of the shard bytes (metadata is still checked); pages are
+    CRC-checked whenever they are read either way.
+    """
+    root = Path(root)
+    mpath = root / MANIFEST
+    if not mpath.is_file():
+        if (root / SHARDS_DIR).is_dir():
+            raise StoreError(f"{root}: no {MANIFEST}: the generation did not finish (rerun it to resume)")
+        raise StoreError(f"{root}: not a dataset folder (no {MANIFEST})")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except ValueError:
+        raise StoreError(f"{mpath}: corrupt manifest (not JSON)") from None
+    for key in ("schema_version", "config_hash", "config", "episodes", "pruned_collisions", "failed", "shards"):
+        if key not in manifest:
+            raise StoreError(f"{mpath}: not an mtp-sumo manifest (no {key!r})")
+    if manifest["schema_version"] != SCHEMA_VERSION:
+        raise StoreError(f"{mpath}: schema version {manifest['schema_version']} is not {SCHEMA_VERSION}")
+    listed = {Path(e["file"]).name for e in manifest["shards"]}
+    for path in sorted((root / SHARDS_DIR).glob("*.parquet")) if (root / SHARDS_DIR).is_dir() else []:
+        if path.name not in listed:
+            raise StoreError(f"{path}: not listed in the manifest (a stray or foreign file); remove it")
+    for entry in manifest["shards"]:
+        path = root / entry["file"]
+        if not path.is_file():
+            raise StoreError(f"{path}: missing shard listed in the manifest")
+        if verify and sha256_file(path) != entry["sha256"]:
+            raise StoreError(f"{path}: SHA-256 differs from the manifest (corrupt or replaced shard)")
+        info = read_shard_info(path)
+        if info.config_hash != manifest["config_hash"]:
+            raise StoreError(f"{path}: belongs to another dataset (config hash {info.config_hash[:12]}, "
+                             f"manifest {manifest['config_hash'][:12]})")
+        if info.kept != entry["episodes"] or info.rows != entry["rows"]:
+            raise StoreError(f"{path}: its episodes or rows differ from the manifest")
+    return Dataset(root, manifest)

@@ -1,0 +1,358 @@
+"""Windows of 15 past + 25 future steps from a dataset store, split 9:1 by episode.
+
+Data flow: ``DIR/manifest.json`` + ``DIR/shards/shard-*.parquet`` (one row per agent per
+step, see :mod:`mtp_sumo.data.store`) -> :class:`Episodes` (every episode's positions and
+headings, flat over steps, plus its whole-episode mode) -> :class:`Windows` (an index of
+window starts, stride 3) -> batches ``(B, n, 40, 2)`` of positions in the intersection frame
+(x east, y north, metres, centre at the origin) with the mode labels of their episodes.
+
+The graph of one time step (node attributes x, y, dx, dy; all ordered pairs as edges with
+relative positions; zero global) is built from these positions by
+:func:`mtp_sumo.model.graph.graph_sequence`, so that training, evaluation and the
+:class:`~mtp_sumo.predict.Predictor` share one construction.
+
+Mode labels: the winding signs of the store are per unordered pair ``i < j``
+(:func:`mtp_sumo.topology.unordered_pairs`); every ordered edge ``(i, j)`` takes the class
+of its unordered pair (``w_ij = w_ji``), class 1 for +1 (clockwise) and 0 for -1, as
+:meth:`mtp_sumo.topology.Mode.edge_classes`. Destinations are arm indices 0..3.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mtp_sumo.errors import UserError
+from mtp_sumo.topology import mode_from_key, ordered_pairs, unordered_pairs
+
+PAST_STEPS = 15  #: h_p
+FUTURE_STEPS = 25  #: h_f
+STRIDE = 3  #: steps between window starts
+STEP_S = 0.1  #: 10 Hz
+N_ARMS = 4
+
+#: the columns this module reads from the store
+COLUMNS = ["episode_id", "agent", "step", "x_m", "y_m", "heading_rad", "origin", "destination", "mode_key"]
+
+
+class DataError(UserError, ValueError):
+    """A dataset that cannot be windowed (missing, empty, inconsistent); the message names it."""
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """How windows are cut and split. Stored in every checkpoint so evaluation can check it.
+
+    Attributes:
+        past: history steps h_p. future: predicted steps h_f. stride: steps between starts.
+        test_fraction: share of episodes held out for testing (0.1 = the paper's 9:1).
+        val_fraction: share of the *training* episodes held out for validation during training.
+        split_seed: seed of the episode permutation behind both splits.
+    """
+
+    past: int = PAST_STEPS
+    future: int = FUTURE_STEPS
+    stride: int = STRIDE
+    test_fraction: float = 0.1
+    val_fraction: float = 0.05
+    split_seed: int = 0
+
+    @property
+    def length(self) -> int:
+        return self.past + self.future
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def edge_class_map(n: int) -> np.ndarray:
+    """Index into the unordered pairs for every ordered edge: ``(n(n-1),)`` ints."""
+    idx = {p: k for k, p in enumerate(unordered_pairs(n))}
+    return np.array([idx[(min(i, j), max(i, j))] for i, j in ordered_pairs(n)], dtype=np.int64)
+
+
+def edge_classes_from_signs(signs: np.ndarray) -> np.ndarray:
+    """Unordered-pair winding signs ``(..., n(n-1)/2)`` of +1/-1 -> ordered-edge classes ``(..., n(n-1))``."""
+    signs = np.asarray(signs)
+    p = signs.shape[-1]
+    n = int(round((1 + np.sqrt(1 + 8 * p)) / 2))
+    return (signs[..., edge_class_map(n)] > 0).astype(np.int64)
+
+
+@dataclass
+class Episodes:
+    """All episodes of one store, positions flat over steps.
+
+    Attributes:
+        n_agents: agents per episode (one value per store).
+        episode_ids: ``(E,)`` int64.
+        offsets: ``(E + 1,)`` int64; episode ``e``'s steps are ``xyh[offsets[e]:offsets[e + 1]]``.
+        xyh: ``(S, n, 3)`` float32: x_m, y_m (intersection frame), heading_rad (counterclockwise from east).
+        origins, destinations: ``(E, n)`` int64 arm indices.
+        edge_classes: ``(E, n(n-1))`` int64 winding class per ordered edge of the whole-episode mode.
+        mode_keys: ``(E,)`` str.
+    """
+
+    n_agents: int
+    episode_ids: np.ndarray
+    offsets: np.ndarray
+    xyh: np.ndarray
+    origins: np.ndarray
+    destinations: np.ndarray
+    edge_classes: np.ndarray
+    mode_keys: np.ndarray
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    def __len__(self) -> int:
+        return len(self.episode_ids)
+
+
+def _from_frame(columns: dict[str, np.ndarray], source: str) -> Episodes:
+    """Episodes from columns of the store's rows (any row order)."""
+    ep = np.asarray(columns["episode_id"], dtype=np.int64)
+    if len(ep) == 0:
+        raise DataError(f"{source}: no rows")
+    agent = np.asarray(columns["agent"], dtype=np.int64)
+    step = np.asarray(columns["step"], dtype=np.int64)
+    n = int(agent.max()) + 1
+    order = np.lexsort((agent, step, ep))
+    ep, agent, step = ep[order], agent[order], step[order]
+    # one group per (episode, step); keep only steps where all n agents have a row
+    new_group = np.ones(len(ep), dtype=bool)
+    new_group[1:] = (ep[1:] != ep[:-1]) | (step[1:] != step[:-1])
+    group_start = np.flatnonzero(new_group)
+    group_size = np.diff(np.append(group_start, len(ep)))
+    full = group_size == n
+    if not full.all():
+        # a partial step (an agent missing) cannot be a graph: drop it; windows then skip it
+        keep_rows = np.repeat(full, group_size)
+        order, ep, agent, step = order[keep_rows], ep[keep_rows], agent[keep_rows], step[keep_rows]
+        group_start = np.arange(0, len(ep), n)
+    if np.any(agent.reshape(-1, n) != np.arange(n)):
+        raise DataError(f"{source}: duplicate agent rows within a step")
+    xyh = np.stack([np.asarray(columns[c], dtype=np.float32)[order] for c in ("x_m", "y_m", "heading_rad")], -1)
+    xyh = xyh.reshape(-1, n, 3)
+    step_ep = ep[group_start]
+    step_no = step[group_start]
+    # a gap in the steps of one episode splits it into separate runs; windows never cross a run
+    brk = np.ones(len(step_ep), dtype=bool)
+    brk[1:] = (step_ep[1:] != step_ep[:-1]) | (step_no[1:] != step_no[:-1] + 1)
+    run_start = np.flatnonzero(brk)
+    offsets = np.append(run_start, len(step_ep)).astype(np.int64)
+    run_ep = step_ep[run_start]
+    # per-episode attributes from each agent's first row
+    first_rows = order[group_start[run_start][:, None] + np.arange(n)[None, :]]
+    origins = np.asarray(columns["origin"], dtype=np.int64)[first_rows]
+    destinations = np.asarray(columns["destination"], dtype=np.int64)[first_rows]
+    key_col = columns["mode_key"]
+    if hasattr(key_col, "take"):  # a pyarrow array: convert only the rows needed
+        keys = np.asarray(key_col.take(first_rows[:, 0]).to_pylist(), dtype=object)
+    else:
+        keys = np.asarray(key_col, dtype=object)[first_rows[:, 0]]
+    signs = np.array([mode_from_key(str(k)).windings for k in keys], dtype=np.int64).reshape(len(keys), -1)
+    if signs.shape[1] != n * (n - 1) // 2:
+        raise DataError(f"{source}: mode keys have {signs.shape[1]} windings for {n} agents")
+    return Episodes(n, run_ep, offsets, xyh, origins, destinations, edge_classes_from_signs(signs),
+                    keys.astype(str))
+
+
+def _shard_files(data_dir: Path) -> list[Path]:
+    """The shards named by a store manifest (its ``shards`` list), else ``shards/*.parquet``."""
+    manifest = read_manifest(data_dir)
+    if isinstance(manifest.get("shards"), list) and manifest["shards"]:
+        files = [data_dir / entry["file"] for entry in manifest["shards"]]
+        missing = [str(f) for f in files if not f.is_file()]
+        if missing:
+            raise DataError(f"{data_dir}: the manifest names missing shards: {', '.join(missing[:3])}")
+        return files
+    files = sorted((data_dir / "shards").glob("*.parquet"))
+    if not files:
+        raise DataError(f"{data_dir}: no shards (expected {data_dir}/shards/shard-*.parquet)")
+    return files
+
+
+def _verify_store(data_dir: Path) -> None:
+    """A store manifest (with ``schema_version``) is verified by :func:`mtp_sumo.data.store.open_dataset`
+    (shard checksums and metadata) before any row is read."""
+    if "schema_version" not in read_manifest(data_dir):
+        return
+    from mtp_sumo.data.store import StoreError, open_dataset
+
+    try:
+        open_dataset(data_dir)
+    except StoreError as exc:
+        raise DataError(str(exc)) from None
+
+
+def _read_store(data_dir: Path) -> Episodes:
+    """Read every shard (one at a time, only the needed columns) and concatenate."""
+    import pyarrow.parquet as pq
+
+    _verify_store(data_dir)
+    parts: list[Episodes] = []
+    for path in _shard_files(data_dir):
+        table = pq.read_table(path, columns=COLUMNS)
+        cols = {c: table.column(c).to_numpy() for c in COLUMNS if c != "mode_key"}
+        cols["mode_key"] = table.column("mode_key")
+        if len(cols["episode_id"]):
+            parts.append(_from_frame(cols, str(path)))
+    if not parts:
+        raise DataError(f"{data_dir}: the shards hold no rows")
+    return concat_episodes(parts)
+
+
+def concat_episodes(parts: list[Episodes]) -> Episodes:
+    n = {p.n_agents for p in parts}
+    if len(n) != 1:
+        raise DataError(f"shards disagree on the agent count: {sorted(n)}")
+    sizes = np.cumsum([0] + [len(p.xyh) for p in parts[:-1]])
+    offsets = np.concatenate([p.offsets[:-1] + s for p, s in zip(parts, sizes)] + [[sum(len(p.xyh) for p in parts)]])
+    return Episodes(
+        n.pop(), np.concatenate([p.episode_ids for p in parts]), offsets.astype(np.int64),
+        np.concatenate([p.xyh for p in parts]), np.concatenate([p.origins for p in parts]),
+        np.concatenate([p.destinations for p in parts]), np.concatenate([p.edge_classes for p in parts]),
+        np.concatenate([p.mode_keys for p in parts]))
+
+
+def read_manifest(data_dir: Path | str) -> dict:
+    path = Path(data_dir) / "manifest.json"
+    if not path.is_file():
+        raise DataError(f"{data_dir}: no manifest.json (not a dataset folder, or generation has not finished)")
+    return json.loads(path.read_text())
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("MTP_SUMO_CACHE", ".mtp_sumo_cache")) / "episodes"
+
+
+def _fingerprint(data_dir: Path) -> str:
+    h = hashlib.sha1(str(data_dir.resolve()).encode())
+    h.update((data_dir / "manifest.json").read_bytes())
+    for f in _shard_files(data_dir):
+        st = f.stat()
+        h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
+def load_episodes(data_dir: Path | str, cache: bool = True) -> Episodes:
+    """All episodes of the store at ``data_dir``; cached as .npz under ``$MTP_SUMO_CACHE`` (default
+    ``./.mtp_sumo_cache``) keyed by the manifest and the shards' sizes and times."""
+    data_dir = Path(data_dir)
+    read_manifest(data_dir)
+    path = _cache_dir() / f"{_fingerprint(data_dir)}.npz" if cache else None
+    if path is not None and path.is_file():
+        z = np.load(path, allow_pickle=False)
+        return Episodes(int(z["n_agents"]), z["episode_ids"], z["offsets"], z["xyh"], z["origins"],
+                        z["destinations"], z["edge_classes"], z["mode_keys"])
+    episodes = _read_store(data_dir)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, n_agents=episodes.n_agents, **{k: v for k, v in asdict(episodes).items() if k != "n_agents"})
+        tmp.replace(path)
+    return episodes
+
+
+def split_episodes(episode_ids: np.ndarray, cfg: WindowConfig) -> dict[str, np.ndarray]:
+    """Split episode ids 9:1 (``test_fraction``) into train/test, then carve ``val_fraction`` of the
+    training episodes out as validation. A seeded permutation of the sorted unique ids, so the split
+    depends only on the set of ids and the seed. Returns ``{"train", "val", "test"}`` -> sorted ids."""
+    ids = np.unique(np.asarray(episode_ids, dtype=np.int64))
+    perm = np.random.default_rng(cfg.split_seed).permutation(len(ids))
+    n_test = int(round(cfg.test_fraction * len(ids)))
+    if len(ids) >= 2 and cfg.test_fraction > 0:
+        n_test = max(n_test, 1)
+    test = ids[perm[:n_test]]
+    rest = ids[perm[n_test:]]
+    n_val = int(round(cfg.val_fraction * len(rest)))
+    if len(rest) >= 2 and cfg.val_fraction > 0:
+        n_val = max(n_val, 1)
+    return {"train": np.sort(rest[n_val:]), "val": np.sort(rest[:n_val]), "test": np.sort(test)}
+
+
+@dataclass
+class Batch:
+    """A batch of windows. Shapes: B windows, n agents, T = past + future steps.
+
+    Attributes:
+        xy: ``(B, n, T, 2)`` float32 positions (m), intersection frame.
+        heading: ``(B, n, T)`` float32 (rad, counterclockwise from east).
+        origins, destinations: ``(B, n)`` int64 arms.
+        edge_classes: ``(B, n(n-1))`` int64 winding class per ordered edge (1 = +1).
+        episode_ids: ``(B,)``; starts: ``(B,)`` step index of the window's first step within its run.
+    """
+
+    xy: np.ndarray
+    heading: np.ndarray
+    origins: np.ndarray
+    destinations: np.ndarray
+    edge_classes: np.ndarray
+    episode_ids: np.ndarray
+    starts: np.ndarray
+
+
+class Windows:
+    """An index of windows (episode row, flat start) over :class:`Episodes`, for one split.
+
+    ``len(windows)`` windows; ``windows.batch(idx)`` gathers them with numpy fancy indexing.
+    """
+
+    def __init__(self, episodes: Episodes, episode_ids: np.ndarray | None, cfg: WindowConfig):
+        self.episodes = episodes
+        self.cfg = cfg
+        self.n_agents = episodes.n_agents
+        rows = np.arange(len(episodes))
+        if episode_ids is not None:
+            rows = rows[np.isin(episodes.episode_ids, episode_ids)]
+        lengths = episodes.lengths[rows]
+        counts = np.maximum(0, (lengths - cfg.length) // cfg.stride + 1)
+        self.rows = np.repeat(rows, counts)
+        local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        self.local_starts = local * cfg.stride
+        self.flat_starts = episodes.offsets[self.rows] + self.local_starts
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def batch(self, idx: np.ndarray) -> Batch:
+        idx = np.asarray(idx, dtype=np.int64)
+        steps = self.flat_starts[idx][:, None] + np.arange(self.cfg.length)[None, :]
+        seq = self.episodes.xyh[steps]  # (B, T, n, 3)
+        seq = np.transpose(seq, (0, 2, 1, 3))
+        r = self.rows[idx]
+        e = self.episodes
+        return Batch(np.ascontiguousarray(seq[..., :2]), np.ascontiguousarray(seq[..., 2]), e.origins[r],
+                     e.destinations[r], e.edge_classes[r], e.episode_ids[r], self.local_starts[idx])
+
+
+def load_splits(data_dir: Path | str, cfg: WindowConfig = WindowConfig(), cache: bool = True
+                ) -> tuple[Episodes, dict[str, Windows]]:
+    """Episodes of ``data_dir`` and their train/val/test :class:`Windows`."""
+    episodes = load_episodes(data_dir, cache=cache)
+    split = split_episodes(episodes.episode_ids, cfg)
+    return episodes, {name: Windows(episodes, ids, cfg) for name, ids in split.items()}
+
+
+def normalisation_stats(windows: Windows, max_windows: int = 20000, seed: int = 0) -> dict[str, float]:
+    """Isotropic scales of the node attributes over (a sample of) ``windows``.
+
+    Returns ``{"pos_scale": m, "disp_scale": m per step}``: the RMS of the x, y coordinates and of the
+    per-step displacements dx, dy. The intersection centre is the origin, so no mean is removed.
+    """
+    if len(windows) == 0:
+        raise DataError("no windows to compute normalisation statistics from (episodes shorter than "
+                        f"{windows.cfg.length} steps?)")
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(windows), size=min(max_windows, len(windows)), replace=False)
+    xy = windows.batch(np.sort(idx)).xy.astype(np.float64)
+    disp = np.diff(xy, axis=2)
+    return {"pos_scale": float(max(np.sqrt(np.mean(xy ** 2)), 1e-3)),
+            "disp_scale": float(max(np.sqrt(np.mean(disp ** 2)), 1e-4))}
