@@ -155,8 +155,10 @@ class Predictor:
         checkpoint: a path or a loaded :class:`~mtp_sumo.model.checkpoint.Checkpoint`.
         samples: latent samples per scene (100, as in the paper).
         seed: seed of the latent samples (a generator owned by the predictor).
-        jit: trace the per-step networks with ``torch.jit.trace`` (same numbers, about 2x less
-            overhead per call); eager mode if tracing fails.
+        jit: on first use, trace the mode predictor's history pass and the whole reconstruction
+            (``torch.jit.trace`` + freeze + ``optimize_for_inference``; a few seconds once per loaded
+            checkpoint; the same numbers up to float rounding, about 2x faster calls); eager mode if
+            tracing fails. MTP and MTP-fc only.
         chunk: largest batch of reconstructions run at once.
     """
 
@@ -170,10 +172,7 @@ class Predictor:
         self.chunk = chunk
         self.generator = torch.Generator().manual_seed(seed)
         self.graph = CompleteGraph(self.config.n_agents)
-        self._jit = False
-        if jit:  # trace the per-step networks once; eager mode if tracing is not possible
-            compiled = [m.trace_steps() for m in self.ckpt.modules.values() if hasattr(m, "trace_steps")]
-            self._jit = any(compiled)
+        self._jit = jit and self.config.kind in ("mtp", "mtp-fc")
         self._cv = ConstantVelocity(self.config.future)
 
     @classmethod
@@ -273,6 +272,7 @@ class Predictor:
         origins_t = torch.from_numpy(origins)
         ego_t = torch.from_numpy(ego)
         mode = self.ckpt.modules["mode"]
+        self._ensure_traced(xy.shape[2])
         pairs = mode.history_params(xy, fast=self._jit)
         zs = []
         for mu, lv in pairs:
@@ -293,12 +293,26 @@ class Predictor:
         traj = self.reconstruct(xy[window], ec, dn)
         return BatchPrediction(window.numpy(), prob.numpy(), traj.numpy(), ec.numpy(), dn.numpy(), kept.numpy())
 
+    def _ensure_traced(self, past: int) -> None:
+        """Trace the mode predictor's history pass and the whole reconstruction once per checkpoint (the
+        traced graphs live on the modules, so predictors sharing a checkpoint share them)."""
+        if not self._jit:
+            return
+        for name in ("mode", "trajectory"):
+            module = self.ckpt.modules[name]
+            key = "history" if name == "mode" else "full"
+            done = module._fast.get(key)
+            if done is None or done[0] != past:
+                with torch.inference_mode(False):
+                    module.trace(past)
+
     @torch.inference_mode()
     def reconstruct(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> Tensor:
         """The trajectory model on given modes: ``(M, n, P, 2)``, ``(M, E)``, ``(M, n)`` -> ``(M, n, F, 2)``."""
         if past_xy.shape[0] == 0:
             return past_xy.new_zeros((0, self.n_agents, self.config.future, 2))
         model = self.ckpt.modules["trajectory"]
+        self._ensure_traced(past_xy.shape[2])
         outs = [model(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk],
                       fast=self._jit) for i in range(0, past_xy.shape[0], self.chunk)]
         return torch.cat(outs)

@@ -164,9 +164,7 @@ def test_saved_checkpoint_predicts_like_the_modules(tmp_path):
     np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-5)
 
 
-# The 3- and 4-agent MTP models were still training when the session ended (issue 4 is open): only
-# the 2-agent model ships so far. Add 3 and 4 here when mtp-3agents.pt / mtp-4agents.pt are committed.
-@pytest.mark.parametrize("n", [2])
+@pytest.mark.parametrize("n", [2, 3])
 def test_bundled_models_load_and_predict(n):
     path = BUNDLED_DIR / f"mtp-{n}agents.pt"
     assert path.is_file(), f"bundled model {path} missing"

@@ -132,13 +132,18 @@ class ModeEmbedding(nn.Module):
 
 
 def _trace(module: nn.Module, example: tuple[Tensor, ...]):
-    """``torch.jit.trace`` of a one-step module (the same numbers, less per-op overhead); None if it fails."""
+    """``torch.jit.trace`` (then freeze + ``optimize_for_inference``) of a one-step module for inference:
+    the same numbers up to float rounding, less overhead per op. None if tracing fails."""
     import warnings
 
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
-            return torch.jit.trace(module.eval(), example, check_trace=False)
+            traced = torch.jit.trace(module.eval(), example, check_trace=False)
+            try:  # frozen weights, fused linear layers: about 25% less time per step again
+                return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+            except Exception:  # noqa: BLE001
+                return traced
     except Exception:  # noqa: BLE001 - eager mode is the fallback
         return None
 
@@ -198,6 +203,17 @@ class _RolloutStep(nn.Module):
         return pos + disp * self.disp_scale, disp, h_nodes, h_edges, h_globals
 
 
+class _Reconstruct(nn.Module):
+    """``model(past_xy, edge_classes, destinations)`` in eager mode, as one module to trace."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> Tensor:
+        return self.model(past_xy, edge_classes, destinations)
+
+
 class MTPTrajectory(nn.Module):
     """Mode-conditioned trajectory reconstruction (MTP; MTP-fc with ``recurrent=False``)."""
 
@@ -208,21 +224,22 @@ class MTPTrajectory(nn.Module):
         self.graph = CompleteGraph(cfg.n_agents)
         self.cond = ModeEmbedding(cfg.cond_embed)
         self.step = MTPStep(cfg, recurrent)
-        self._fast: dict = {}  # the traced step (not a submodule: no state-dict entries)
+        self._fast: dict = {}  # traced graphs for inference (not submodules: no state-dict entries)
 
-    def trace_steps(self) -> bool:
-        """Trace the history step and the rollout step for inference (``forward(..., fast=True)``);
+    def trace(self, past: int | None = None) -> bool:
+        """Trace the whole reconstruction (``past`` history steps, ``cfg.future`` future steps, any batch
+        size) for inference: ``torch.jit.trace`` + freeze + ``optimize_for_inference``, about 2x less time
+        per call than eager mode. ``forward(..., fast=True)`` then uses it for histories of that length.
         False if tracing failed (eager mode then)."""
         cfg = self.cfg
-        n, e, r, c = cfg.n_agents, self.graph.n_edges, cfg.recurrent if self.recurrent else 0, cfg.cond_embed
-        hidden = (torch.zeros(2, n, r), torch.zeros(2, e, r), torch.zeros(2, r))
-        cond = (torch.zeros(2, e, c), torch.zeros(2, n, c))
-        step = _trace(self.step, (torch.zeros(2, n, NODE_DIM), torch.zeros(2, e, EDGE_DIM), *hidden, *cond))
-        roll = _trace(self._rollout_step(), (torch.zeros(2, n, 2), torch.zeros(2, n, 2), *hidden, *cond))
-        if step is None or roll is None:
-            return False
-        self._fast.update(step=step, roll=roll)
-        return True
+        past = past or cfg.past
+        n, e = cfg.n_agents, self.graph.n_edges
+        example = (torch.randn(2, n, past, 2) * cfg.pos_scale, torch.zeros(2, e, dtype=torch.long),
+                   torch.zeros(2, n, dtype=torch.long))
+        traced = _trace(_Reconstruct(self), example)
+        if traced is not None:
+            self._fast["full"] = (past, traced)
+        return traced is not None
 
     def _rollout_step(self) -> "_RolloutStep":
         return _RolloutStep(self.step, self.graph, self.cfg.pos_scale, self.cfg.disp_scale)
@@ -233,10 +250,9 @@ class MTPTrajectory(nn.Module):
         cfg = self.cfg
         future = future or cfg.future
         b, n = past_xy.shape[:2]
-        if fast and "step" in self._fast:
-            step, roll = self._fast["step"], self._fast["roll"]
-        else:
-            step, roll = self.step, self._rollout_step()
+        if fast and "full" in self._fast and self._fast["full"][0] == past_xy.shape[2] and future == cfg.future:
+            return self._fast["full"][1](past_xy, edge_classes, destinations)
+        step, roll = self.step, self._rollout_step()
         ce, cv = self.cond(edge_classes, destinations)
         nodes, edges = graph_sequence(past_xy, self.graph, cfg.pos_scale, cfg.disp_scale)
         r = cfg.recurrent if self.recurrent else 0
@@ -276,14 +292,19 @@ class ModePredictor(nn.Module):
 
     cfg: ModelConfig
 
-    def latent_steps(self, xy: Tensor, first: int, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
-        """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``.
-        ``fast``: use the traced step of :meth:`trace_steps` if there is one."""
+    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
+        """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``."""
         raise NotImplementedError
 
-    def trace_steps(self) -> bool:
-        """Trace the per-step computation for inference; False if there is nothing to trace or it failed."""
-        return False
+    def trace(self, past: int | None = None) -> bool:
+        """Trace :meth:`history_params` for histories of ``past`` steps (any batch size) for inference;
+        :meth:`history_params` with ``fast=True`` then uses it. False if tracing failed."""
+        past = past or self.cfg.past
+        example = (torch.randn(2, self.cfg.n_agents, past, 2) * self.cfg.pos_scale,)
+        traced = _trace(_HistoryParams(self), example)
+        if traced is not None:
+            self._fast["history"] = (past, traced)
+        return traced is not None
 
     def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
         """Latent samples (any leading dims L) -> edge logits ``(L, E, 2)`` and node logits ``(L, N, 4)``."""
@@ -314,7 +335,11 @@ class ModePredictor(nn.Module):
 
     def history_params(self, past_xy: Tensor, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
         """The Gaussian at the last history step: per latent tensor ``(mu, logvar)`` ``(B, ..., Z)``."""
-        return [(mu[:, -1], lv[:, -1]) for mu, lv in self.latent_steps(past_xy, past_xy.shape[2] - 1, fast)]
+        traced = self._fast.get("history") if fast else None
+        if traced is not None and traced[0] == past_xy.shape[2]:
+            flat = traced[1](past_xy)
+            return [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
+        return [(mu[:, -1], lv[:, -1]) for mu, lv in self.latent_steps(past_xy, past_xy.shape[2] - 1)]
 
     def sample_logits(self, past_xy: Tensor, samples: int, generator: torch.Generator | None = None
                       ) -> tuple[Tensor, Tensor]:
@@ -329,6 +354,17 @@ class ModePredictor(nn.Module):
     def mean_logits(self, past_xy: Tensor) -> tuple[Tensor, Tensor]:
         """Logits at the latent means: ``(B, E, 2)`` and ``(B, N, 4)``."""
         return self.decode([mu for mu, _ in self.history_params(past_xy)])
+
+
+class _HistoryParams(nn.Module):
+    """``mode.history_params(past_xy)`` flattened to a tuple (mu, logvar, mu, logvar, ...), to trace."""
+
+    def __init__(self, mode: "ModePredictor"):
+        super().__init__()
+        self.mode = mode
+
+    def forward(self, past_xy: Tensor) -> tuple[Tensor, ...]:
+        return tuple(t for pair in self.mode.history_params(past_xy) for t in pair)
 
 
 class MTPModePredictor(ModePredictor):
@@ -353,25 +389,12 @@ class MTPModePredictor(ModePredictor):
         self.edge_cn = mlp(z, h, N_WIND)  # F_cn for winding signs
         self._fast: dict = {}
 
-    def trace_steps(self) -> bool:
-        if not self.recurrent:
-            return False
-        n, e, r = self.cfg.n_agents, self.graph.n_edges, self.cfg.recurrent
-        example = (torch.zeros(2, n, NODE_DIM), torch.zeros(2, e, EDGE_DIM), torch.zeros(2, n, r),
-                   torch.zeros(2, e, r), torch.zeros(2, r))
-        traced = _trace(_ModeStep(self.encoder, self.core), example)
-        if traced is not None:
-            self._fast["step"] = traced
-        return traced is not None
-
-    def latent_steps(self, xy: Tensor, first: int, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
+    def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
         cfg = self.cfg
         b, n, t_len, _ = xy.shape
         nodes, edges = graph_sequence(xy, self.graph, cfg.pos_scale, cfg.disp_scale)
         if self.recurrent:
-            step = self._fast.get("step") if fast else None
-            if step is None:
-                step = _ModeStep(self.encoder, self.core)
+            step = _ModeStep(self.encoder, self.core)
             r = cfg.recurrent
             hv, he, hu = xy.new_zeros(b, n, r), xy.new_zeros(b, self.graph.n_edges, r), xy.new_zeros(b, r)
             outs_v, outs_e = [], []
