@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Any, Optional, Union
+from typing import Annotated, Any, Optional, TypeVar, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
@@ -148,9 +148,12 @@ class MTPnavConfig(_Frozen):
     w_col: Float = Field(10000.0, ge=0.0)
     w_p: Float = Field(1.0, ge=0.0)
     samples: Int = Field(100, ge=1, le=10000)  #: latent samples per prediction
-    #: "mode": J_col of mode i against the others in mode i (the paper); "all": against every mode's
-    #: others, weighted by their probabilities
-    collision_against: str = Field("mode", pattern="^(mode|all)$")
+    #: "mode": J_col of mode i against the others in mode i (the paper); "all" (default): against every
+    #: mode's others, weighted by their probabilities
+    collision_against: str = Field("all", pattern="^(mode|all)$")
+    #: braking candidates beside the modes' ego trajectories, as multiples of the ego's deceleration;
+    #: [] with collision_against "mode" is the paper's planner
+    brake_decels: tuple[Float, ...] = Field((1.0, 1.5), max_length=8)
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
 
 
@@ -253,33 +256,49 @@ def _format_validation_error(err: ValidationError) -> ConfigError:
     return ConfigError(loc, msg)
 
 
-def parse_scenario(data: Any, base_dir: Path | None = None) -> Scenario:
-    """Validate a scenario mapping; relative network paths resolve against ``base_dir``."""
-    if not isinstance(data, dict):
-        raise ConfigError("", "a scenario must be a YAML mapping")
-    try:
-        scenario = Scenario.model_validate(data)
-    except ValidationError as err:
-        raise _format_validation_error(err) from None
-    net = scenario.network.net_file
-    if net is not None and not net.is_absolute() and base_dir is not None:
-        scenario = scenario.model_copy(update={"network": scenario.network.model_copy(
-            update={"net_file": (base_dir / net).resolve()})})
-    return scenario
+M = TypeVar("M", bound=BaseModel)
 
 
-def load_scenario(path: Path | str) -> Scenario:
-    """Read and validate a scenario YAML file, including that its network and junction exist."""
+def read_yaml_mapping(path: Path | str, what: str) -> tuple[Any, Path]:
+    """The parsed content of a YAML file (``what`` names it in errors: "scenario file", "dataset config")
+    and the file's folder, against which its relative paths resolve. One ConfigError line if the file is
+    missing or not YAML."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError("", f"scenario file not found: {path}")
+        raise ConfigError("", f"{what} not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text()), path.parent
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark else ""
         raise ConfigError("", f"{path.name} is not valid YAML{where}") from None
-    scenario = parse_scenario(data, base_dir=path.parent)
+
+
+def validate_mapping(model: type[M], data: Any, what: str, base_dir: Path | None = None) -> M:
+    """``model.model_validate(data)`` with errors as one ConfigError naming the field; a relative
+    ``network.net_file`` resolves against ``base_dir``."""
+    if not isinstance(data, dict):
+        raise ConfigError("", f"a {what} must be a YAML mapping")
+    try:
+        config = model.model_validate(data)
+    except ValidationError as err:
+        raise _format_validation_error(err) from None
+    net = config.network.net_file
+    if net is not None and not net.is_absolute() and base_dir is not None:
+        config = config.model_copy(update={"network": config.network.model_copy(
+            update={"net_file": (base_dir / net).resolve()})})
+    return config
+
+
+def parse_scenario(data: Any, base_dir: Path | None = None) -> Scenario:
+    """Validate a scenario mapping; relative network paths resolve against ``base_dir``."""
+    return validate_mapping(Scenario, data, "scenario", base_dir)
+
+
+def load_scenario(path: Path | str) -> Scenario:
+    """Read and validate a scenario YAML file, including that its network and junction exist."""
+    data, base_dir = read_yaml_mapping(path, "scenario file")
+    scenario = parse_scenario(data, base_dir=base_dir)
     check_network(scenario)
     return scenario
 

@@ -293,6 +293,13 @@ class Predictor:
         traj = self.reconstruct(xy[window], ec, dn)
         return BatchPrediction(window.numpy(), prob.numpy(), traj.numpy(), ec.numpy(), dn.numpy(), kept.numpy())
 
+    def warm_up(self) -> "Predictor":
+        """Trace now (a few seconds, once per checkpoint) rather than in the first prediction call, so
+        that a planner's first call is as fast as the others. Returns self."""
+        if self.kind in ("mtp", "mtp-fc"):
+            self._ensure_traced(self.config.past)
+        return self
+
     def _ensure_traced(self, past: int) -> None:
         """Trace the mode predictor's history pass and the whole reconstruction once per checkpoint (the
         traced graphs live on the modules, so predictors sharing a checkpoint share them)."""

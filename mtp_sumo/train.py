@@ -20,14 +20,14 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from mtp_sumo.data.windows import Batch, DataError, WindowConfig, Windows, load_splits, normalisation_stats, read_manifest
+from mtp_sumo.data.windows import Batch, DataError, WindowConfig, load_splits, normalisation_stats, read_manifest
 from mtp_sumo.model import build_modules
 from mtp_sumo.model.checkpoint import CheckpointError, read_payload, save_checkpoint
 from mtp_sumo.model.mtp import MODEL_KINDS, ModelConfig

@@ -41,10 +41,28 @@ def test_mode_costs_prefer_the_safe_likely_mode():
     crossing = _straight(-8.0, -1.6, 8.0, 0.0)
     waiting = np.repeat(np.array([[-15.0, -1.6]]), 25, axis=0)
     costs = mode_costs(np.stack([ego, ego]), np.stack([crossing[None], waiting[None]]), np.array([0.7, 0.3]),
-                       path, 0.1, CostWeights(), np.pi / 2, np.zeros(1))
+                       path, 0.1, CostWeights(), np.pi / 2, np.zeros(1), collision_against="mode")
     assert costs["total"][1] < costs["total"][0]
     assert costs["probability"][0] == pytest.approx(1 / 0.7)
     assert costs["reference"][1] < 1e-6  # the ego drives exactly on its lane centre
+
+
+def test_expected_collision_yields_to_a_driver_who_may_not():
+    """Mode 0 (p 0.7): the ego goes first and the other waits; mode 1 (p 0.3): the ego waits and the other
+    crosses. Per mode (the paper) both are collision-free and the likelier mode 0 wins; against every
+    mode's others (the default) going first collides with probability 0.3, so the ego waits."""
+    path = resolve_intersection(None, "C").movement("south", "north")
+    ego_go = _straight(1.6, -8.0, 0.0, 8.0)
+    ego_wait = np.repeat(np.array([[1.6, -12.0]]), 25, axis=0)
+    crossing = _straight(-8.0, -1.6, 8.0, 0.0)
+    waiting = np.repeat(np.array([[-15.0, -1.6]]), 25, axis=0)
+    args = (np.stack([ego_go, ego_wait]), np.stack([waiting[None], crossing[None]]), np.array([0.7, 0.3]),
+            path, 0.1, CostWeights(), np.pi / 2, np.zeros(1))
+    per_mode = mode_costs(*args, collision_against="mode")
+    assert (per_mode["collision"] == 0).all() and np.argmin(per_mode["total"]) == 0
+    expected = mode_costs(*args)
+    assert expected["collision"][0] > 0 and expected["collision"][1] == 0
+    assert np.argmin(expected["total"]) == 1
 
 
 def test_mtpnav_drives_the_ego_with_the_bundled_model(tmp_path):

@@ -24,10 +24,10 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
-import yaml
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from mtp_sumo.config import ConfigError, Float, Int, NetworkConfig, _format_validation_error, _Frozen, range_field
+from mtp_sumo.config import (ConfigError, Float, Int, NetworkConfig, _Frozen, range_field, read_yaml_mapping,
+                             validate_mapping)
 
 
 def _values(value: Any) -> tuple[float, ...]:
@@ -133,31 +133,13 @@ class DatasetConfig(_Frozen):
 
 def parse_dataset(data: Any, base_dir: Path | None = None) -> DatasetConfig:
     """Validate a dataset mapping; a relative network path resolves against ``base_dir``."""
-    if not isinstance(data, dict):
-        raise ConfigError("", "a dataset config must be a YAML mapping")
-    try:
-        config = DatasetConfig.model_validate(data)
-    except ValidationError as err:
-        raise _format_validation_error(err) from None
-    net = config.network.net_file
-    if net is not None and not net.is_absolute() and base_dir is not None:
-        config = config.model_copy(update={"network": config.network.model_copy(
-            update={"net_file": (base_dir / net).resolve()})})
-    return config
+    return validate_mapping(DatasetConfig, data, "dataset config", base_dir)
 
 
 def load_dataset_config(path: Path | str) -> DatasetConfig:
     """Read and validate a dataset YAML, including that its network, starts and ends fit the junction."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError("", f"dataset config not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark else ""
-        raise ConfigError("", f"{path.name} is not valid YAML{where}") from None
-    config = parse_dataset(data, base_dir=path.parent)
+    data, base_dir = read_yaml_mapping(path, "dataset config")
+    config = parse_dataset(data, base_dir=base_dir)
     check_geometry(config)
     return config
 

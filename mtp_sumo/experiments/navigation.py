@@ -109,7 +109,7 @@ def markdown_table(summary: pd.DataFrame, reference: str | None) -> str:
             t_cells.append(f"{r.time_mean_s:.2f} ± {r.time_std_s:.2f}{stars}")
             c_cells.append(f"{100 * r.collision_rate:.0f} ± {100 * r.collision_se:.0f}")
         lines.append(f"| {c} | T (s) | " + " | ".join(t_cells) + " |")
-        lines.append(f"| | C (%) | " + " | ".join(c_cells) + " |")
+        lines.append("| | C (%) | " + " | ".join(c_cells) + " |")
     if reference:
         lines.append("")
         lines.append(f"p: two-sided Wilcoxon signed-rank test of the paired times against {reference}.")

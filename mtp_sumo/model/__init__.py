@@ -10,13 +10,19 @@ checkpoints (:mod:`mtp_sumo.model.checkpoint`).
 
 from __future__ import annotations
 
-from torch import nn
+from typing import TYPE_CHECKING
 
-from mtp_sumo.model.mtp import DISPLAY_NAMES, MODEL_KINDS, ModelConfig, MTPModePredictor, MTPTrajectory
+from mtp_sumo.model.kinds import DISPLAY_NAMES, MODEL_KINDS
+
+if TYPE_CHECKING:  # torch is imported only when a model is built (keeps `mtp-sumo --help` fast)
+    from torch import nn
+
+    from mtp_sumo.model.mtp import ModelConfig
 
 
-def build_modules(config: ModelConfig) -> dict[str, nn.Module]:
+def build_modules(config: "ModelConfig") -> "dict[str, nn.Module]":
     from mtp_sumo.model.baselines import MFP, GRUModePredictor, GRUTrajectory
+    from mtp_sumo.model.mtp import MTPModePredictor, MTPTrajectory
 
     if config.kind == "mtp":
         return {"trajectory": MTPTrajectory(config, recurrent=True), "mode": MTPModePredictor(config, recurrent=True)}
@@ -32,4 +38,4 @@ def build_modules(config: ModelConfig) -> dict[str, nn.Module]:
     raise ValueError(f"unknown model kind {config.kind!r}")
 
 
-__all__ = ["DISPLAY_NAMES", "MODEL_KINDS", "ModelConfig", "build_modules"]
+__all__ = ["DISPLAY_NAMES", "MODEL_KINDS", "build_modules"]

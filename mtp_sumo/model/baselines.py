@@ -35,7 +35,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mtp_sumo.model.graph import N_DEST, N_WIND, NODE_DIM, CompleteGraph, mlp, node_features

@@ -12,7 +12,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from mtp_sumo.model.mtp import MODEL_KINDS
+from mtp_sumo.model.kinds import MODEL_KINDS
 
 
 def _error(exc: Exception) -> int:

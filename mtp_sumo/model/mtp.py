@@ -39,7 +39,7 @@ At test time only the history is fed and step P's distribution is sampled.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
@@ -60,8 +60,7 @@ from mtp_sumo.model.graph import (
     mlp,
 )
 
-MODEL_KINDS = ("mtp", "mtp-fc", "gru", "mfp")
-DISPLAY_NAMES = {"mtp": "MTP", "mtp-fc": "MTP-fc", "gru": "GRU", "mfp": "MFP", "cv": "CV"}
+from mtp_sumo.model.kinds import DISPLAY_NAMES, MODEL_KINDS  # noqa: E402,F401 - re-exported
 
 
 @dataclass(frozen=True)

@@ -16,14 +16,21 @@ CONTROLLERS = ("autopilot", "mpc", "mtpnav")
 
 @lru_cache(maxsize=4)
 def load_predictor(checkpoint: str | None, n_agents: int, samples: int):
-    """The MTP predictor for ``n_agents`` (bundled when ``checkpoint`` is None), loaded once per process."""
+    """The MTP predictor for ``n_agents`` (bundled when ``checkpoint`` is None), loaded once per process.
+
+    The planner runs on one CPU thread: trials run in parallel as processes (one SUMO each), and
+    torch's default of one thread per core makes them fight over the cores (measured: planning p50
+    60-90 ms instead of 16 ms beside one other busy process on 2 cores)."""
+    import torch
+
     from mtp_sumo.model.checkpoint import load_checkpoint
     from mtp_sumo.predict import Predictor
 
+    torch.set_num_threads(1)
     if checkpoint is None:
-        return Predictor.bundled(n_agents, samples=samples)
+        return Predictor.bundled(n_agents, samples=samples).warm_up()
     ckpt = load_checkpoint(Path(checkpoint), n_agents=n_agents, kind=("mtp", "mtp-fc", "gru"))
-    return Predictor(ckpt, samples=samples)
+    return Predictor(ckpt, samples=samples).warm_up()
 
 
 def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
@@ -46,7 +53,8 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
             raise CheckpointError(f"the MTP model predicts {predictor.n_agents} agents, the scenario has {n_agents}")
         predictor.generator.manual_seed(int(seed))
         weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
-        return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against), tracker)
+        return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against,
+                                         brake_decels=cfg.brake_decels), tracker)
     raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
 
 

@@ -9,7 +9,8 @@ predicted modes on the ego's predicted trajectory in that mode:
 * J_col = sum_t gamma^t c_t, c_t = 1 if any other agent's three circles come within d_min of the ego's
 * J_p   = 1 / p(mode)
 
-Shapes: ``ego_xy`` (M, T, 2), ``others_xy`` (M, K, T, 2), ``probabilities`` (M,).
+Shapes: ``ego_xy`` (M, T, 2) (or C candidates, each following one mode), ``others_xy`` (M, K, T, 2),
+``probabilities`` (M,).
 """
 
 from __future__ import annotations
@@ -60,13 +61,9 @@ def smoothness(ego_xy: np.ndarray, dt: float, discount: float) -> np.ndarray:
 
 def cross_track(ego_xy: np.ndarray, ego_heading: np.ndarray, path: Movement, discount: float) -> np.ndarray:
     """Discounted |distance to the nearest path point x sin(heading difference)| per mode."""
-    dense_s = np.arange(0.0, path.length_m, 0.5)
-    dense = path.position(dense_s)  # (P, 2)
-    d = ego_xy[..., None, :] - dense  # (M, T, P, 2)
-    dist2 = (d * d).sum(axis=-1)
-    nearest = dist2.argmin(axis=-1)  # (M, T)
-    dist = np.sqrt(np.take_along_axis(dist2, nearest[..., None], axis=-1)[..., 0])
-    psi_ref = path.heading(dense_s[nearest])
+    s_nearest = path.project(ego_xy)  # (M, T) arc length of the nearest point on the path polyline
+    dist = np.linalg.norm(ego_xy - path.position(s_nearest), axis=-1)
+    psi_ref = path.heading(s_nearest)
     err = np.abs(dist * np.sin(psi_ref - ego_heading))
     return (err * discount ** np.arange(err.shape[1])).sum(axis=1)
 
@@ -99,24 +96,30 @@ def expected_collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: n
 
 def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndarray, path: Movement, dt: float,
                weights: CostWeights, ego_heading_now: float, others_heading_now: np.ndarray,
-               collision_against: str = "mode") -> dict[str, np.ndarray]:
-    """Every term (unweighted) and the weighted total, each (M,).
+               collision_against: str = "all", candidate_mode: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Every term (unweighted) and the weighted total of C candidate ego trajectories ``ego_xy`` (C, T, 2),
+    each (C,), given M predicted modes (``others_xy`` (M, K, T, 2), ``probabilities`` (M,)).
 
-    ``collision_against``: "mode" (the paper: the ego of mode i against the others of mode i) or
-    "all" (the expectation over every mode's others, see :func:`expected_collision`).
+    ``candidate_mode`` (C,): the mode each candidate follows, whose probability gives its J_p (default:
+    candidate i is mode i's ego trajectory, C = M). ``collision_against``: "mode" (the paper: a
+    candidate against the others of its own mode) or "all" (the expectation over every mode's others,
+    see :func:`expected_collision`).
     """
+    if candidate_mode is None:
+        candidate_mode = np.arange(ego_xy.shape[0])
     ego_h = headings_from_positions(ego_xy, np.full(ego_xy.shape[0], ego_heading_now))
     oth_h = headings_from_positions(others_xy, np.broadcast_to(others_heading_now, others_xy.shape[:2]))
     if collision_against == "all":
         col = expected_collision(ego_xy, ego_h, others_xy, oth_h, probabilities, weights.discount,
                                  weights.collision_margin_m)
     else:
-        col = collision(ego_xy, ego_h, others_xy, oth_h, weights.discount, weights.collision_margin_m)
+        col = collision(ego_xy, ego_h, others_xy[candidate_mode], oth_h[candidate_mode], weights.discount,
+                        weights.collision_margin_m)
     terms = {
         "smooth": smoothness(ego_xy, dt, weights.discount),
         "reference": cross_track(ego_xy, ego_h, path, weights.discount),
         "collision": col,
-        "probability": 1.0 / np.maximum(probabilities, 1e-6),
+        "probability": 1.0 / np.maximum(probabilities[candidate_mode], 1e-6),
     }
     terms["total"] = (weights.smooth * terms["smooth"] + weights.reference * terms["reference"]
                       + weights.collision * terms["collision"] + weights.probability * terms["probability"])

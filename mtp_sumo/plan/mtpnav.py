@@ -5,9 +5,10 @@ Every control step: the last 15 steps of every agent (ego first) go to the predi
 which returns the distinct modes consistent with the ego's known destination, their
 probabilities and joint trajectories. Each mode is scored with
 J = w_sm J_sm + w_ref J_ref + w_col J_col + w_p J_p (:mod:`mtp_sumo.plan.costs`) on the
-ego's predicted trajectory against the other agents' predicted trajectories in that
-same mode; the ego trajectory of the cheapest mode becomes the plan, as a speed profile
-along the ego's path for the tracker.
+ego's predicted trajectory against the other agents' predicted trajectories (in that same
+mode: the paper; in every mode, weighted by probability: our default), together with
+braking candidates (see :class:`MTPnav`); the cheapest candidate becomes the plan, as a speed
+profile along the ego's path for the tracker.
 """
 
 from __future__ import annotations
@@ -41,18 +42,72 @@ def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarra
     return s_centre + 0.5 * CAR_LENGTH_M, speeds
 
 
+def commit_s(obs: Observation, margin_m: float = 1.0) -> float:
+    """Arc length (m) along the ego's path that its front must not pass if it is to stop out of every other
+    agent's way: the first conflict zone of its path with any movement from the others' origin arms
+    (destinations unknown), less ``margin_m``; the end of the path if there is none."""
+    ego_key = obs.ego_movement.key
+    arms = {obs.origin_arms[v] for v in obs.history if v != obs.ego.vehicle_id and v in obs.origin_arms}
+    starts = [zone.a_in_s for (a, b), zone in obs.intersection.conflicts.items() if a == ego_key and b[0] in arms]
+    return (min(starts) if starts else obs.ego_movement.length_m) - margin_m
+
+
+def braking_candidates(path, front_s_m: float, speed_mps: float, decels_mps2: Sequence[float], dt: float,
+                       steps: int) -> np.ndarray:
+    """Centre positions (D, T, 2) of the ego braking along its path from now at each deceleration
+    (m/s^2) until it stops (T = ``steps``, first entry one step ahead)."""
+    t = dt * np.arange(1, steps + 1)
+    a = np.asarray(decels_mps2, dtype=float)[:, None]
+    t_stop = speed_mps / a
+    tc = np.minimum(t[None], t_stop)
+    s_centre = front_s_m - 0.5 * CAR_LENGTH_M + speed_mps * tc - 0.5 * a * tc ** 2
+    return path.position(s_centre)
+
+
 class MTPnav(Planner):
+    """The paper's MTPnav, with two additions that make it robust to drivers who do not yield
+    (both configurable, both off gives the paper's planner):
+
+    * ``collision_against="all"``: J_col of a candidate is its expected collision over every
+      predicted mode's other agents (weighted by p), not only those of its own mode;
+    * ``brake_decels``: when every mode's ego trajectory is predicted to collide (J_col > 0 for all),
+      candidates that brake along the path (at the deceleration that stops at the stop line, and at
+      these multiples of the ego's own) join them, scored with the same J and the J_p of the most
+      probable mode: the ego can stop and wait instead. Only while it can still stop before the first
+      place where its path can meet another agent's: past that point it is committed and follows
+      the cheapest mode.
+    """
+
     name = "mtpnav"
 
     def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5,
-                 collision_against: str = "mode"):
+                 collision_against: str = "all", brake_decels: Sequence[float] = (1.0, 1.5)):
         super().__init__()
         self.predictor = predictor
         self.collision_against = collision_against
+        self.brake_decels = tuple(brake_decels)  #: multiples of the ego's deceleration
         self.weights = weights or CostWeights()
         self.speed_smoothing_steps = speed_smoothing_steps
-        #: one entry per call: time, modes, probabilities, costs per term, chosen index
+        #: one entry per call: time, modes, probabilities, candidates, costs per term, chosen candidate
         self.log: list[dict] = []
+
+    def _braking_decels(self, obs: Observation) -> list[float]:
+        """Decelerations (m/s^2) of the braking candidates: one that stops the ego's front just before the
+        first place where its path can meet another agent's (:func:`commit_s`), and the configured
+        multiples of its own deceleration that stop it before there. None once it cannot stop there any
+        more: an ego that is committed to crossing never stops in the other drivers' way."""
+        if not self.brake_decels:
+            return []
+        v = max(obs.ego.speed_mps, 0.0)
+        room_m = commit_s(obs) - obs.ego.s_m
+        if room_m <= 0.0:
+            return []
+        hardest = max(self.brake_decels) * obs.ego_params.decel_mps2
+        needed = v * v / (2.0 * room_m)  # stops exactly there
+        decels = [a for a in (f * obs.ego_params.decel_mps2 for f in self.brake_decels) if a >= needed]
+        if 0.0 < needed <= hardest:
+            decels.insert(0, needed)
+        return decels
 
     def _scene(self, obs: Observation) -> tuple[np.ndarray, list[int], list[str]]:
         """(n, H, 4) history with the ego first and the others in id order, their origin arms, their ids."""
@@ -77,41 +132,53 @@ class MTPnav(Planner):
         pred = self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
         mode_keys = ([mode_to_key(m) for m in pred.modes] if pred.modes is not None
                      else [f"future{k}" for k in range(len(pred.probabilities))])
-        ego_xy = pred.trajectories[:, 0]
+        probabilities = np.asarray(pred.probabilities, dtype=float)
         others_xy = pred.trajectories[:, 1:]
         others_heading = history[1:, -1, 2]
-        costs = mode_costs(ego_xy, others_xy, pred.probabilities, obs.ego_movement, obs.step_s, self.weights,
-                           float(history[0, -1, 2]), others_heading, self.collision_against)
-        best = int(np.argmin(costs["total"]))
-        s_front, speeds = _speed_profile_along(obs.ego_movement, ego_xy[best], obs.step_s)
+        # candidates: each mode's ego trajectory, then braking along the path
+        decels = self._braking_decels(obs)
+        brakes = braking_candidates(obs.ego_movement, obs.ego.s_m, obs.ego.speed_mps, decels, obs.step_s,
+                                    pred.trajectories.shape[2])
+        candidates = np.concatenate([pred.trajectories[:, 0], brakes]) if len(decels) else pred.trajectories[:, 0]
+        candidate_mode = np.concatenate([np.arange(len(probabilities)),
+                                         np.full(len(decels), int(np.argmax(probabilities)))])
+        candidate_keys = mode_keys + [f"brake {a:.1f} m/s2" for a in decels]
+        costs = mode_costs(candidates, others_xy, probabilities, obs.ego_movement, obs.step_s, self.weights,
+                           float(history[0, -1, 2]), others_heading, self.collision_against, candidate_mode)
+        # braking is a fallback: a candidate only when every mode's ego trajectory is predicted to collide
+        # (J has no progress term, so a stopped ego would otherwise always win on smoothness)
+        m = len(probabilities)
+        allowed = np.arange(len(candidates)) < m if (costs["collision"][:m] <= 0).any() else np.ones(len(candidates), bool)
+        best = int(np.argmin(np.where(allowed, costs["total"], np.inf)))
+        s_front, speeds = _speed_profile_along(obs.ego_movement, candidates[best], obs.step_s)
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
         speeds[0] = float(speeds[:k].mean())  # the tracker follows the mean of the first k planned steps
-        self._last = (pred.trajectories, np.asarray(pred.probabilities, dtype=float), best)
-        self.log.append({"time_s": obs.time_s, "mode_keys": mode_keys,
-                         "probabilities": pred.probabilities.astype(float).tolist(),
+        self._last = (pred.trajectories, probabilities, candidates[best], best if best < len(probabilities) else None)
+        self.log.append({"time_s": obs.time_s, "mode_keys": mode_keys, "probabilities": probabilities.tolist(),
+                         "candidates": candidate_keys,
                          **{f"cost_{name}": values.astype(float).tolist() for name, values in costs.items()},
                          "chosen": best})
         times = obs.step_s * np.arange(1, len(speeds) + 1)
-        heading = headings_from_positions(ego_xy[best][None], history[0, -1, 2])[0]
-        return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=ego_xy[best],
+        heading = headings_from_positions(candidates[best][None], history[0, -1, 2])[0]
+        return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=candidates[best],
                                  heading_rad=heading)
 
-
     def overlay(self) -> list[OverlayLine]:
-        """A polyline per agent per predicted mode, shaded by the mode's probability; the chosen mode
-        thick and green (the ego) / orange (the others)."""
+        """A polyline per agent per predicted mode, shaded by the mode's probability; the chosen plan
+        thick and green (the ego) with the others of the chosen mode (if a mode was chosen) in orange."""
         last = getattr(self, "_last", None)
         if last is None:
             return []
-        trajectories, probabilities, best = last
+        trajectories, probabilities, ego_plan, chosen_mode = last
         lines: list[OverlayLine] = []
         for m in np.argsort(probabilities):  # most probable drawn last, on top
-            if m == best:
+            if m == chosen_mode:
                 continue
             alpha = int(60 + 195 * float(probabilities[m]))
             for a in range(trajectories.shape[1]):
                 lines.append(([tuple(p) for p in trajectories[m, a]], (90, 140, 255, alpha), 0.3))
-        for a in range(trajectories.shape[1]):
-            color = (0, 200, 0, 255) if a == 0 else (255, 140, 0, 255)
-            lines.append(([tuple(p) for p in trajectories[best, a]], color, 0.7))
+        if chosen_mode is not None:
+            for a in range(1, trajectories.shape[1]):
+                lines.append(([tuple(p) for p in trajectories[chosen_mode, a]], (255, 140, 0, 255), 0.7))
+        lines.append(([tuple(p) for p in ego_plan], (0, 200, 0, 255), 0.7))
         return lines
