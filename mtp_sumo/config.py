@@ -154,6 +154,9 @@ class MTPnavConfig(_Frozen):
     #: braking candidates beside the modes' ego trajectories, as multiples of the ego's deceleration;
     #: [] with collision_against "mode" is the paper's planner
     brake_decels: tuple[Float, ...] = Field((1.0, 1.5), max_length=8)
+    #: follow the chosen mode's ego trajectory retimed toward the ego's target speed where that adds no
+    #: predicted collision (false, [] brake_decels and collision_against "mode": the paper's planner)
+    accelerate: bool = True
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
 
 

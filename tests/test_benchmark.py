@@ -23,6 +23,11 @@ def test_benchmark_writes_paired_summary(tmp_path, capsys):
                 "planning_p50_ms", "planning_p95_ms"]:
         assert col in summary.columns
     assert list(summary["controller"]) == ["autopilot", "mpc", "autopilot", "mpc"]
+    for row in summary.itertuples():  # the paper's C: ego collisions plus trials that did not arrive in time
+        r = pd.read_csv(out / row.scenario / row.controller / "results.csv")
+        assert row.collision_rate == r["collided"].mean()
+        assert row.timeout_rate == ((r["collided"] == 0) & (r["arrived"] == 0)).mean()
+        assert abs(row.failure_rate - (1 - r["arrived"].mean())) < 1e-12
     assert (summary["trials"] == 4).all()
     assert summary.loc[summary.controller == "autopilot", "planning_p50_ms"].isna().all()
     assert (summary.loc[summary.controller == "mpc", "planning_p50_ms"] > 0).all()

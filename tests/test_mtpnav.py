@@ -79,8 +79,8 @@ def test_mtpnav_drives_the_ego_with_the_bundled_model(tmp_path):
     traj = pd.read_parquet(out / "trajectories.parquet")
     assert (traj["controlled_by"] == "mtpnav").any()
     planning = pd.read_parquet(out / "planning.parquet")
-    for col in ["trial", "time_s", "mode_keys", "probabilities", "cost_smooth", "cost_reference",
-                "cost_collision", "cost_probability", "cost_total", "chosen", "runtime_ms"]:
+    for col in ["trial", "time_s", "mode_keys", "probabilities", "candidates", "accelerated", "cost_smooth",
+                "cost_reference", "cost_collision", "cost_probability", "cost_total", "chosen", "runtime_ms"]:
         assert col in planning.columns
     assert all(abs(sum(p) - 1.0) < 1e-5 for p in planning["probabilities"])
     assert (pd.read_csv(out / "timing.csv")["planning_calls"] > 0).all()
@@ -100,3 +100,75 @@ def test_checkpoint_for_another_agent_count_is_one_error_line(tmp_path):
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("mtp-sumo: error:") and "agents" in lines[0], proc.stderr
+
+
+class _ScriptedPredictor:
+    """Stands in for MTP: returns fixed modes (probabilities, joint trajectories) whatever the history."""
+
+    n_agents = 2
+
+    def __init__(self, probabilities, trajectories):
+        from mtp_sumo.predict import Prediction
+
+        self.out = Prediction(None, np.asarray(probabilities, float), np.asarray(trajectories, np.float32), 100)
+
+    def predict(self, history, origins, ego_destination=None):
+        return self.out
+
+
+def _observation(ego_y_m: float, ego_speed_mps: float):
+    """The ego on the bundled cross going south -> north at (1.6, ego_y), a car waiting on the west arm."""
+    from mtp_sumo.plan.base import Observation
+    from mtp_sumo.state import CAR_LENGTH_M, VehicleState
+    from mtp_sumo.trial import DriverParams
+
+    inter = resolve_intersection(None, "C")
+    path = inter.movement("south", "north")
+    s_front = float(path.project(np.array([1.6, ego_y_m]))) + 0.5 * CAR_LENGTH_M
+    ego = VehicleState("ego", 1.6, ego_y_m, np.pi / 2, ego_speed_mps, s_front, "", (0, 2), "mtpnav")
+    other = VehicleState("agent0", -15.0, -1.6, 0.0, 0.0, 80.0, "", (3, 1), "driver")
+    hist = {"ego": np.tile([1.6, ego_y_m, np.pi / 2, ego_speed_mps], (15, 1)),
+            "agent0": np.tile([-15.0, -1.6, 0.0, 0.0], (15, 1))}
+    params = DriverParams("normal", 10.0, 2.5, 4.0, 2.0, 0.5, 0.0)
+    return Observation(time_s=0.0, step_s=0.1, ego=ego, others=(other,), history=hist,
+                       origin_arms={"ego": 0, "agent0": 3}, ego_movement=path, ego_params=params, intersection=inter)
+
+
+def test_mtpnav_brakes_while_it_can_and_is_committed_after():
+    """Every mode's ego trajectory runs into the crossing car: 25 m out the planner brakes (a braking
+    candidate wins); 2 m from the conflict zone, too fast to stop before it, it has no braking option."""
+    from mtp_sumo.plan.mtpnav import MTPnav, commit_s
+
+    crossing = _straight(-8.0, -1.6, 8.0, 0.0)
+    for y0, v0, expect_brake in [(-25.0, 8.0, True), (-9.0, 10.0, False)]:
+        ego_go = _straight(1.6, y0, 0.0, v0)
+        ego_go = ego_go + np.array([0.0, -8.0 - y0 - v0 * 0.1 * 8])  # reaches the crossing lane with the car
+        traj = np.stack([np.stack([ego_go, crossing])] * 2)
+        planner = MTPnav(_ScriptedPredictor([0.6, 0.4], traj))
+        obs = _observation(y0, v0)
+        plan = planner.compute_trajectory(obs)
+        entry = planner.log[-1]
+        assert all(c > 0 for c in entry["cost_collision"][:2])  # every mode collides
+        chosen = entry["candidates"][entry["chosen"]]
+        if expect_brake:
+            assert chosen.startswith("brake")
+            assert plan.speed_mps[-1] < plan.speed_mps[0] and plan.s_m[-1] <= commit_s(obs) + 1e-6
+        else:
+            assert not any(c.startswith("brake") for c in entry["candidates"])
+
+
+def test_mtpnav_speeds_up_a_slow_mode_on_a_free_road():
+    """The only mode creeps at 1 m/s (an ego that slowed is predicted to stay slow) and nobody is in the
+    way: the plan is retimed toward the ego's target speed; with a car crossing in the way it is not."""
+    from mtp_sumo.plan.mtpnav import MTPnav
+
+    creep = _straight(1.6, -20.0, 0.0, 1.0)
+    far = np.repeat(np.array([[-60.0, -1.6]]), 25, axis=0)
+    free = MTPnav(_ScriptedPredictor([1.0], np.stack([np.stack([creep, far])])))
+    plan = free.compute_trajectory(_observation(-20.0, 1.0))
+    assert free.log[-1]["accelerated"] and plan.speed_mps[-1] > 5.0
+    # a car crossing just ahead of the creeping ego: going faster would meet it, so the mode is kept
+    blocking = _straight(-9.0, -17.5, 6.0, 0.0)
+    held = MTPnav(_ScriptedPredictor([1.0], np.stack([np.stack([creep, blocking])])))
+    plan = held.compute_trajectory(_observation(-20.0, 1.0))
+    assert not held.log[-1]["accelerated"] and plan.speed_mps[-1] < 1.5

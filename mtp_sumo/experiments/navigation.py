@@ -5,9 +5,12 @@ For each scenario and controller, trial k uses the same seed (derived from the r
 seed and k), so the trials are paired across controllers. Outputs in ``out_dir``:
 
 * ``SCENARIO/CONTROLLER/`` with each run's results.csv, trajectories.parquet, ...;
-* ``summary.csv``: scenario, controller, trials, collision_rate, collision_se, time_mean_s,
-  time_std_s, planning_p50_ms, planning_p95_ms, wilcoxon_p_time (vs the reference controller);
-* ``table.md``: T (mean ± std) and C (% ± standard error) per controller and scenario;
+* ``summary.csv``: scenario, controller, trials, collision_rate (ego collisions), collision_se,
+  timeout_rate (neither collided nor arrived in the time limit), failure_rate / failure_se (the two
+  together: the paper's C), time_mean_s, time_std_s, planning_p50_ms, planning_p95_ms,
+  wilcoxon_p_time (vs the reference controller);
+* ``table.md``: T (mean ± std) and C (% ± standard error; the paper's: collisions and timeouts)
+  per controller and scenario;
 * ``summary.png``: collision % and time per scenario and controller.
 """
 
@@ -26,8 +29,9 @@ from tqdm import tqdm
 from mtp_sumo.config import load_scenario
 from mtp_sumo.experiments.run import successful
 
-SUMMARY_COLUMNS = ["scenario", "controller", "trials", "errors", "collision_rate", "collision_se", "time_mean_s",
-                   "time_std_s", "planning_p50_ms", "planning_p95_ms", "wilcoxon_p_time", "wilcoxon_p_collision"]
+SUMMARY_COLUMNS = ["scenario", "controller", "trials", "errors", "collision_rate", "collision_se", "timeout_rate",
+                   "failure_rate", "failure_se", "time_mean_s", "time_std_s", "planning_p50_ms", "planning_p95_ms",
+                   "wilcoxon_p_time", "wilcoxon_p_collision"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,9 @@ def summarise(runs: dict[tuple[str, str], Path], reference: str | None) -> pd.Da
         timing = pd.read_csv(path / "timing.csv")
         n = len(ok)
         rate = float(ok["collided"].mean()) if n else math.nan
+        timed_out = (ok["collided"] == 0) & (ok["arrived"] == 0)  # neither collided nor arrived in the time limit
+        timeout_rate = float(timed_out.mean()) if n else math.nan
+        failure = rate + timeout_rate  # the paper's C: in collision, or not at the destination in time
         p_time = p_col = math.nan
         ref_key = (scenario, reference)
         if reference and controller != reference and ref_key in frames:
@@ -75,14 +82,18 @@ def summarise(runs: dict[tuple[str, str], Path], reference: str | None) -> pd.Da
             p_time = _paired_p(both["time_to_destination_s"].to_numpy(float),
                                both["time_to_destination_s_ref"].to_numpy(float))
             p_col = _paired_p(both["collided"].to_numpy(float), both["collided_ref"].to_numpy(float))
-        runtimes = timing["planning_p50_ms"].dropna()
+        calls = path / "planning_runtimes.parquet"  # every planning call of every trial, pooled
+        runtimes = (pd.read_parquet(calls)["runtime_ms"].to_numpy() if calls.is_file()
+                    else timing["planning_p50_ms"].dropna().to_numpy())
         rows.append({
             "scenario": scenario, "controller": controller, "trials": n, "errors": len(df) - n,
             "collision_rate": rate, "collision_se": math.sqrt(rate * (1 - rate) / n) if n else math.nan,
+            "timeout_rate": timeout_rate, "failure_rate": failure,
+            "failure_se": math.sqrt(failure * (1 - failure) / n) if n else math.nan,
             "time_mean_s": float(ok["time_to_destination_s"].mean()) if n else math.nan,
             "time_std_s": float(ok["time_to_destination_s"].std(ddof=1)) if n > 1 else math.nan,
-            "planning_p50_ms": float(runtimes.median()) if len(runtimes) else math.nan,
-            "planning_p95_ms": float(timing["planning_p95_ms"].dropna().median()) if len(runtimes) else math.nan,
+            "planning_p50_ms": float(np.percentile(runtimes, 50)) if len(runtimes) else math.nan,
+            "planning_p95_ms": float(np.percentile(runtimes, 95)) if len(runtimes) else math.nan,
             "wilcoxon_p_time": p_time, "wilcoxon_p_collision": p_col,
         })
     return pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
@@ -107,11 +118,15 @@ def markdown_table(summary: pd.DataFrame, reference: str | None) -> str:
             if reference and c != reference and not math.isnan(r.wilcoxon_p_time):
                 stars = f" (p={r.wilcoxon_p_time:.2g})"
             t_cells.append(f"{r.time_mean_s:.2f} ± {r.time_std_s:.2f}{stars}")
-            c_cells.append(f"{100 * r.collision_rate:.0f} ± {100 * r.collision_se:.0f}")
+            timeouts = round(r.timeout_rate * r.trials)
+            note = f" ({timeouts} timeout{'s' if timeouts != 1 else ''})" if timeouts else ""
+            c_cells.append(f"{100 * r.failure_rate:.0f} ± {100 * r.failure_se:.0f}{note}")
         lines.append(f"| {c} | T (s) | " + " | ".join(t_cells) + " |")
         lines.append("| | C (%) | " + " | ".join(c_cells) + " |")
+    lines.append("")
+    lines.append("C: trials in which the ego collided or had not reached its destination by the time limit "
+                 "(as in the paper; timeouts in brackets); T: time to destination, the time limit for those.")
     if reference:
-        lines.append("")
         lines.append(f"p: two-sided Wilcoxon signed-rank test of the paired times against {reference}.")
     return "\n".join(lines) + "\n"
 
@@ -129,9 +144,9 @@ def plot_summary(summary: pd.DataFrame, path: Path) -> None:
     x = np.arange(len(scenarios))
     for k, c in enumerate(controllers):
         sub = summary[summary["controller"] == c].set_index("scenario").reindex(scenarios)
-        axes[0].bar(x + k * width, 100 * sub["collision_rate"], width, yerr=100 * sub["collision_se"], label=c)
+        axes[0].bar(x + k * width, 100 * sub["failure_rate"], width, yerr=100 * sub["failure_se"], label=c)
         axes[1].bar(x + k * width, sub["time_mean_s"], width, yerr=sub["time_std_s"], label=c)
-    for ax, title in zip(axes, ["ego collisions (%)", "time to destination (s)"]):
+    for ax, title in zip(axes, ["C: ego collisions + timeouts (%)", "time to destination (s)"]):
         ax.set_xticks(x + 0.4 - width / 2, scenarios, rotation=30, ha="right")
         ax.set_title(title)
     handles, labels = axes[0].get_legend_handles_labels()

@@ -8,6 +8,7 @@ Outputs in ``out_dir``:
 * ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
 * ``collisions.csv``: every collision event with its time, pair and source (sumo / geometric);
 * ``timing.csv``: planning latency per trial (wall clock, so not reproducible byte for byte);
+* ``planning_runtimes.parquet``: the wall-clock runtime of every planning call (trial, runtime_ms);
 * ``planning.parquet``: the planner's decisions per control step, for planners that log them.
 """
 
@@ -116,7 +117,7 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     """
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     session = SumoSession(intersection, scenario.simulation.step_s, gui=gui, gui_delay_ms=50 if gui else 0)
-    rows, timing_rows, traj_frames, collision_rows, planning_rows = [], [], [], [], []
+    rows, timing_rows, traj_frames, collision_rows, planning_rows, runtime_rows = [], [], [], [], [], []
     bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",
                disable=not progress or trials < 2, leave=False)
     try:
@@ -134,6 +135,7 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
                 result = TrialResult(trial=k, seed=spec.seed, controller=controller, error=message)
             rows.append(_result_row(result))
             timing_rows.append(_timing_row(result))
+            runtime_rows += [(k, 1e3 * rt) for rt in result.planning_runtimes_s]
             if result.trajectory:
                 frame = pd.DataFrame(result.trajectory, columns=[
                     "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"])
@@ -160,6 +162,8 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
         timing = pd.DataFrame(timing_rows, columns=TIMING_COLUMNS)
         _atomic_write(out_dir / "timing.csv",
                       lambda p: timing.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
+        runtimes = pd.DataFrame(runtime_rows, columns=["trial", "runtime_ms"])
+        _atomic_write(out_dir / "planning_runtimes.parquet", lambda p: runtimes.to_parquet(p, index=False))
         if planning_rows:  # planners that log their decisions (MTPnav: modes, probabilities, costs)
             planning = pd.DataFrame(planning_rows)
             _atomic_write(out_dir / "planning.parquet", lambda p: planning.to_parquet(p, index=False))

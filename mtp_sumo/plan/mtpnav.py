@@ -76,13 +76,19 @@ class MTPnav(Planner):
       probable mode: the ego can stop and wait instead. Only while it can still stop before the first
       place where its path can meet another agent's: past that point it is committed and follows
       the cheapest mode.
+    * ``accelerate``: the chosen mode's ego trajectory is predicted from the ego's own past, so an ego
+      that slowed down is predicted (and would plan) to stay slow. The plan is that trajectory retimed
+      to be never slower than the ego accelerating toward its target speed, if that adds no predicted
+      collision (J_col no larger); otherwise the mode's own trajectory.
     """
 
     name = "mtpnav"
 
     def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5,
-                 collision_against: str = "all", brake_decels: Sequence[float] = (1.0, 1.5)):
+                 collision_against: str = "all", brake_decels: Sequence[float] = (1.0, 1.5),
+                 accelerate: bool = True):
         super().__init__()
+        self.accelerate = accelerate
         self.predictor = predictor
         self.collision_against = collision_against
         self.brake_decels = tuple(brake_decels)  #: multiples of the ego's deceleration
@@ -150,18 +156,38 @@ class MTPnav(Planner):
         m = len(probabilities)
         allowed = np.arange(len(candidates)) < m if (costs["collision"][:m] <= 0).any() else np.ones(len(candidates), bool)
         best = int(np.argmin(np.where(allowed, costs["total"], np.inf)))
-        s_front, speeds = _speed_profile_along(obs.ego_movement, candidates[best], obs.step_s)
+        plan_xy, accelerated = candidates[best], False
+        if best < m and self.accelerate:
+            faster = self._accelerated(obs, plan_xy)
+            if faster is not None:
+                check = mode_costs(faster[None], others_xy, probabilities, obs.ego_movement, obs.step_s, self.weights,
+                                   float(history[0, -1, 2]), others_heading, self.collision_against,
+                                   np.array([best]))
+                if check["collision"][0] <= costs["collision"][best]:
+                    plan_xy, accelerated = faster, True
+        s_front, speeds = _speed_profile_along(obs.ego_movement, plan_xy, obs.step_s)
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
         speeds[0] = float(speeds[:k].mean())  # the tracker follows the mean of the first k planned steps
-        self._last = (pred.trajectories, probabilities, candidates[best], best if best < len(probabilities) else None)
+        self._last = (pred.trajectories, probabilities, plan_xy, best if best < m else None)
         self.log.append({"time_s": obs.time_s, "mode_keys": mode_keys, "probabilities": probabilities.tolist(),
                          "candidates": candidate_keys,
                          **{f"cost_{name}": values.astype(float).tolist() for name, values in costs.items()},
-                         "chosen": best})
+                         "chosen": best, "accelerated": accelerated})
         times = obs.step_s * np.arange(1, len(speeds) + 1)
-        heading = headings_from_positions(candidates[best][None], history[0, -1, 2])[0]
-        return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=candidates[best],
-                                 heading_rad=heading)
+        heading = headings_from_positions(plan_xy[None], history[0, -1, 2])[0]
+        return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=plan_xy, heading_rad=heading)
+
+    def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
+        """The chosen mode's ego trajectory retimed along the path so that it is never slower than the ego
+        accelerating (at its own acceleration) toward its target speed; None if it already is."""
+        _s, v_mode = _speed_profile_along(obs.ego_movement, plan_xy, obs.step_s)
+        t = obs.step_s * np.arange(1, len(v_mode) + 1)
+        p = obs.ego_params
+        v_free = np.minimum(max(p.target_speed_mps, obs.ego.speed_mps), obs.ego.speed_mps + p.accel_mps2 * t)
+        if np.all(v_free <= v_mode + 0.05):
+            return None
+        v = np.maximum(v_mode, v_free)
+        return obs.ego_movement.position(obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(v) * obs.step_s)
 
     def overlay(self) -> list[OverlayLine]:
         """A polyline per agent per predicted mode, shaded by the mode's probability; the chosen plan
