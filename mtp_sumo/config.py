@@ -157,6 +157,8 @@ class MTPnavConfig(_Frozen):
     #: follow the chosen mode's ego trajectory retimed toward the ego's target speed where that adds no
     #: predicted collision (false, [] brake_decels and collision_against "mode": the paper's planner)
     accelerate: bool = True
+    #: weight in J_col of the others continuing at constant velocity (drivers who ignore the ego)
+    constant_velocity_weight: Float = Field(0.0, ge=0.0, le=1.0)
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
 
 

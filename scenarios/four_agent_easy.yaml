@@ -18,7 +18,7 @@ ego:
   destination: north
   start_distance_m: [45, 55]
   profile: [cautious, aggressive]   # the autopilot ego is homogeneous with the traffic
-  controller: mpc
+  controller: mtpnav      # autopilot | mpc | mtpnav (MTP predictions + the MTPnav planner)
   control_mode: route
   takeover_radius_m: 25
   arrival_distance_m: 40

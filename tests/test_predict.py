@@ -100,7 +100,7 @@ def history(n: int, steps: int = 15) -> np.ndarray:
     return h
 
 
-@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("n", [2, 3, 4])
 def test_predictor_returns_distinct_valid_modes(n):
     pred = Predictor(_random_checkpoint("mtp", n), samples=100, seed=1)
     origins = list(range(n))
@@ -164,7 +164,7 @@ def test_saved_checkpoint_predicts_like_the_modules(tmp_path):
     np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-5)
 
 
-@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("n", [2, 3, 4])
 def test_bundled_models_load_and_predict(n):
     path = BUNDLED_DIR / f"mtp-{n}agents.pt"
     assert path.is_file(), f"bundled model {path} missing"

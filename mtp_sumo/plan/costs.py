@@ -96,14 +96,18 @@ def expected_collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: n
 
 def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndarray, path: Movement, dt: float,
                weights: CostWeights, ego_heading_now: float, others_heading_now: np.ndarray,
-               collision_against: str = "all", candidate_mode: np.ndarray | None = None) -> dict[str, np.ndarray]:
+               collision_against: str = "all", candidate_mode: np.ndarray | None = None,
+               hypotheses_xy: np.ndarray | None = None, hypotheses_weight: np.ndarray | None = None,
+               cv_weight: float = 0.0) -> dict[str, np.ndarray]:
     """Every term (unweighted) and the weighted total of C candidate ego trajectories ``ego_xy`` (C, T, 2),
     each (C,), given M predicted modes (``others_xy`` (M, K, T, 2), ``probabilities`` (M,)).
 
     ``candidate_mode`` (C,): the mode each candidate follows, whose probability gives its J_p (default:
     candidate i is mode i's ego trajectory, C = M). ``collision_against``: "mode" (the paper: a
     candidate against the others of its own mode) or "all" (the expectation over every mode's others,
-    see :func:`expected_collision`).
+    see :func:`expected_collision`). ``hypotheses_xy`` (H, T, 2): single other agents' trajectories
+    outside the modes (e.g. a driver who ignores the ego), each weighted by ``hypotheses_weight`` (H,);
+    their weighted collision count gets weight ``cv_weight`` in J_col, the modes' 1 - that.
     """
     if candidate_mode is None:
         candidate_mode = np.arange(ego_xy.shape[0])
@@ -115,6 +119,13 @@ def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndar
     else:
         col = collision(ego_xy, ego_h, others_xy[candidate_mode], oth_h[candidate_mode], weights.discount,
                         weights.collision_margin_m)
+    if hypotheses_xy is not None and len(hypotheses_xy) and cv_weight > 0.0:
+        hyp_h = headings_from_positions(hypotheses_xy, np.zeros(len(hypotheses_xy)))  # (H, T)
+        ego_c = circle_centres(ego_xy, ego_h)[:, None]  # (C, 1, T, 3, 2)
+        hyp_c = circle_centres(hypotheses_xy, hyp_h)[None]  # (1, H, T, 3, 2)
+        hit = circle_collisions(ego_c, hyp_c, weights.collision_margin_m)  # (C, H, T)
+        per_hyp = (hit * weights.discount ** np.arange(hit.shape[-1])).sum(axis=-1)  # (C, H)
+        col = (1.0 - cv_weight) * col + cv_weight * (per_hyp @ np.asarray(hypotheses_weight, dtype=float))
     terms = {
         "smooth": smoothness(ego_xy, dt, weights.discount),
         "reference": cross_track(ego_xy, ego_h, path, weights.discount),

@@ -78,17 +78,21 @@ class MTPnav(Planner):
       the cheapest mode.
     * ``accelerate``: the chosen mode's ego trajectory is predicted from the ego's own past, so an ego
       that slowed down is predicted (and would plan) to stay slow. The plan is that trajectory retimed
-      to be never slower than the ego accelerating toward its target speed, if that adds no predicted
-      collision (J_col no larger); otherwise the mode's own trajectory.
+      to be never slower than the ego accelerating toward its target speed, if that is predicted to be
+      collision-free (J_col = 0); otherwise the mode's own trajectory.
+    * ``constant_velocity_weight``: J_col also counts each other agent keeping its speed along each path
+      it may take (drivers who ignore the ego; each path weighted by the modes' probability of that
+      destination), with this weight (the modes get 1 minus it).
     """
 
     name = "mtpnav"
 
     def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5,
                  collision_against: str = "all", brake_decels: Sequence[float] = (1.0, 1.5),
-                 accelerate: bool = True):
+                 accelerate: bool = True, constant_velocity_weight: float = 0.0):
         super().__init__()
         self.accelerate = accelerate
+        self.cv_weight = constant_velocity_weight
         self.predictor = predictor
         self.collision_against = collision_against
         self.brake_decels = tuple(brake_decels)  #: multiples of the ego's deceleration
@@ -141,6 +145,8 @@ class MTPnav(Planner):
         probabilities = np.asarray(pred.probabilities, dtype=float)
         others_xy = pred.trajectories[:, 1:]
         others_heading = history[1:, -1, 2]
+        hyp_xy, hyp_w = self._non_yielding(obs, history, origins, pred) if self.cv_weight > 0 else (None, None)
+        cv = dict(hypotheses_xy=hyp_xy, hypotheses_weight=hyp_w, cv_weight=self.cv_weight)
         # candidates: each mode's ego trajectory, then braking along the path
         decels = self._braking_decels(obs)
         brakes = braking_candidates(obs.ego_movement, obs.ego.s_m, obs.ego.speed_mps, decels, obs.step_s,
@@ -150,7 +156,7 @@ class MTPnav(Planner):
                                          np.full(len(decels), int(np.argmax(probabilities)))])
         candidate_keys = mode_keys + [f"brake {a:.1f} m/s2" for a in decels]
         costs = mode_costs(candidates, others_xy, probabilities, obs.ego_movement, obs.step_s, self.weights,
-                           float(history[0, -1, 2]), others_heading, self.collision_against, candidate_mode)
+                           float(history[0, -1, 2]), others_heading, self.collision_against, candidate_mode, **cv)
         # braking is a fallback: a candidate only when every mode's ego trajectory is predicted to collide
         # (J has no progress term, so a stopped ego would otherwise always win on smoothness)
         m = len(probabilities)
@@ -162,8 +168,8 @@ class MTPnav(Planner):
             if faster is not None:
                 check = mode_costs(faster[None], others_xy, probabilities, obs.ego_movement, obs.step_s, self.weights,
                                    float(history[0, -1, 2]), others_heading, self.collision_against,
-                                   np.array([best]))
-                if check["collision"][0] <= costs["collision"][best]:
+                                   np.array([best]), **cv)
+                if check["collision"][0] <= 0.0:
                     plan_xy, accelerated = faster, True
         s_front, speeds = _speed_profile_along(obs.ego_movement, plan_xy, obs.step_s)
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
@@ -176,6 +182,35 @@ class MTPnav(Planner):
         times = obs.step_s * np.arange(1, len(speeds) + 1)
         heading = headings_from_positions(plan_xy[None], history[0, -1, 2])[0]
         return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=plan_xy, heading_rad=heading)
+
+    def _non_yielding(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Each other agent keeping its current speed along each path it may be on (every movement from its
+        origin arm whose path it is on now), weighted by the modes' probability of that destination:
+        trajectories (H, T, 2) and weights (H,). These are the drivers who do not yield to the ego."""
+        steps = pred.trajectories.shape[2]
+        t_s = obs.step_s * np.arange(1, steps + 1)
+        xys, weights = [], []
+        for k in range(1, len(origins)):
+            pos, speed = history[k, -1, :2], max(float(history[k, -1, 3]), 0.0)
+            if pred.modes is not None:
+                p_dest: dict[int, float] = {}
+                for mode, p in zip(pred.modes, pred.probabilities):
+                    p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
+            else:
+                p_dest = {}
+            for (o, d), path in obs.intersection.movements.items():
+                if o != origins[k]:
+                    continue
+                s_now = float(path.project(pos))
+                if np.linalg.norm(path.position(s_now) - pos) > 1.5:  # not on this path (any more)
+                    continue
+                xys.append(path.position(s_now + speed * t_s))
+                weights.append(p_dest.get(d, 0.0) if p_dest else 1.0)
+        if not xys:
+            return np.zeros((0, steps, 2)), np.zeros(0)
+        w = np.asarray(weights)
+        return np.stack(xys), w
 
     def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
         """The chosen mode's ego trajectory retimed along the path so that it is never slower than the ego
