@@ -158,7 +158,9 @@ class MTPnavConfig(_Frozen):
     #: predicted collision (false, [] brake_decels and collision_against "mode": the paper's planner)
     accelerate: bool = True
     #: weight in J_col of the others continuing at constant velocity (drivers who ignore the ego)
-    constant_velocity_weight: Float = Field(0.0, ge=0.0, le=1.0)
+    constant_velocity_weight: Float = Field(0.3, ge=0.0, le=1.0)
+    #: those drivers speed up at this rate (m/s^2) toward 12 m/s (0: they keep their speed)
+    non_yielding_accel_mps2: Float = Field(2.0, ge=0.0, le=10.0)
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
 
 

@@ -116,8 +116,9 @@ class _ScriptedPredictor:
         return self.out
 
 
-def _observation(ego_y_m: float, ego_speed_mps: float):
-    """The ego on the bundled cross going south -> north at (1.6, ego_y), a car waiting on the west arm."""
+def _observation(ego_y_m: float, ego_speed_mps: float, other_speed_mps: float = 0.0):
+    """The ego on the bundled cross going south -> north at (1.6, ego_y), a car 15 m out on the west arm
+    (waiting, or driving east at ``other_speed_mps``)."""
     from mtp_sumo.plan.base import Observation
     from mtp_sumo.state import CAR_LENGTH_M, VehicleState
     from mtp_sumo.trial import DriverParams
@@ -126,9 +127,9 @@ def _observation(ego_y_m: float, ego_speed_mps: float):
     path = inter.movement("south", "north")
     s_front = float(path.project(np.array([1.6, ego_y_m]))) + 0.5 * CAR_LENGTH_M
     ego = VehicleState("ego", 1.6, ego_y_m, np.pi / 2, ego_speed_mps, s_front, "", (0, 2), "mtpnav")
-    other = VehicleState("agent0", -15.0, -1.6, 0.0, 0.0, 80.0, "", (3, 1), "driver")
+    other = VehicleState("agent0", -15.0, -1.6, 0.0, other_speed_mps, 80.0, "", (3, 1), "driver")
     hist = {"ego": np.tile([1.6, ego_y_m, np.pi / 2, ego_speed_mps], (15, 1)),
-            "agent0": np.tile([-15.0, -1.6, 0.0, 0.0], (15, 1))}
+            "agent0": np.tile([-15.0, -1.6, 0.0, other_speed_mps], (15, 1))}
     params = DriverParams("normal", 10.0, 2.5, 4.0, 2.0, 0.5, 0.0)
     return Observation(time_s=0.0, step_s=0.1, ego=ego, others=(other,), history=hist,
                        origin_arms={"ego": 0, "agent0": 3}, ego_movement=path, ego_params=params, intersection=inter)
@@ -172,3 +173,20 @@ def test_mtpnav_speeds_up_a_slow_mode_on_a_free_road():
     held = MTPnav(_ScriptedPredictor([1.0], np.stack([np.stack([creep, blocking])])))
     plan = held.compute_trajectory(_observation(-20.0, 1.0))
     assert not held.log[-1]["accelerated"] and plan.speed_mps[-1] < 1.5
+
+
+def test_a_driver_who_may_not_yield_counts_in_the_collision_term():
+    """MTP's only mode has the crossing car wait, but it drives at 8 m/s toward the ego's lane: with the
+    non-yielding hypothesis (default weight 0.3) going on costs J_col > 0; with weight 0 it is free."""
+    from mtp_sumo.plan.mtpnav import MTPnav
+
+    ego_go = _straight(1.6, -12.0, 0.0, 6.0)  # reaches the west-east lane (y = -1.6) after ~1.7 s
+    waiting = np.repeat(np.array([[-15.0, -1.6]]), 25, axis=0)
+    traj = np.stack([np.stack([ego_go, waiting])])
+    obs = _observation(-12.0, 6.0, other_speed_mps=8.0)
+    with_hypothesis = MTPnav(_ScriptedPredictor([1.0], traj))
+    with_hypothesis.compute_trajectory(obs)
+    assert with_hypothesis.log[-1]["cost_collision"][0] > 0
+    only_modes = MTPnav(_ScriptedPredictor([1.0], traj), constant_velocity_weight=0.0)
+    only_modes.compute_trajectory(obs)
+    assert only_modes.log[-1]["cost_collision"][0] == 0

@@ -55,7 +55,8 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
         weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
         return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against,
                                          brake_decels=cfg.brake_decels, accelerate=cfg.accelerate,
-                                         constant_velocity_weight=cfg.constant_velocity_weight), tracker)
+                                         constant_velocity_weight=cfg.constant_velocity_weight,
+                                         non_yielding_accel_mps2=cfg.non_yielding_accel_mps2), tracker)
     raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
 
 

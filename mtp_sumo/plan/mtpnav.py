@@ -80,8 +80,9 @@ class MTPnav(Planner):
       that slowed down is predicted (and would plan) to stay slow. The plan is that trajectory retimed
       to be never slower than the ego accelerating toward its target speed, if that is predicted to be
       collision-free (J_col = 0); otherwise the mode's own trajectory.
-    * ``constant_velocity_weight``: J_col also counts each other agent keeping its speed along each path
-      it may take (drivers who ignore the ego; each path weighted by the modes' probability of that
+    * ``constant_velocity_weight``: J_col also counts each other agent not yielding along each path
+      it may take (drivers who ignore the ego: from its current speed, speeding up at
+      ``non_yielding_accel_mps2`` toward 12 m/s; each path weighted by the modes' probability of that
       destination), with this weight (the modes get 1 minus it).
     """
 
@@ -89,10 +90,13 @@ class MTPnav(Planner):
 
     def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5,
                  collision_against: str = "all", brake_decels: Sequence[float] = (1.0, 1.5),
-                 accelerate: bool = True, constant_velocity_weight: float = 0.0):
+                 accelerate: bool = True, constant_velocity_weight: float = 0.3,
+                 non_yielding_accel_mps2: float = 2.0):
         super().__init__()
         self.accelerate = accelerate
         self.cv_weight = constant_velocity_weight
+        self.non_yielding_accel = non_yielding_accel_mps2
+        self.non_yielding_max_speed = 12.0  #: m/s, the fastest target speed of the drivers
         self.predictor = predictor
         self.collision_against = collision_against
         self.brake_decels = tuple(brake_decels)  #: multiples of the ego's deceleration
@@ -185,9 +189,9 @@ class MTPnav(Planner):
 
     def _non_yielding(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Each other agent keeping its current speed along each path it may be on (every movement from its
-        origin arm whose path it is on now), weighted by the modes' probability of that destination:
-        trajectories (H, T, 2) and weights (H,). These are the drivers who do not yield to the ego."""
+        """Each other agent not yielding along each path it may be on (every movement from its origin arm
+        whose path it is on now): from its current speed, speeding up at ``non_yielding_accel_mps2``, weighted
+        by the modes' probability of that destination: trajectories (H, T, 2) and weights (H,)."""
         steps = pred.trajectories.shape[2]
         t_s = obs.step_s * np.arange(1, steps + 1)
         xys, weights = [], []
@@ -205,7 +209,8 @@ class MTPnav(Planner):
                 s_now = float(path.project(pos))
                 if np.linalg.norm(path.position(s_now) - pos) > 1.5:  # not on this path (any more)
                     continue
-                xys.append(path.position(s_now + speed * t_s))
+                v = np.minimum(speed + self.non_yielding_accel * t_s, max(speed, self.non_yielding_max_speed))
+                xys.append(path.position(s_now + np.cumsum(v) * obs.step_s))
                 weights.append(p_dest.get(d, 0.0) if p_dest else 1.0)
         if not xys:
             return np.zeros((0, steps, 2)), np.zeros(0)
