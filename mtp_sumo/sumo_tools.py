@@ -14,7 +14,7 @@ def sumo_binary(name: str) -> str:
     """Absolute path of a SUMO program (``sumo``, ``sumo-gui``, ``netconvert``, ``netgenerate``)."""
     found = shutil.which(name) or shutil.which(name, path=os.path.dirname(sys.executable))
     if found:
-        return found
+        return os.path.abspath(found)  # a relative PATH entry (PATH=.venv/bin:...) must not depend on the cwd
     try:
         import sumo  # eclipse-sumo
 
@@ -23,4 +23,4 @@ def sumo_binary(name: str) -> str:
         found = None
     if not found:
         raise FileNotFoundError(f"{name} not found on PATH or in eclipse-sumo (pip install eclipse-sumo)")
-    return found
+    return os.path.abspath(found)

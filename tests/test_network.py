@@ -19,6 +19,7 @@ import sumolib
 
 from mtp_sumo.network import GeometryError, load_intersection, resolve_intersection
 from mtp_sumo.network.build import NETWORKS_DIR, NetworkError, build_network, derive_unsignalised
+from mtp_sumo.sumo_tools import sumo_binary
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = NETWORKS_DIR / "examples"
@@ -113,7 +114,8 @@ def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_ty
         edges.append(f'<edge id="X2{name}" from="X" to="{name}" numLanes="{lanes}" speed="13.89"/>')
     (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
-    subprocess.run(["netconvert", "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml", *NETCONVERT_FLAGS,
+    subprocess.run([sumo_binary("netconvert"), "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml",
+                    *NETCONVERT_FLAGS,
                     *extra], cwd=folder, check=True, capture_output=True)
     return folder / "x.net.xml"
 
@@ -128,7 +130,7 @@ def example_net(tmp_path) -> Path:
 def grid_net(tmp_path_factory) -> Path:
     """A 3x3 netgenerate grid, two lanes each way, traffic lights guessed (centre B1 is signalised)."""
     folder = tmp_path_factory.mktemp("grid")
-    subprocess.run(["netgenerate", "--grid", "--grid.number", "3", "--grid.length", "150",
+    subprocess.run([sumo_binary("netgenerate"), "--grid", "--grid.number", "3", "--grid.length", "150",
                     "--default.lanenumber", "2", "--tls.guess", "true", "--no-turnarounds", "true",
                     "-o", "grid.net.xml"], cwd=folder, check=True, capture_output=True)
     return folder / "grid.net.xml"
@@ -246,7 +248,7 @@ def test_sumo_detects_junction_collisions_on_the_bundled_net(intersection):
 def test_example_sources_build_the_committed_example(tmp_path):
     for ext in ("nod", "edg"):
         shutil.copy(EXAMPLES / f"tls_two_lane.{ext}.xml", tmp_path)
-    subprocess.run(["netconvert", "-n", "tls_two_lane.nod.xml", "-e", "tls_two_lane.edg.xml",
+    subprocess.run([sumo_binary("netconvert"), "-n", "tls_two_lane.nod.xml", "-e", "tls_two_lane.edg.xml",
                     "-o", "tls_two_lane.net.xml", *NETCONVERT_FLAGS], cwd=tmp_path, check=True,
                    capture_output=True)
     from mtp_sumo.network.build import _normalise_header
@@ -385,7 +387,8 @@ def test_unsignalised_priority_junction_is_derived_too(tmp_path):
 def test_left_hand_net_picks_lanes_by_geometry(tmp_path):
     shutil.copy(EXAMPLES / "tls_two_lane.nod.xml", tmp_path)
     shutil.copy(EXAMPLES / "tls_two_lane.edg.xml", tmp_path)
-    subprocess.run(["netconvert", "-n", "tls_two_lane.nod.xml", "-e", "tls_two_lane.edg.xml", "-o", "lh.net.xml",
+    subprocess.run([sumo_binary("netconvert"), "-n", "tls_two_lane.nod.xml", "-e", "tls_two_lane.edg.xml",
+                    "-o", "lh.net.xml",
                     "--lefthand", "true", *NETCONVERT_FLAGS], cwd=tmp_path, check=True, capture_output=True)
     inter = resolve_intersection(tmp_path / "lh.net.xml", "J")
     assert len(inter.movements) == 12

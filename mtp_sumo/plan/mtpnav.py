@@ -65,15 +65,16 @@ def braking_candidates(path, front_s_m: float, speed_mps: float, decels_mps2: Se
 
 
 class MTPnav(Planner):
-    """The paper's MTPnav, with two additions that make it robust to drivers who do not yield
-    (both configurable, both off gives the paper's planner):
+    """The paper's MTPnav, with four additions that make it robust to drivers who do not yield (each
+    configurable; ``collision_against="mode"``, ``brake_decels=()``, ``accelerate=False`` and
+    ``constant_velocity_weight=0`` give the paper's planner):
 
     * ``collision_against="all"``: J_col of a candidate is its expected collision over every
       predicted mode's other agents (weighted by p), not only those of its own mode;
     * ``brake_decels``: when every mode's ego trajectory is predicted to collide (J_col > 0 for all),
-      candidates that brake along the path (at the deceleration that stops at the stop line, and at
-      these multiples of the ego's own) join them, scored with the same J and the J_p of the most
-      probable mode: the ego can stop and wait instead. Only while it can still stop before the first
+      candidates that brake along the path (at the deceleration that stops just before the first
+      conflict zone, and at these multiples of the ego's own) join them, scored with the same J and
+      the J_p of the most probable mode: the ego can stop and wait instead. Only while it can still stop before the first
       place where its path can meet another agent's: past that point it is committed and follows
       the cheapest mode.
     * ``accelerate``: the chosen mode's ego trajectory is predicted from the ego's own past, so an ego
@@ -164,7 +165,8 @@ class MTPnav(Planner):
         # braking is a fallback: a candidate only when every mode's ego trajectory is predicted to collide
         # (J has no progress term, so a stopped ego would otherwise always win on smoothness)
         m = len(probabilities)
-        allowed = np.arange(len(candidates)) < m if (costs["collision"][:m] <= 0).any() else np.ones(len(candidates), bool)
+        allowed = (np.arange(len(candidates)) < m if (costs["collision"][:m] <= 0).any()
+                   else np.ones(len(candidates), bool))
         best = int(np.argmin(np.where(allowed, costs["total"], np.inf)))
         plan_xy, accelerated = candidates[best], False
         if best < m and self.accelerate:

@@ -96,13 +96,19 @@ def plot_trial(run_dir: Path, trial: int, out: Path, intersection: Intersection)
 
     if has_modes:
         ax = axes[2]
-        keys = sorted({k for ks in planning["mode_keys"] for k in ks})
+        # the chosen candidate: a mode, or (MTPnav) a braking candidate, which has no probability
+        names = planning["candidates"] if "candidates" in planning.columns else planning["mode_keys"]
+        chosen = [ks[c] for ks, c in zip(names, planning["chosen"])]
+        keys = sorted(set(chosen))
         index = {k: i for i, k in enumerate(keys)}
-        chosen = [ks[c] for ks, c in zip(planning["mode_keys"], planning["chosen"])]
-        prob = [float(ps[c]) for ps, c in zip(planning["probabilities"], planning["chosen"])]
-        sc = ax.scatter(planning["time_s"], [index[k] for k in chosen], c=prob, cmap="viridis", vmin=0, vmax=1, s=12)
+        prob = [float(ps[c]) if c < len(ps) else np.nan for ps, c in zip(planning["probabilities"], planning["chosen"])]
+        import matplotlib
+
+        cmap = matplotlib.colormaps["viridis"].with_extremes(bad="tab:red")
+        sc = ax.scatter(planning["time_s"], [index[k] for k in chosen], c=prob, cmap=cmap, vmin=0, vmax=1, s=12,
+                        plotnonfinite=True)
         ax.set_yticks(range(len(keys)), keys, fontsize=6)
         ax.set_xlabel("time (s)")
-        ax.set_title("chosen mode (colour: its probability)")
+        ax.set_title("chosen mode (colour: its probability; red: braking)")
         fig.colorbar(sc, ax=ax)
     return save_figure(fig, out)
