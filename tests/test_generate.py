@@ -58,6 +58,16 @@ def clean_run(tmp_path_factory):
     return out, summary
 
 
+@pytest.fixture(scope="module")
+def long_clean_run(tmp_path_factory):
+    """A reference long enough (limit 1000, 20 shards) that a run interrupted after its first shard is
+    always interrupted mid-way, however loaded the machine (with 4 shards a busy test process could
+    see the interrupted run finish first)."""
+    out = tmp_path_factory.mktemp("clean_long") / "ds"
+    generate(_config(), out, workers=1, limit=1000, progress=False)
+    return out
+
+
 # ----------------------------------------------------------------------------- grid
 @pytest.mark.parametrize("name, total, n_conf", [("two", 132_300, 27), ("three", 1_296_000, 162),
                                                    ("four", 531_441, 81)])
@@ -279,11 +289,11 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 
 @pytest.mark.parametrize("how", ["sigkill", "ctrl-c"])
-def test_killed_run_resumes_to_exactly_the_clean_runs_content(clean_run, tmp_path, how):
-    ref_out, _ = clean_run
+def test_killed_run_resumes_to_exactly_the_clean_runs_content(long_clean_run, tmp_path, how):
+    ref_out = long_clean_run
     cfg = _write_config(tmp_path / "small.yaml")
     out = tmp_path / "ds"
-    cmd = _cli(cfg, "--out", out, "--limit", 200, "--workers", 2, "--quiet")
+    cmd = _cli(cfg, "--out", out, "--limit", 1000, "--workers", 2, "--quiet")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         _wait_for_shards(out, 1, proc)
@@ -304,7 +314,7 @@ def test_killed_run_resumes_to_exactly_the_clean_runs_content(clean_run, tmp_pat
     else:
         assert proc.returncode == -signal.SIGKILL
     written = sorted(p.name for p in (out / "shards").glob("shard-*.parquet"))
-    assert 1 <= len(written) < 4, written
+    assert 1 <= len(written) < 20, written
     assert not (out / "manifest.json").exists()
     with pytest.raises(StoreError, match="did not finish"):
         open_dataset(out)
