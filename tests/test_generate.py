@@ -294,7 +294,10 @@ def test_killed_run_resumes_to_exactly_the_clean_runs_content(long_clean_run, tm
     cfg = _write_config(tmp_path / "small.yaml")
     out = tmp_path / "ds"
     cmd = _cli(cfg, "--out", out, "--limit", 1000, "--workers", 2, "--quiet")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # a test runner started in the background (`cmd &` in a script) passes SIGINT on as ignored, and a
+    # Python started with SIGINT ignored never raises KeyboardInterrupt: give the CLI a terminal's default
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         _wait_for_shards(out, 1, proc)
         if how == "sigkill":
