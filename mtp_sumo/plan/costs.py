@@ -79,18 +79,24 @@ def collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray
     return (hit * discount ** np.arange(hit.shape[1])).sum(axis=1)
 
 
+def _discounted_hits(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray, others_heading: np.ndarray,
+                     discount: float, margin_m: float) -> np.ndarray:
+    """Discounted count of steps at which candidate c (``ego_xy`` (C, T, 2)) touches any agent of group g
+    (``others_xy`` (G, K, T, 2): a mode's K others, or one hypothesis with K = 1): (C, G)."""
+    ego_c = circle_centres(ego_xy, ego_heading)[:, None, None]  # (C, 1, 1, T, 3, 2)
+    oth_c = circle_centres(others_xy, others_heading)[None]  # (1, G, K, T, 3, 2)
+    hit = circle_collisions(ego_c, oth_c, margin_m).any(axis=2)  # (C, G, T)
+    return (hit * discount ** np.arange(hit.shape[-1])).sum(axis=-1)
+
+
 def expected_collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray,
                        others_heading: np.ndarray, probabilities: np.ndarray, discount: float, margin_m: float
                        ) -> np.ndarray:
     """J_col of mode i's ego trajectory against the others' trajectories of EVERY mode j, weighted by
     p_j (M,): the ego can choose its own behaviour, not the other drivers' intentions."""
-    m = ego_xy.shape[0]
     if others_xy.shape[1] == 0:
-        return np.zeros(m)
-    ego_c = circle_centres(ego_xy, ego_heading)[:, None, None]  # (M, 1, 1, T, 3, 2)
-    oth_c = circle_centres(others_xy, others_heading)[None]  # (1, M, K, T, 3, 2)
-    hit = circle_collisions(ego_c, oth_c, margin_m).any(axis=2)  # (M, M, T)
-    per_pair = (hit * discount ** np.arange(hit.shape[-1])).sum(axis=-1)  # (M_ego, M_others)
+        return np.zeros(ego_xy.shape[0])
+    per_pair = _discounted_hits(ego_xy, ego_heading, others_xy, others_heading, discount, margin_m)
     return per_pair @ (probabilities / probabilities.sum())
 
 
@@ -121,10 +127,8 @@ def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndar
                         weights.collision_margin_m)
     if hypotheses_xy is not None and len(hypotheses_xy) and cv_weight > 0.0:
         hyp_h = headings_from_positions(hypotheses_xy, np.zeros(len(hypotheses_xy)))  # (H, T)
-        ego_c = circle_centres(ego_xy, ego_h)[:, None]  # (C, 1, T, 3, 2)
-        hyp_c = circle_centres(hypotheses_xy, hyp_h)[None]  # (1, H, T, 3, 2)
-        hit = circle_collisions(ego_c, hyp_c, weights.collision_margin_m)  # (C, H, T)
-        per_hyp = (hit * weights.discount ** np.arange(hit.shape[-1])).sum(axis=-1)  # (C, H)
+        per_hyp = _discounted_hits(ego_xy, ego_h, hypotheses_xy[:, None], hyp_h[:, None], weights.discount,
+                                   weights.collision_margin_m)  # (C, H)
         col = (1.0 - cv_weight) * col + cv_weight * (per_hyp @ np.asarray(hypotheses_weight, dtype=float))
     terms = {
         "smooth": smoothness(ego_xy, dt, weights.discount),
