@@ -100,6 +100,29 @@ def expected_collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: n
     return per_pair @ (probabilities / probabilities.sum())
 
 
+def collision_term(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray, probabilities: np.ndarray,
+                   weights: CostWeights, others_heading_now: np.ndarray, collision_against: str = "all",
+                   candidate_mode: np.ndarray | None = None, hypotheses_xy: np.ndarray | None = None,
+                   hypotheses_weight: np.ndarray | None = None, cv_weight: float = 0.0) -> np.ndarray:
+    """J_col (C,) of candidates ``ego_xy`` (C, T, 2) with headings ``ego_heading`` (C, T); the arguments
+    as in :func:`mode_costs`, which adds the other terms."""
+    if candidate_mode is None:
+        candidate_mode = np.arange(ego_xy.shape[0])
+    oth_h = headings_from_positions(others_xy, np.broadcast_to(others_heading_now, others_xy.shape[:2]))
+    if collision_against == "all":
+        col = expected_collision(ego_xy, ego_heading, others_xy, oth_h, probabilities, weights.discount,
+                                 weights.collision_margin_m)
+    else:
+        col = collision(ego_xy, ego_heading, others_xy[candidate_mode], oth_h[candidate_mode], weights.discount,
+                        weights.collision_margin_m)
+    if hypotheses_xy is not None and len(hypotheses_xy) and cv_weight > 0.0:
+        hyp_h = headings_from_positions(hypotheses_xy, np.zeros(len(hypotheses_xy)))  # (H, T)
+        per_hyp = _discounted_hits(ego_xy, ego_heading, hypotheses_xy[:, None], hyp_h[:, None], weights.discount,
+                                   weights.collision_margin_m)  # (C, H)
+        col = (1.0 - cv_weight) * col + cv_weight * (per_hyp @ np.asarray(hypotheses_weight, dtype=float))
+    return col
+
+
 def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndarray, path: Movement, dt: float,
                weights: CostWeights, ego_heading_now: float, others_heading_now: np.ndarray,
                collision_against: str = "all", candidate_mode: np.ndarray | None = None,
@@ -118,18 +141,8 @@ def mode_costs(ego_xy: np.ndarray, others_xy: np.ndarray, probabilities: np.ndar
     if candidate_mode is None:
         candidate_mode = np.arange(ego_xy.shape[0])
     ego_h = headings_from_positions(ego_xy, np.full(ego_xy.shape[0], ego_heading_now))
-    oth_h = headings_from_positions(others_xy, np.broadcast_to(others_heading_now, others_xy.shape[:2]))
-    if collision_against == "all":
-        col = expected_collision(ego_xy, ego_h, others_xy, oth_h, probabilities, weights.discount,
-                                 weights.collision_margin_m)
-    else:
-        col = collision(ego_xy, ego_h, others_xy[candidate_mode], oth_h[candidate_mode], weights.discount,
-                        weights.collision_margin_m)
-    if hypotheses_xy is not None and len(hypotheses_xy) and cv_weight > 0.0:
-        hyp_h = headings_from_positions(hypotheses_xy, np.zeros(len(hypotheses_xy)))  # (H, T)
-        per_hyp = _discounted_hits(ego_xy, ego_h, hypotheses_xy[:, None], hyp_h[:, None], weights.discount,
-                                   weights.collision_margin_m)  # (C, H)
-        col = (1.0 - cv_weight) * col + cv_weight * (per_hyp @ np.asarray(hypotheses_weight, dtype=float))
+    col = collision_term(ego_xy, ego_h, others_xy, probabilities, weights, others_heading_now, collision_against,
+                         candidate_mode, hypotheses_xy, hypotheses_weight, cv_weight)
     terms = {
         "smooth": smoothness(ego_xy, dt, weights.discount),
         "reference": cross_track(ego_xy, ego_h, path, weights.discount),

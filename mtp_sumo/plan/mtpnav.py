@@ -18,7 +18,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
-from mtp_sumo.plan.costs import CostWeights, headings_from_positions, mode_costs
+from mtp_sumo.plan.costs import CostWeights, collision_term, headings_from_positions, mode_costs
 from mtp_sumo.state import CAR_LENGTH_M
 from mtp_sumo.topology import mode_to_key
 
@@ -74,9 +74,9 @@ class MTPnav(Planner):
     * ``brake_decels``: when every mode's ego trajectory is predicted to collide (J_col > 0 for all),
       candidates that brake along the path (at the deceleration that stops just before the first
       conflict zone, and at these multiples of the ego's own) join them, scored with the same J and
-      the J_p of the most probable mode: the ego can stop and wait instead. Only while it can still stop before the first
-      place where its path can meet another agent's: past that point it is committed and follows
-      the cheapest mode.
+      the J_p of the most probable mode: the ego can stop and wait instead. Only while it can still
+      stop before the first place where its path can meet another agent's: past that point it is
+      committed and follows the cheapest mode.
     * ``accelerate``: the chosen mode's ego trajectory is predicted from the ego's own past, so an ego
       that slowed down is predicted (and would plan) to stay slow. The plan is that trajectory retimed
       to be never slower than the ego accelerating toward its target speed, if that is predicted to be
@@ -172,10 +172,10 @@ class MTPnav(Planner):
         if best < m and self.accelerate:
             faster = self._accelerated(obs, plan_xy)
             if faster is not None:
-                check = mode_costs(faster[None], others_xy, probabilities, obs.ego_movement, obs.step_s, self.weights,
-                                   float(history[0, -1, 2]), others_heading, self.collision_against,
-                                   np.array([best]), **cv)
-                if check["collision"][0] <= 0.0:
+                faster_h = headings_from_positions(faster[None], np.array([history[0, -1, 2]]))
+                col = collision_term(faster[None], faster_h, others_xy, probabilities, self.weights, others_heading,
+                                     self.collision_against, np.array([best]), **cv)
+                if col[0] <= 0.0:
                     plan_xy, accelerated = faster, True
         s_front, speeds = _speed_profile_along(obs.ego_movement, plan_xy, obs.step_s)
         k = max(1, min(self.speed_smoothing_steps, len(speeds)))
