@@ -98,6 +98,37 @@ def test_mode_conditioning_changes_the_prediction(kind):
     assert (a - other_wind).abs().max() > 1e-4
 
 
+@pytest.mark.parametrize("kind", ["mtp", "mtp-fc"])
+def test_batched_history_pass_equals_the_step_by_step_recurrence(kind):
+    """G_en over the whole history in one batch, G_re step by step, G_de once (MTPStep.history, the
+    mode predictor's latent_steps) compute what stepping the full block T times computes."""
+    from mtp_sumo.model.graph import graph_sequence
+
+    torch.manual_seed(2)
+    cfg = ModelConfig(kind=kind, n_agents=3)
+    mods = build_modules(cfg)
+    traj, mode = untied(mods["trajectory"]).eval(), mods["mode"].eval()
+    xy, ec, dn = scene(4, 3)
+    with torch.no_grad():
+        ce, cv = traj.cond(ec, dn)
+        nodes, edges = graph_sequence(xy[:, :, :15], traj.graph, cfg.pos_scale, cfg.disp_scale)
+        r = cfg.recurrent if kind == "mtp" else 0
+        h = (xy.new_zeros(4, 3, r), xy.new_zeros(4, 6, r), xy.new_zeros(4, r))
+        for t in range(0 if kind == "mtp" else 14, 15):
+            delta, *h = traj.step(nodes[:, t], edges[:, t], *h, ce, cv)
+        fast_delta, *fast_h = traj.step.history(nodes, edges, ce, cv)
+        torch.testing.assert_close(fast_delta, delta, atol=1e-6, rtol=1e-5)
+        for a, b in zip(fast_h, h):
+            torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+        if kind == "mtp":  # the mode predictor: every step's Gaussian from step 10 on, step by step
+            per_step = [mode.latent_steps(xy[:, :, :t + 1], t) for t in range(10, 40)]
+            batched = mode.latent_steps(xy, 10)
+            for k, (mu, lv) in enumerate(batched):
+                torch.testing.assert_close(mu, torch.cat([p[k][0] for p in per_step], 1), atol=1e-5, rtol=1e-5)
+                torch.testing.assert_close(lv, torch.cat([p[k][1] for p in per_step], 1), atol=1e-5, rtol=1e-5)
+    assert delta.abs().max() > 1e-4  # the untied head gives a real change, not the zero of an untrained one
+
+
 def test_mtp_is_permutation_equivariant():
     """Relabelling the agents relabels the prediction: the graph blocks have no agent order."""
     torch.manual_seed(1)

@@ -154,6 +154,11 @@ class MTPStep(nn.Module):
     the hidden graph (``(B, N, R)``, ``(B, E, R)``, ``(B, R)``; size 0 without recurrence), the
     embedded mode ``(B, E, C)``, ``(B, N, C)``. Returns the change of the normalised per-step
     displacement ``(B, N, 2)`` and the new hidden graph.
+
+    :meth:`history` runs the same function over the whole history at once and returns only what its
+    last step gives, which is all the reconstruction keeps of it: G_en has no state, so it takes every
+    history graph in one batch; only G_re runs step by step; g_l1 and G_de, whose outputs during the
+    history are discarded, run once, at the last step.
     """
 
     def __init__(self, cfg: ModelConfig, recurrent: bool):
@@ -181,6 +186,39 @@ class MTPStep(nn.Module):
             g1 = self.core(g0, ce, cv)
         disp, _ = self.decoder(g1, ce, cv)
         return disp, h_nodes, h_edges, h_globals
+
+    def history(self, nodes: Tensor, edges: Tensor, ce: Tensor, cv: Tensor
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The steps over a whole history, node ``(B, T, N, 4)`` and edge ``(B, T, E, 2)`` attributes, from
+        the zero hidden graph: the same as calling :meth:`forward` T times and keeping the last output.
+        MTP-fc, with no state, only needs the last graph."""
+        if not self.recurrent:
+            g1 = self.core(self.encoder(nodes[:, -1], edges[:, -1], ce, cv), ce, cv)
+            disp, _ = self.decoder(g1, ce, cv)
+            b, _, n = nodes.shape[:3]
+            return disp, nodes.new_zeros(b, n, 0), nodes.new_zeros(b, edges.shape[2], 0), nodes.new_zeros(b, 0)
+        g0s = encode_sequence(self.encoder, nodes, edges, ce, cv)
+        h = self.core.initial(nodes.shape[0], nodes)
+        for g0 in g0s:
+            h = self.core(g0, h, ce, cv)
+        disp, _ = self.decoder(self.core.modify(g0s[-1], h), ce, cv)
+        return disp, h.nodes, h.edges, h.globals
+
+
+def encode_sequence(encoder: GraphEncoder, nodes: Tensor, edges: Tensor, ce: Tensor | None = None,
+                    cv: Tensor | None = None) -> list[Graph]:
+    """G_en over every step of a sequence in one batch (it has no state): node ``(B, T, N, Dv)`` and
+    edge ``(B, T, E, De)`` attributes, the mode ``(B, E, C)`` / ``(B, N, C)`` the same at every step ->
+    the T latent graphs g_l0, in order."""
+    b, t, n = nodes.shape[:3]
+    e = edges.shape[2]
+
+    def per_step(c: Tensor | None, rows: int) -> Tensor | None:
+        return None if c is None else c.unsqueeze(1).expand(b, t, rows, c.shape[-1]).reshape(b * t, rows, -1)
+
+    g = encoder(nodes.reshape(b * t, n, -1), edges.reshape(b * t, e, -1), per_step(ce, e), per_step(cv, n))
+    gn, ge, gu = g.nodes.reshape(b, t, n, -1), g.edges.reshape(b, t, e, -1), g.globals.reshape(b, t, -1)
+    return [Graph(gn[:, k], ge[:, k], gu[:, k]) for k in range(t)]
 
 
 class _RolloutStep(nn.Module):
@@ -248,18 +286,13 @@ class MTPTrajectory(nn.Module):
         """``past_xy (B, N, P, 2)`` m, mode ``(B, E)``, ``(B, N)`` -> future positions ``(B, N, F, 2)`` m."""
         cfg = self.cfg
         future = future or cfg.future
-        b, n = past_xy.shape[:2]
         if fast and "full" in self._fast and self._fast["full"][0] == past_xy.shape[2] and future == cfg.future:
             return self._fast["full"][1](past_xy, edge_classes, destinations)
-        step, roll = self.step, self._rollout_step()
+        roll = self._rollout_step()
         ce, cv = self.cond(edge_classes, destinations)
         nodes, edges = graph_sequence(past_xy, self.graph, cfg.pos_scale, cfg.disp_scale)
-        r = cfg.recurrent if self.recurrent else 0
-        hv, he, hu = past_xy.new_zeros(b, n, r), past_xy.new_zeros(b, self.graph.n_edges, r), past_xy.new_zeros(b, r)
-        # MTP-fc has no state: only the last history graph influences the rollout
-        first = 0 if self.recurrent else past_xy.shape[2] - 1
-        for t in range(first, past_xy.shape[2]):
-            delta, hv, he, hu = step(nodes[:, t], edges[:, t], hv, he, hu, ce, cv)
+        # the history steps (their outputs discarded but the last); MTP-fc sees only the last graph
+        delta, hv, he, hu = self.step.history(nodes, edges, ce, cv)
         # residual node update of the decoder: next displacement = current displacement + delta
         disp = nodes[:, -1, :, 2:] + delta
         pos = past_xy[:, :, -1] + disp * cfg.disp_scale
@@ -274,6 +307,14 @@ class MTPTrajectory(nn.Module):
         p = self.cfg.past
         pred = self(xy[:, :, :p], edge_classes, destinations, xy.shape[2] - p)
         return trajectory_mse(pred, xy[:, :, p:]), pred
+
+
+def _stack_graphs(graphs: list[Graph]) -> Graph:
+    """Graphs of one batch B at S steps -> one graph batch of ``B * S`` (window-major, then step)."""
+    def cat(parts: list[Tensor]) -> Tensor:
+        x = torch.stack(parts, 1)
+        return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+    return Graph(cat([g.nodes for g in graphs]), cat([g.edges for g in graphs]), cat([g.globals for g in graphs]))
 
 
 def gaussian_kl(mu: Tensor, logvar: Tensor) -> Tensor:
@@ -393,16 +434,18 @@ class MTPModePredictor(ModePredictor):
         b, n, t_len, _ = xy.shape
         nodes, edges = graph_sequence(xy, self.graph, cfg.pos_scale, cfg.disp_scale)
         if self.recurrent:
-            step = _ModeStep(self.encoder, self.core)
-            r = cfg.recurrent
-            hv, he, hu = xy.new_zeros(b, n, r), xy.new_zeros(b, self.graph.n_edges, r), xy.new_zeros(b, r)
-            outs_v, outs_e = [], []
-            for t in range(t_len):
-                hv, he, hu, lv_, le_ = step(nodes[:, t], edges[:, t], hv, he, hu)
+            # G_en has no state: every step in one batch; G_re step by step; g_l1 only where it is used
+            s = t_len - first
+            g0s = encode_sequence(self.encoder, nodes, edges)
+            h = self.core.initial(b, xy)
+            kept_h, kept_g0 = [], []
+            for t, g0 in enumerate(g0s):
+                h = self.core(g0, h)
                 if t >= first:
-                    outs_v.append(lv_)
-                    outs_e.append(le_)
-            hv, he = torch.stack(outs_v, 1), torch.stack(outs_e, 1)
+                    kept_h.append(h)
+                    kept_g0.append(g0)
+            g1 = self.core.modify(_stack_graphs(kept_g0), _stack_graphs(kept_h))
+            hv, he = g1.nodes.reshape(b, s, n, -1), g1.edges.reshape(b, s, edges.shape[2], -1)
         else:  # no state: every step is independent, so all steps go through as one batch
             s = t_len - first
             nv = nodes[:, first:].reshape(b * s, n, -1)
@@ -416,19 +459,3 @@ class MTPModePredictor(ModePredictor):
     def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
         z_e, z_v = zs
         return self.edge_cn(z_e), self.node_cn(z_v)
-
-
-class _ModeStep(nn.Module):
-    """Encoder + G_re of the mode predictor for one step (built on the fly; shares the parameters)."""
-
-    def __init__(self, encoder: GraphEncoder, core: RecurrentGraphBlock):
-        super().__init__()
-        self.encoder, self.core = encoder, core
-
-    def forward(self, nodes: Tensor, edges: Tensor, h_nodes: Tensor, h_edges: Tensor, h_globals: Tensor
-                ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """-> the new hidden graph (nodes, edges, global) and the latent graph g_l1's nodes and edges."""
-        g0 = self.encoder(nodes, edges)
-        h = self.core(g0, Graph(h_nodes, h_edges, h_globals))
-        g1 = self.core.modify(g0, h)
-        return h.nodes, h.edges, h.globals, g1.nodes, g1.edges
