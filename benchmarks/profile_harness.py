@@ -8,15 +8,14 @@ ego's arrival check off). Prints four parts:
 1. **cProfile** of ``run_trial`` over ``--episodes`` autopilot and ``--mpc-episodes`` MPC episodes:
    the top functions by own time, with calls per step, µs per call and µs per step (profiler overhead
    inflates cheap, frequently called Python functions, so use part 2 for absolute figures);
-2. **sections**: a copy of ``run_trial``'s loop (``rollout.run_trial`` as of this writing) with a
-   ``perf_counter_ns`` around each stage, no profiler: µs per step of each stage;
+2. **sections**: ``run_trial`` itself with its ``stage_times`` laps (a ``perf_counter_ns`` reading
+   after each stage), no profiler: µs per step of each stage;
 3. **SUMO ladder**: bare ``simulationStep`` -> ``SumoSession.step`` (vehicle subscriptions) ->
    ``+ states()``, µs per step, to split SUMO-side subscription cost from Python-side conversion;
 4. **leaf costs**: ``timeit`` of the per-vehicle / per-pair functions on states recorded from the episode.
 
 The episode is the first trial from ``--trial`` on that runs all its steps (see ``harness_speed.pick_trial``).
-The section copy must follow ``mtp_sumo/rollout.py``: the script stops unless the copy's trajectory equals
-``run_trial``'s, and prints its total next to ``run_trial``'s.
+Part 2 prints the episode's time with laps next to its time without, so the laps' own cost shows.
 """
 
 from __future__ import annotations
@@ -40,16 +39,13 @@ from harness_speed import episode_scenario, pick_trial  # noqa: E402
 
 from mtp_sumo import collisions as coll  # noqa: E402
 from mtp_sumo.network import resolve_intersection  # noqa: E402
-from mtp_sumo.plan import Observation, make_controller  # noqa: E402
-from mtp_sumo.rollout import HISTORY_STEPS, TrialResult, _CollisionLog, _min_distance_to_ego, run_trial  # noqa: E402
+from mtp_sumo.rollout import HISTORY_STEPS, StageTimes, _min_distance_to_ego, run_trial  # noqa: E402
 from mtp_sumo.sim.drivers import make_drivers  # noqa: E402
 from mtp_sumo.sim.session import SumoSession  # noqa: E402
 from mtp_sumo.state import VehicleState  # noqa: E402
-from mtp_sumo.trial import EGO_ID  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-SECTIONS = ["sumo_step", "states", "history", "record", "collisions_sumo", "collisions_geometric",
-            "min_distance", "ego_checks", "drivers", "set_speed", "observation", "controller", "loop_other"]
+SECTIONS = StageTimes.STAGES
 
 
 # ------------------------------------------------------------------------------------------------ 1. cProfile
@@ -92,102 +88,6 @@ def _short(file: str, line: int, func: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ 2. sections
-def sectioned_trial(session, scenario, intersection, spec, controller_name: str, acc: dict[str, int],
-                    record: bool = True, keep_states: list | None = None) -> TrialResult:
-    """rollout.run_trial with a clock around each stage (keep in step with mtp_sumo/rollout.py)."""
-    clock = time.perf_counter_ns
-    step_s = scenario.simulation.step_s
-    result = TrialResult(trial=spec.trial, seed=spec.seed, controller=controller_name)
-    controller = make_controller(controller_name, scenario)
-    ego_spec = spec.ego
-    ego_path = intersection.movements[ego_spec.movement]
-    takeover_s = ego_path.s_at_distance_before_centre(scenario.ego.takeover_radius_m)
-    handback_s = ego_path.s_at_distance_after_centre(scenario.ego.takeover_radius_m)
-    arrival_s = ego_path.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
-    params = {v.vehicle_id: v.params for v in spec.vehicles}
-    t_setup = clock()
-    session.reset(spec.seed)
-    for vehicle in spec.vehicles:
-        session.add_vehicle(vehicle)
-    drivers = make_drivers(scenario.drivers.regime.value, intersection, params, step_s, spec.seed)
-    acc["setup"] = acc.get("setup", 0) + clock() - t_setup
-    collisions = _CollisionLog()
-    history: dict[str, deque] = {}
-    phase = "approach"
-    n_steps = int(round(scenario.simulation.time_limit_s / step_s))
-    t_loop = clock()
-    for _ in range(n_steps):
-        c0 = clock()
-        session.step()
-        t = session.time_s
-        c1 = clock()
-        states = session.states()
-        c2 = clock()
-        for vid, st in states.items():
-            history.setdefault(vid, deque(maxlen=HISTORY_STEPS)).append(
-                (st.x_m, st.y_m, st.heading_rad, st.speed_mps))
-        c3 = clock()
-        if record:
-            result.trajectory.extend((t, vid, st.x_m, st.y_m, st.heading_rad, st.speed_mps, st.controlled_by)
-                                     for vid, st in states.items())
-        c4 = clock()
-        for c in session.collisions():
-            collisions.add(t, c.collider, c.victim, "sumo")
-        c5 = clock()
-        for a, b in coll.colliding_pairs(states):
-            collisions.add(t, a, b, "geometric")
-        c6 = clock()
-        result.min_distance_m = min(result.min_distance_m, _min_distance_to_ego(states))
-        c7 = clock()
-        ego_hits = [e for e in collisions.events if e.involves_ego]
-        if ego_hits:
-            result.collided = True
-            break
-        ego = states.get(EGO_ID)
-        if ego is not None and ego.s_m >= arrival_s:
-            result.arrived = True
-            break
-        if controller is not None and ego is not None:
-            if phase == "approach" and ego.s_m >= takeover_s:
-                session.take_over(EGO_ID, controller.name)
-                controller.reset()
-                phase = "controlled"
-            elif phase == "controlled" and ego.s_m >= handback_s:
-                session.hand_back(EGO_ID)
-                phase = "handed_back"
-        exclude = {EGO_ID} if phase == "controlled" else set()
-        c8 = clock()
-        commands = drivers.commands(states, t, exclude)
-        c9 = clock()
-        for vid, speed in commands.items():
-            session.set_speed(vid, speed)
-        c10 = clock()
-        c11 = c12 = c10
-        if phase == "controlled":
-            obs = Observation(
-                time_s=t, step_s=step_s, ego=ego, others=tuple(s for v, s in states.items() if v != EGO_ID),
-                history={vid: np.asarray(h) for vid, h in history.items() if vid in states},
-                ego_movement=ego_path, ego_params=ego_spec.params, intersection=intersection)
-            c11 = clock()
-            command = controller.step(obs)
-            if command.pose is not None:
-                session.move_to(EGO_ID, *command.pose, speed_mps=command.speed_mps)
-            else:
-                session.set_speed(EGO_ID, command.speed_mps)
-            c12 = clock()
-        if keep_states is not None:
-            keep_states.append((t, states, set(exclude)))
-        for name, d in (("sumo_step", c1 - c0), ("states", c2 - c1), ("history", c3 - c2), ("record", c4 - c3),
-                        ("collisions_sumo", c5 - c4), ("collisions_geometric", c6 - c5),
-                        ("min_distance", c7 - c6), ("ego_checks", c8 - c7), ("drivers", c9 - c8),
-                        ("set_speed", c10 - c9), ("observation", c11 - c10), ("controller", c12 - c11)):
-            acc[name] = acc.get(name, 0) + d
-    acc["loop"] = acc.get("loop", 0) + clock() - t_loop
-    if controller is not None:
-        acc["planner"] = acc.get("planner", 0) + int(sum(controller.planner.runtimes_s) * 1e9)
-    return result
-
-
 def clock_overhead_ns() -> float:
     clock = time.perf_counter_ns
     n = 200000
@@ -198,24 +98,28 @@ def clock_overhead_ns() -> float:
 
 
 def sections(session, scenario, intersection, spec, controller: str, episodes: int, n_steps: int) -> None:
+    """run_trial itself, with its ``stage_times`` laps: µs per step of each stage, median over episodes."""
     per_episode: list[dict[str, int]] = []
     ref: list[float] = []
-    sectioned_trial(session, scenario, intersection, spec, controller, {})  # warm-up
+    run_trial(session, scenario, intersection, spec, controller, stage_times=StageTimes())  # warm-up
     for _ in range(episodes):
         gc.collect()
-        acc: dict[str, int] = {}
-        r = sectioned_trial(session, scenario, intersection, spec, controller, acc)
-        assert not (r.collided or r.arrived), "the section copy ended early: it no longer matches run_trial"
-        acc["loop_other"] = acc["loop"] - sum(acc[s] for s in SECTIONS if s in acc)
+        times = StageTimes()
+        r = run_trial(session, scenario, intersection, spec, controller, stage_times=times)
+        assert not (r.collided or r.arrived), "the episode ended early"
+        acc = dict(times.ns)
+        acc["loop"] = sum(v for k, v in acc.items() if k != "setup")
+        if r.planning_runtimes_s:
+            acc["planner"] = int(sum(r.planning_runtimes_s) * 1e9)
         per_episode.append(acc)
         gc.collect()
         t0 = time.perf_counter_ns()
         run_trial(session, scenario, intersection, spec, controller)
         ref.append((time.perf_counter_ns() - t0) / 1e6)
-    med = {k: statistics.median(a[k] for a in per_episode) for k in per_episode[0]}
+    med = {k: statistics.median(a.get(k, 0) for a in per_episode) for k in per_episode[0]}
     overhead = clock_overhead_ns()
     print(f"\n== 2. sections: {controller}, {episodes} episodes, no profiler, median per episode (clock overhead "
-          f"{overhead:.0f} ns per reading, 13 readings per step, not subtracted) ==")
+          f"{overhead:.0f} ns per lap, {len(SECTIONS)} laps per step, not subtracted) ==")
     print(f"{'section':24s} {'us/step':>9s} {'share':>7s}")
     loop_us = med["loop"] / 1e3 / n_steps
     for s in SECTIONS:
@@ -226,8 +130,8 @@ def sections(session, scenario, intersection, spec, controller: str, episodes: i
     if "planner" in med:
         print(f"{'  of which planner':24s} {med['planner'] / 1e3 / n_steps:9.2f}")
     print(f"{'setup (reset+insert)':24s} {med['setup'] / 1e6:9.3f} ms/episode")
-    print(f"episode: section copy {(med['setup'] + med['loop']) / 1e6:.2f} ms, "
-          f"run_trial {statistics.median(ref):.2f} ms (medians)")
+    print(f"episode: with laps {(med['setup'] + med['loop']) / 1e6:.2f} ms, "
+          f"without {statistics.median(ref):.2f} ms (medians)")
 
 
 # ------------------------------------------------------------------------------------------------ 3. ladder
@@ -385,12 +289,6 @@ def main(argv=None) -> int:
     session = SumoSession(intersection, scenario.simulation.step_s)
     try:
         spec, _ = pick_trial(session, scenario, intersection, args.trial, n_steps)
-        for c in ("autopilot", "mpc"):  # the section copy must still match run_trial
-            ref = run_trial(session, scenario, intersection, spec, c)
-            copy = sectioned_trial(session, scenario, intersection, spec, c, {})
-            if ref.trajectory != copy.trajectory:
-                raise SystemExit(f"the section copy's {c} trajectory differs from run_trial's: "
-                                 "update sectioned_trial to follow mtp_sumo/rollout.py")
         print(f"episode: {Path(args.scenario).name} trial {spec.trial} (seed {spec.seed}), {len(spec.vehicles)} "
               f"vehicles, {n_steps} steps")
         if args.episodes:
@@ -401,7 +299,9 @@ def main(argv=None) -> int:
         sections(session, scenario, intersection, spec, "mpc", max(5, args.section_episodes // 5), n_steps)
         ladder(session, spec, n_steps, args.section_episodes)
         recorded: list = []
-        sectioned_trial(session, scenario, intersection, spec, "autopilot", {}, keep_states=recorded)
+        # the autopilot ego is never taken over, so no driver is excluded at any step
+        run_trial(session, scenario, intersection, spec, "autopilot",
+                  on_step=lambda sess, states, _c: recorded.append((sess.time_s, states, set())))
         leaves(session, scenario, intersection, spec, recorded)
     finally:
         session.close()

@@ -13,6 +13,7 @@ arrival, counts as the time limit (30 s, as in the paper).
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -86,6 +87,27 @@ class _CollisionLog:
         return event
 
 
+class StageTimes:
+    """Wall time (ns) that :func:`run_trial`'s loop spends in each of its stages, summed over steps
+    (``benchmarks/profile_harness.py``). ``lap(stage)`` charges the time since the last lap to ``stage``."""
+
+    STAGES = ("sumo_step", "states", "history", "record", "collisions_sumo", "collisions_geometric",
+              "min_distance", "ego_checks", "drivers", "set_speed", "observation", "controller")
+
+    def __init__(self) -> None:
+        self.ns: dict[str, int] = {}
+        self._last = time.perf_counter_ns()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter_ns()
+        self.ns[stage] = self.ns.get(stage, 0) + now - self._last
+        self._last = now
+
+
+def _no_lap(stage: str) -> None:
+    return None
+
+
 def _min_distance_to_ego(states: dict[str, VehicleState]) -> float:
     ego = states.get(EGO_ID)
     if ego is None or len(states) < 2:
@@ -94,10 +116,12 @@ def _min_distance_to_ego(states: dict[str, VehicleState]) -> float:
 
 
 def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
-              controller_name: str, record: bool = True, on_step=None) -> TrialResult:
+              controller_name: str, record: bool = True, on_step=None,
+              stage_times: StageTimes | None = None) -> TrialResult:
     """Run one trial in ``session`` and return its result (trajectory rows if ``record``).
 
     ``on_step(session, states, controller)`` is called after each control step (sumo-gui overlays).
+    ``stage_times``, if given, accumulates the loop's time per stage (profiling).
     """
     step_s = scenario.simulation.step_s
     result = TrialResult(trial=spec.trial, seed=spec.seed, controller=controller_name)
@@ -120,10 +144,14 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
     phase = "approach"  # -> "controlled" -> "handed_back"
 
     n_steps = int(round(scenario.simulation.time_limit_s / step_s))
+    lap = _no_lap if stage_times is None else stage_times.lap
+    lap("setup")
     for _ in range(n_steps):
         session.step()
         t = session.time_s
+        lap("sumo_step")
         states = session.states()
+        lap("states")
         if controller is not None:  # only controllers read the history
             for vid, st in states.items():
                 h = history.get(vid)
@@ -134,16 +162,21 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
                 if vid not in states:
                     x, y, heading, v = h[-1]
                     h.append((x + v * step_s * math.cos(heading), y + v * step_s * math.sin(heading), heading, v))
+        lap("history")
         if record:
             result.trajectory.extend((t, vid, st.x_m, st.y_m, st.heading_rad, st.speed_mps, st.controlled_by)
                                      for vid, st in states.items())
+        lap("record")
 
         # collisions: SUMO's junction/lane checks and our own boxes, both recorded
         for c in session.collisions():
             collisions.add(t, c.collider, c.victim, "sumo")
+        lap("collisions_sumo")
         for a, b in colliding_pairs(states):
             collisions.add(t, a, b, "geometric")
+        lap("collisions_geometric")
         result.min_distance_m = min(result.min_distance_m, _min_distance_to_ego(states))
+        lap("min_distance")
         if collisions.ego_hit:
             ego_hits = [e for e in collisions.events if e.involves_ego]
             result.collided = True
@@ -168,11 +201,15 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
                 session.hand_back(EGO_ID)
                 result.handback_time_s = t
                 phase = "handed_back"
+        lap("ego_checks")
 
         # background drivers (and the ego while it is not controlled)
         exclude = _EGO_ONLY if phase == "controlled" else _NOBODY
-        for vid, speed in drivers.commands(states, t, exclude).items():
+        commands = drivers.commands(states, t, exclude)
+        lap("drivers")
+        for vid, speed in commands.items():
             session.set_speed(vid, speed)
+        lap("set_speed")
 
         if phase == "controlled":
             obs = Observation(
@@ -180,11 +217,13 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
                 history={vid: np.asarray(h) for vid, h in history.items()},
                 origin_arms=origin_arms, ego_movement=ego_path, ego_params=ego_spec.params,
                 intersection=intersection)
+            lap("observation")
             command = controller.step(obs)
             if command.pose is not None:
                 session.move_to(EGO_ID, *command.pose, speed_mps=command.speed_mps)
             else:
                 session.set_speed(EGO_ID, command.speed_mps)
+            lap("controller")
         if on_step is not None:
             on_step(session, states, controller)
 

@@ -82,3 +82,25 @@ def test_sumo_error_in_one_trial_is_reported_and_other_trials_run(repo_root):
         assert 0 < faulty.loc[k, "time_to_destination_s"] <= scenario.simulation.time_limit_s
     pd.testing.assert_frame_equal(faulty.loc[[0, 2]], clean.loc[[0, 2]])
     assert faulty["seed"].tolist() == clean["seed"].tolist()
+
+
+def test_stage_times_cover_the_loop_and_leave_the_trial_unchanged(crossing_scenario, intersection):
+    """run_trial's profiling laps (benchmarks/profile_harness.py) charge every stage, the controller's
+    included, and change nothing in the trial."""
+    from mtp_sumo.rollout import StageTimes, run_trial
+    from mtp_sumo.sim.session import SumoSession
+    from mtp_sumo.trial import sample_trial
+
+    scenario = crossing_scenario(regime="coordinated", controller="mpc")
+    spec = sample_trial(scenario, intersection, 0, run_seed=0)
+    session = SumoSession(intersection, scenario.simulation.step_s)
+    try:
+        plain = run_trial(session, scenario, intersection, spec, "mpc")
+        times = StageTimes()
+        timed = run_trial(session, scenario, intersection, spec, "mpc", stage_times=times)
+    finally:
+        session.close()
+    assert timed.trajectory == plain.trajectory and timed.arrived
+    assert set(times.ns) == set(StageTimes.STAGES) | {"setup"}
+    assert all(ns > 0 for ns in times.ns.values())
+    assert times.ns["controller"] >= 0.9e9 * sum(timed.planning_runtimes_s)
