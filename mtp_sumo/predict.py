@@ -23,6 +23,7 @@ one future with probability 1.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,12 +88,16 @@ class BatchPrediction:
         return Prediction(modes, self.probabilities[rows], self.trajectories[rows], int(self.samples_kept[b]))
 
 
-def _mode_of(origins: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray) -> Mode:
-    n = len(origins)
-    pairs = unordered_pairs(n)
+@functools.lru_cache(maxsize=None)
+def _pair_edges(n: int) -> np.ndarray:
+    """The ordered edge (i, j) of each unordered pair i < j."""
     index = {p: k for k, p in enumerate(ordered_pairs(n))}
-    w = tuple(1 if edge_classes[index[p]] == 1 else -1 for p in pairs)
-    return Mode(tuple(int(o) for o in origins), tuple(int(d) for d in destinations), w)
+    return np.array([index[p] for p in unordered_pairs(n)], dtype=np.int64)
+
+
+def _mode_of(origins: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray) -> Mode:
+    w = np.where(edge_classes[_pair_edges(len(origins))] == 1, 1, -1)
+    return Mode(tuple(int(o) for o in origins), tuple(int(d) for d in destinations), tuple(int(x) for x in w))
 
 
 def distinct_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, ego_destination: Tensor,
