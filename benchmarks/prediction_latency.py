@@ -9,13 +9,15 @@ by the trajectory model in one batch (``mtp_sumo.predict.Predictor.predict``).
     python benchmarks/prediction_latency.py --checkpoint 3=path.pt --agents 3
 
 Prints p50 / p95 / mean (ms) and the mean number of modes per agent count; the last line is one
-JSON object. Target: p95 <= 20 ms for three agents.
+JSON object, with the machine's 1-minute load average before and after (other processes inflate
+p95 most; measure on an otherwise idle machine). Target: p95 <= 20 ms for three agents.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     paths = {int(k): Path(v) for k, v in (c.split("=", 1) for c in args.checkpoint)}
     results = {}
+    load_before = os.getloadavg()[0]
     for n in args.agents:
         path = paths.get(n) or bundled_mtp(n)
         t0 = time.perf_counter()
@@ -119,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
               f"modes {r['modes_mean']:.1f} (max {r['modes_max']})  setup {setup_ms:.0f} ms", flush=True)
     out = {"benchmark": "prediction_latency", "threads": args.threads, "samples": args.samples,
            "jit": not args.no_jit, "histories": str(args.data) if args.data else "synthetic",
-           "torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "results": results}
+           "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+           # other work on the machine inflates p95 most: the 1-minute load average before and after
+           "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}
     if "3" in results:
         out["target_p95_ms_3_agents"] = TARGET_P95_MS_3
         out["target_met"] = results["3"]["p95_ms"] <= TARGET_P95_MS_3
