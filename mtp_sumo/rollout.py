@@ -89,7 +89,9 @@ class _CollisionLog:
 
 class StageTimes:
     """Wall time (ns) that :func:`run_trial`'s loop spends in each of its stages, summed over steps
-    (``benchmarks/profile_harness.py``). ``lap(stage)`` charges the time since the last lap to ``stage``."""
+    (``benchmarks/profile_harness.py``). ``lap(stage)`` charges the time since the last lap to ``stage``;
+    ``setup`` is the time from the object's creation to the first step. When ``run_trial`` gets none,
+    each lap is a no-op call (harness_speed.py: no difference beyond its run-to-run noise)."""
 
     STAGES = ("sumo_step", "states", "history", "record", "collisions_sumo", "collisions_geometric",
               "min_distance", "ego_checks", "drivers", "set_speed", "observation", "controller")
