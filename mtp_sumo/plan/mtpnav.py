@@ -199,25 +199,23 @@ class MTPnav(Planner):
         xys, weights = [], []
         for k in range(1, len(origins)):
             pos, speed = history[k, -1, :2], max(float(history[k, -1, 3]), 0.0)
-            if pred.modes is not None:
-                p_dest: dict[int, float] = {}
-                for mode, p in zip(pred.modes, pred.probabilities):
-                    p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
-            else:
-                p_dest = {}
+            p_dest: dict[int, float] = {}
+            for mode, p in zip(pred.modes or (), pred.probabilities):
+                p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
+            # the same speed profile on every path the agent may be on
+            v = np.minimum(speed + self.non_yielding_accel * t_s, max(speed, self.non_yielding_max_speed))
+            ahead_m = np.cumsum(v) * obs.step_s
             for (o, d), path in obs.intersection.movements.items():
                 if o != origins[k]:
                     continue
                 s_now = float(path.project(pos))
                 if np.linalg.norm(path.position(s_now) - pos) > 1.5:  # not on this path (any more)
                     continue
-                v = np.minimum(speed + self.non_yielding_accel * t_s, max(speed, self.non_yielding_max_speed))
-                xys.append(path.position(s_now + np.cumsum(v) * obs.step_s))
+                xys.append(path.position(s_now + ahead_m))
                 weights.append(p_dest.get(d, 0.0) if p_dest else 1.0)
         if not xys:
             return np.zeros((0, steps, 2)), np.zeros(0)
-        w = np.asarray(weights)
-        return np.stack(xys), w
+        return np.stack(xys), np.asarray(weights)
 
     def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
         """The chosen mode's ego trajectory retimed along the path so that it is never slower than the ego
