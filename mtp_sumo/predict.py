@@ -165,10 +165,16 @@ class Predictor:
             checkpoint; the same numbers up to float rounding, about 2x faster calls); eager mode if
             tracing fails. MTP and MTP-fc only.
         chunk: largest batch of reconstructions run at once.
+        latent_temperature: the latent samples are drawn with their standard deviation times this
+            (1: the model's own distribution, as in the paper's protocol; above 1 finds more of the
+            less likely modes and flattens the probabilities).
     """
 
     def __init__(self, checkpoint: Path | str | Checkpoint, samples: int = 100, seed: int = 0, jit: bool = True,
-                 chunk: int = 4096):
+                 chunk: int = 4096, latent_temperature: float = 1.0):
+        if not latent_temperature > 0.0:
+            raise ValueError(f"latent_temperature must be positive, got {latent_temperature}")
+        self.latent_temperature = float(latent_temperature)
         self.ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
         self.config: ModelConfig = self.ckpt.config
         if self.config.kind not in MODE_KINDS + ("mfp", "cv"):
@@ -282,7 +288,7 @@ class Predictor:
         zs = []
         for mu, lv in pairs:
             eps = torch.randn((b, self.samples) + tuple(mu.shape[1:]), generator=self.generator)
-            zs.append(mu.unsqueeze(1) + eps * (0.5 * lv).exp().unsqueeze(1))
+            zs.append(mu.unsqueeze(1) + eps * (self.latent_temperature * (0.5 * lv).exp()).unsqueeze(1))
         edge_logits, node_logits = mode.decode(zs)
         window, ec, dn, prob, kept = distinct_modes(edge_logits, node_logits, origins_t, ego_t, self.graph,
                                                     ego_index)

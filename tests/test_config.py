@@ -64,6 +64,7 @@ def test_profiles_merge_over_defaults():
     ({"ego": {"start_distance_m": [60, 40]}}, "ego.start_distance_m", "above high"),
     ({"ego": {"start_distance_m": [1, 2, 3]}}, "ego.start_distance_m", "[low, high]"),
     ({"ego": {"arm": "up"}}, "ego.arm", "unknown arm"),
+    ({"ego": {"mtpnav": {"latent_temperature": 0}}}, "ego.mtpnav.latent_temperature", "greater than 0"),
     ({"agents": [{"arm": "south", "destination": "east"}]}, "agents.0.arm", "already used by ego"),
     ({"agents": [{"arm": a, "destination": "south" if a != "south" else "north"}
                  for a in ("west", "north", "east", "south")]}, "agents", "arms"),

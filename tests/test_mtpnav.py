@@ -190,3 +190,19 @@ def test_a_driver_who_may_not_yield_counts_in_the_collision_term():
     only_modes = MTPnav(_ScriptedPredictor([1.0], traj), constant_velocity_weight=0.0)
     only_modes.compute_trajectory(obs)
     assert only_modes.log[-1]["cost_collision"][0] == 0
+
+
+def test_each_trial_samples_at_its_scenarios_latent_temperature():
+    """The predictor is loaded once per process and shared by the trials: every controller sets the
+    temperature of its own scenario (a trial at the default after one at 2 samples at the default)."""
+    from mtp_sumo.config import load_scenario
+    from mtp_sumo.plan import make_controller
+
+    base = load_scenario(ROOT / "scenarios" / "two_agent_easy.yaml")
+    wide = base.model_copy(update={"ego": base.ego.model_copy(
+        update={"mtpnav": base.ego.mtpnav.model_copy(update={"latent_temperature": 2.0})})})
+    first = make_controller("mtpnav", wide, seed=1)
+    assert first.planner.predictor.latent_temperature == 2.0
+    second = make_controller("mtpnav", base, seed=1)
+    assert second.planner.predictor is first.planner.predictor
+    assert second.planner.predictor.latent_temperature == base.ego.mtpnav.latent_temperature

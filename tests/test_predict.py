@@ -191,3 +191,27 @@ def test_a_scene_from_another_arm_is_predicted_turned():
     for ma, mb in zip(a.modes, b.modes):
         assert mb.origins == (1, 2, 3) and mb.windings == ma.windings
         assert mb.destinations == tuple((d + 1) % 4 for d in ma.destinations)
+
+
+def test_latent_temperature_finds_more_modes_and_one_keeps_the_models_own():
+    """A real three-agent scene (a test window of our SUMO data) where nearly all of the bundled model's
+    samples fall on one mode: drawn twice as wide they reach several, the model's favourite still
+    first; a temperature of 1 is exactly the default predictor."""
+    import json
+    from pathlib import Path
+
+    scene = json.loads((Path(__file__).parent / "data" / "three_agent_scene.json").read_text())
+    past = np.array(scene["past_xy_m"], np.float32)[None]
+    origins, ego = np.array([scene["origins"]]), np.array([scene["destinations"][0]])
+    default = Predictor.bundled(3, seed=5).predict_batch(past, origins, ego)
+    same = Predictor.bundled(3, seed=5, latent_temperature=1.0).predict_batch(past, origins, ego)
+    np.testing.assert_array_equal(same.edge_classes, default.edge_classes)
+    np.testing.assert_array_equal(same.probabilities, default.probabilities)
+    wide = Predictor.bundled(3, seed=5, latent_temperature=2.0).predict_batch(past, origins, ego)
+    assert len(default.window) <= 2 and default.probabilities[0] >= 0.95
+    assert len(wide.window) >= 4
+    np.testing.assert_array_equal(wide.edge_classes[0], default.edge_classes[0])
+    np.testing.assert_array_equal(wide.destinations[0], default.destinations[0])
+    assert 0.5 < wide.probabilities[0] < 0.9 and abs(wide.probabilities.sum() - 1.0) < 1e-9
+    with pytest.raises(ValueError, match="latent_temperature"):
+        Predictor.bundled(3, latent_temperature=0.0)

@@ -276,14 +276,19 @@ def write_outputs(report: dict, out_dir: Path | str, json_path: Path | str | Non
 
 
 def pick_example(report: dict) -> int:
-    """A window where MTP predicts several modes and the agents move (else window 0)."""
+    """A window where the agents move and MTP predicts several modes, preferring one where every agent
+    is near the centre when the prediction starts (where the modes differ); else the first moving
+    window, else window 0."""
     res = next((r for r in report["results"] if r.kind == "mtp"), None)
     batch = report["batch"]
+    p = report["window_config"]["past"]
     moving = np.linalg.norm(batch.xy[:, :, -1] - batch.xy[:, :, 0], axis=-1).min(1) > 5.0
+    near = np.linalg.norm(batch.xy[:, :, p - 1], axis=-1).max(1) < 25.0  # m from the centre
     if res is not None:
-        good = np.flatnonzero((res.n_modes >= 2) & moving)
-        if len(good):
-            return int(good[np.argmax(res.n_modes[good])] if len(good) < 3 else good[len(good) // 2])
+        for pool in (moving & near, moving):
+            good = np.flatnonzero((res.n_modes >= 2) & pool)
+            if len(good):
+                return int(good[len(good) // 2] if len(good) >= 3 else good[np.argmax(res.n_modes[good])])
     idx = np.flatnonzero(moving)
     return int(idx[0]) if len(idx) else 0
 
@@ -303,7 +308,7 @@ def plot_example(report: dict, path: Path, window: int | None = None) -> Path:
     rows = np.flatnonzero(pred.window == i)
     p = report["window_config"]["past"]
     xy = batch.xy[i]
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    fig, ax = plt.subplots(figsize=(8.0, 6.5))
     for lane in (-3.2, 3.2):
         ax.axhline(lane, color="0.85", lw=0.8, zorder=0)
         ax.axvline(lane, color="0.85", lw=0.8, zorder=0)
@@ -332,7 +337,7 @@ def plot_example(report: dict, path: Path, window: int | None = None) -> Path:
     ade = ref.min_ade[i]
     ax.set_title(f"{ref.name}: episode {int(batch.episode_ids[i])}, step {int(batch.starts[i])}; "
                  f"{len(rows)} modes, minADE {ade:.2f} m", fontsize=9)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # outside: the modes stay visible
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

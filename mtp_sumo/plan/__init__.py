@@ -52,6 +52,7 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
 
             raise CheckpointError(f"the MTP model predicts {predictor.n_agents} agents, the scenario has {n_agents}")
         predictor.generator.manual_seed(int(seed))
+        predictor.latent_temperature = cfg.latent_temperature  # the predictor is shared; set per trial
         weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
         return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against,
                                          brake_decels=cfg.brake_decels, accelerate=cfg.accelerate,
