@@ -7,6 +7,7 @@ by the trajectory model in one batch (``mtp_sumo.predict.Predictor.predict``).
     python benchmarks/prediction_latency.py                      # bundled MTP models, 2/3/4 agents
     python benchmarks/prediction_latency.py --data data/three    # histories from real test windows
     python benchmarks/prediction_latency.py --checkpoint 3=path.pt --agents 3
+    python benchmarks/prediction_latency.py --latent-temperature 2.5  # as MTPnav samples (more modes)
 
 Prints p50 / p95 / mean (ms) and the mean number of modes per agent count; the last line is one
 JSON object, with the machine's 1-minute load average before and after (other processes inflate
@@ -103,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-jit", action="store_true", help="eager PyTorch (no traced steps)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--latent-temperature", type=float, default=1.0,
+                    help="latent samples' std times this (1: the model's own; MTPnav's default is 2.5)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     paths = {int(k): Path(v) for k, v in (c.split("=", 1) for c in args.checkpoint)}
@@ -111,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.agents:
         path = paths.get(n) or bundled_mtp(n)
         t0 = time.perf_counter()
-        predictor = Predictor(path, samples=args.samples, seed=args.seed, jit=not args.no_jit)
+        predictor = Predictor(path, samples=args.samples, seed=args.seed, jit=not args.no_jit,
+                              latent_temperature=args.latent_temperature)
         setup_ms = (time.perf_counter() - t0) * 1e3
         scenes = data_scenes(args.data, n, 200, args.seed) if args.data else synthetic_scenes(n, 200, args.seed)
         r = measure(predictor, scenes, args.calls, args.warmup)
@@ -121,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{n} agents: p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  mean {r['mean_ms']:.2f} ms  "
               f"modes {r['modes_mean']:.1f} (max {r['modes_max']})  setup {setup_ms:.0f} ms", flush=True)
     out = {"benchmark": "prediction_latency", "threads": args.threads, "samples": args.samples,
-           "jit": not args.no_jit, "histories": str(args.data) if args.data else "synthetic",
+           "jit": not args.no_jit, "latent_temperature": args.latent_temperature, "histories": str(args.data) if args.data else "synthetic",
            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
            # other work on the machine inflates p95 most: the 1-minute load average before and after
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}

@@ -161,8 +161,9 @@ class MTPnavConfig(_Frozen):
     constant_velocity_weight: Float = Field(0.3, ge=0.0, le=1.0)
     #: those drivers speed up at this rate (m/s^2) toward 12 m/s (0: they keep their speed)
     non_yielding_accel_mps2: Float = Field(2.0, ge=0.0, le=10.0)
-    #: the latent samples' standard deviation times this (1: the model's own; >1 finds rarer modes)
-    latent_temperature: Float = Field(1.0, gt=0.0, le=10.0)
+    #: the latent samples' standard deviation times this (1: the model's own distribution, as in the
+    #: paper's protocol; 2.5, the default, finds the rarer modes that a confident model under-samples)
+    latent_temperature: Float = Field(2.5, gt=0.0, le=10.0)
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
 
 

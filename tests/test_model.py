@@ -343,6 +343,17 @@ def test_evaluate_prediction_cli_writes_table_csv_json_figure(fake_store, tmp_pa
         assert set(entry) == {"minADE_mean", "minADE_std", "minFDE_mean", "minFDE_std", "windows"}
         assert entry["windows"] == 30 and entry["minFDE_mean"] >= 0
     assert set(res["wilcoxon_vs_MTP"]) == {"GRU", "MFP", "CV"}
+    assert res["details"]["latent_temperature"] == 1.0
+    # wider latent samples: recorded, named in the table, and they change the mode-conditioned models only
+    js2 = tmp_path / "res2.json"
+    assert run_cli(["evaluate-prediction", "--data", str(fake_store), "--checkpoints", *paths, "--windows", "30",
+                    "--samples", "20", "--latent-temperature", "3", "--json", str(js2), "--out", str(out),
+                    "--no-figure", "--quiet"]) == 0
+    assert "latent samples (std x 3)" in capsys.readouterr().out
+    wide = json.loads(js2.read_text())
+    assert wide["details"]["latent_temperature"] == 3.0
+    assert wide["models"]["CV"] == res["models"]["CV"] and wide["models"]["MFP"] == res["models"]["MFP"]
+    assert wide["details"]["modes_per_window"]["MTP"] != res["details"]["modes_per_window"]["MTP"]
     for name in ("table.md", "table.csv", "per_window.csv", "example.png"):
         assert (out / name).stat().st_size > 100
 

@@ -109,8 +109,11 @@ def select_windows(data_dir: Path, window_cfg: WindowConfig, count: int, seed: i
 
 def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, samples: int = 100, seed: int = 0,
              known_ego_destination: bool = True, include_cv: bool = True, chunk: int = 250,
-             progress: bool = True) -> dict:
-    """Run the protocol; returns ``{"results": [ModelResult], "n_agents", "batch", ...}``."""
+             progress: bool = True, latent_temperature: float = 1.0) -> dict:
+    """Run the protocol; returns ``{"results": [ModelResult], "n_agents", "batch", ...}``.
+
+    ``latent_temperature``: the mode-conditioned models' latent samples are drawn with their standard
+    deviation times this (1, the paper's protocol: the model's own distribution)."""
     from tqdm import tqdm
 
     data_dir = Path(data_dir)
@@ -128,7 +131,8 @@ def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, 
     p = window_cfg.past
     past, future = batch.xy[:, :, :p], batch.xy[:, :, p:]
     ego = batch.destinations[:, 0] if known_ego_destination else np.full(len(batch.xy), -1)
-    predictors = [(name, Predictor(c, samples=samples, seed=seed)) for name, c in zip(_names(ckpts), ckpts)]
+    predictors = [(name, Predictor(c, samples=samples, seed=seed, latent_temperature=latent_temperature))
+                  for name, c in zip(_names(ckpts), ckpts)]
     if include_cv:
         predictors.append(("CV", Predictor.constant_velocity(n_agents, p, window_cfg.future)))
     results, example = [], {}
@@ -149,7 +153,7 @@ def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, 
         example[name] = pred
     return {"results": results, "n_agents": n_agents, "batch": batch, "predictions": example,
             "window_config": window_cfg.to_dict(), "known_ego_destination": known_ego_destination,
-            "samples": samples, "seed": seed, "data": str(data_dir)}
+            "samples": samples, "latent_temperature": latent_temperature, "seed": seed, "data": str(data_dir)}
 
 
 def _n_agents(data_dir: Path, manifest: dict) -> int:
@@ -217,7 +221,9 @@ def markdown_table(report: dict) -> str:
     w = len(results[0].min_ade) if results else 0
     ego = "known ego (agent 0) destination" if report["known_ego_destination"] else "no ego destination"
     lines.append("")
-    lines.append(f"{w} test windows of {report['data']}; {report['samples']} latent samples, distinct modes, {ego}; "
+    temperature = report.get("latent_temperature", 1.0)
+    drawn = "" if temperature == 1.0 else f" (std x {temperature:g})"
+    lines.append(f"{w} test windows of {report['data']}; {report['samples']} latent samples{drawn}, distinct modes, {ego}; "
                  f"mean ± std over windows; two-sided Wilcoxon signed-rank tests against MTP.")
     return "\n".join(lines)
 
@@ -263,6 +269,7 @@ def write_outputs(report: dict, out_dir: Path | str, json_path: Path | str | Non
         payload = {"models": {r.name: r.summary() for r in results},
                    "wilcoxon_vs_MTP": tests,
                    "details": {"n_agents": report["n_agents"], "data": report["data"], "samples": report["samples"],
+                               "latent_temperature": report.get("latent_temperature", 1.0),
                                "seed": report["seed"], "known_ego_destination": report["known_ego_destination"],
                                "window_config": report["window_config"],
                                "modes_per_window": {r.name: float(r.n_modes.mean()) for r in results},

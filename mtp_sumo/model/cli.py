@@ -59,7 +59,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         report = evaluate(args.data, args.checkpoints, windows=args.windows, samples=args.samples, seed=args.seed,
                           known_ego_destination=not args.unknown_ego_destination, include_cv=not args.no_cv,
-                          progress=not args.quiet)
+                          progress=not args.quiet, latent_temperature=args.latent_temperature)
         out = Path(args.out) if args.out else Path("runs") / f"prediction-{Path(args.data).name}"
         written = write_outputs(report, out, args.json, figure=not args.no_figure)
     except (DataError, CheckpointError, ValueError) as exc:
@@ -102,6 +102,9 @@ def add_parsers(subparsers) -> None:
                     help="checkpoint files, or 'bundled' for the bundled models of the data's agent count")
     ev.add_argument("--windows", type=int, default=1000, help="test windows (default 1000)")
     ev.add_argument("--samples", type=int, default=100, help="latent samples per window (default 100)")
+    ev.add_argument("--latent-temperature", type=float, default=1.0, metavar="T",
+                    help="draw the latent samples with their std times T (default 1, the paper's protocol; "
+                         "MTPnav samples at 2.5)")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", help="write the results as JSON here")
     ev.add_argument("--out", help="folder for table.md, table.csv, per_window.csv, example.png "

@@ -85,6 +85,9 @@ class MTPnav(Planner):
       it may take (drivers who ignore the ego: from its current speed, speeding up at
       ``non_yielding_accel_mps2`` toward 12 m/s; each path weighted by the modes' probability of that
       destination), with this weight (the modes get 1 minus it).
+
+    A fifth lives in the predictor: the scenario's ``ego.mtpnav.latent_temperature`` (default 2.5; 1 is
+    the paper's) widens the latent samples so that the modes a confident model under-samples are found.
     """
 
     name = "mtpnav"
