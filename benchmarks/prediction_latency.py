@@ -125,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{n} agents: p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  mean {r['mean_ms']:.2f} ms  "
               f"modes {r['modes_mean']:.1f} (max {r['modes_max']})  setup {setup_ms:.0f} ms", flush=True)
     out = {"benchmark": "prediction_latency", "threads": args.threads, "samples": args.samples,
-           "jit": not args.no_jit, "latent_temperature": args.latent_temperature, "histories": str(args.data) if args.data else "synthetic",
+           "jit": not args.no_jit, "latent_temperature": args.latent_temperature,
+           "histories": str(args.data) if args.data else "synthetic",
            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
            # other work on the machine inflates p95 most: the 1-minute load average before and after
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}

@@ -221,7 +221,7 @@ def markdown_table(report: dict) -> str:
     w = len(results[0].min_ade) if results else 0
     ego = "known ego (agent 0) destination" if report["known_ego_destination"] else "no ego destination"
     lines.append("")
-    temperature = report.get("latent_temperature", 1.0)
+    temperature = report["latent_temperature"]
     drawn = "" if temperature == 1.0 else f" (std x {temperature:g})"
     lines.append(f"{w} test windows of {report['data']}; {report['samples']} latent samples{drawn}, distinct modes, {ego}; "
                  f"mean ± std over windows; two-sided Wilcoxon signed-rank tests against MTP.")
@@ -269,7 +269,7 @@ def write_outputs(report: dict, out_dir: Path | str, json_path: Path | str | Non
         payload = {"models": {r.name: r.summary() for r in results},
                    "wilcoxon_vs_MTP": tests,
                    "details": {"n_agents": report["n_agents"], "data": report["data"], "samples": report["samples"],
-                               "latent_temperature": report.get("latent_temperature", 1.0),
+                               "latent_temperature": report["latent_temperature"],
                                "seed": report["seed"], "known_ego_destination": report["known_ego_destination"],
                                "window_config": report["window_config"],
                                "modes_per_window": {r.name: float(r.n_modes.mean()) for r in results},
