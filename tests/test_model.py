@@ -356,6 +356,31 @@ def test_evaluate_prediction_cli_writes_table_csv_json_figure(fake_store, tmp_pa
     assert wide["details"]["modes_per_window"]["MTP"] != res["details"]["modes_per_window"]["MTP"]
     for name in ("table.md", "table.csv", "per_window.csv", "example.png"):
         assert (out / name).stat().st_size > 100
+    # the breakdown by acceleration: every window in exactly one bin, in the table, the JSON and per window
+    bins = res["details"]["minADE_by_history_accel"]
+    assert sum(b["windows"] for b in bins) == 30 and {"MTP", "GRU", "MFP", "CV"} <= set(bins[0])
+    assert "| max agent acceleration" in (out / "table.md").read_text()
+    assert "history_accel_mps2" in (out / "per_window.csv").read_text().splitlines()[0]
+
+
+def test_history_acceleration_of_known_motions():
+    from mtp_sumo.experiments.prediction import ACCEL_BINS_MPS2, ModelResult, accel_breakdown, history_acceleration
+
+    t = np.arange(15) * 0.1
+    steady = np.stack([8.0 * t, np.zeros_like(t)], -1)  # 8 m/s
+    braking = np.stack([np.zeros_like(t), 10.0 * t - 0.5 * 3.0 * t ** 2], -1)  # 10 m/s, -3 m/s^2
+    past = np.stack([np.stack([steady, steady]), np.stack([steady, braking])]).astype(np.float32)  # (2, 2, 15, 2)
+    accel = history_acceleration(past, 0.1)
+    assert accel[0] == pytest.approx(0.0, abs=1e-3)
+    assert accel[1] == pytest.approx(3.0, abs=1e-2)  # the braking agent, whichever agent it is
+    ade = np.array([0.1, 0.7])
+    report = {"history_accel_mps2": accel,
+              "results": [ModelResult("MTP", "mtp", ade, ade, np.ones(2), None, None)]}
+    rows = accel_breakdown(report)
+    assert len(rows) == len(ACCEL_BINS_MPS2) - 1
+    assert rows[0]["windows"] == 1 and rows[0]["MTP"] == pytest.approx(0.1)  # steady
+    assert rows[-1]["windows"] == 1 and rows[-1]["MTP"] == pytest.approx(0.7)  # >= 2 m/s^2
+    assert rows[1]["windows"] == 0 and rows[1]["MTP"] is None
 
 
 def test_the_same_command_reproduces_the_same_weights(fake_store, tmp_path):

@@ -13,8 +13,10 @@ Protocol (paper Sec. 5.3, DESIGN.md section 4):
 * mean and standard deviation over windows, and Wilcoxon signed-rank tests (two-sided,
   ``scipy.stats.wilcoxon``) of MTP's per-window errors against each other model's.
 
-Outputs: a markdown table shaped like Table 1, a CSV, per-window errors, a figure of one window's
-predicted modes against the truth, and with ``json_path`` the JSON
+Outputs: a markdown table shaped like Table 1, then minADE by how hard the agents accelerate at the
+last observed step (:func:`history_acceleration`: a model that sees only the last graph has no
+acceleration in its input), a CSV, per-window errors, a figure of one window's predicted modes
+against the truth, and with ``json_path`` the JSON
 ``{"models": {NAME: {"minADE_mean", "minADE_std", "minFDE_mean", "minFDE_std", "windows"}}, ...}``.
 """
 
@@ -32,6 +34,8 @@ from mtp_sumo.model.checkpoint import Checkpoint, CheckpointError, bundled_check
 from mtp_sumo.predict import BatchPrediction, Predictor
 
 TABLE_ORDER = ["MTP", "MTP-fc", "GRU", "MFP", "CV"]
+#: bins (m/s^2) of :func:`history_acceleration` in the breakdown table; the first is "steady"
+ACCEL_BINS_MPS2 = (0.0, 0.25, 1.0, 2.0, np.inf)
 
 
 @dataclass
@@ -66,6 +70,33 @@ def window_errors(pred: BatchPrediction, future_xy: np.ndarray) -> tuple[np.ndar
     order = np.argsort(pred.window, kind="stable")
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     return np.minimum.reduceat(ade[order], starts), np.minimum.reduceat(fde[order], starts), counts
+
+
+def history_acceleration(past_xy: np.ndarray, step_s: float) -> np.ndarray:
+    """Per window, the largest |acceleration| (m/s^2) of any agent over the last 0.3 s of the history.
+
+    ``past_xy (W, n, P, 2)`` m. Speeds from consecutive positions; the acceleration is the change of
+    speed between the step ending 3 steps before the last observed one and the step ending at it,
+    over those 3 steps. Only observed positions are used.
+    """
+    speed = np.linalg.norm(np.diff(past_xy.astype(np.float64), axis=2), axis=-1) / step_s  # (W, n, P-1)
+    accel = (speed[:, :, -1] - speed[:, :, -4]) / (3.0 * step_s)
+    return np.abs(accel).max(axis=1)
+
+
+def accel_breakdown(report: dict) -> list[dict]:
+    """minADE mean per model in bins of :func:`history_acceleration`: ``[{"bin", "windows", NAME: m}]``."""
+    accel = report["history_accel_mps2"]
+    rows = []
+    edges = ACCEL_BINS_MPS2
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (accel >= lo) & (accel < hi)
+        label = f"< {hi:g}" if lo == 0 else (f">= {lo:g}" if np.isinf(hi) else f"{lo:g}–{hi:g}")
+        row = {"bin": label, "windows": int(sel.sum())}
+        for r in _ordered(report["results"]):
+            row[r.name] = float(r.min_ade[sel].mean()) if sel.any() else None
+        rows.append(row)
+    return rows
 
 
 def _mode_hits(pred: BatchPrediction, batch: Batch) -> np.ndarray:
@@ -130,6 +161,7 @@ def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, 
         raise DataError(f"{data_dir}: windows have {batch.xy.shape[1]} agents, the manifest says {n_agents}")
     p = window_cfg.past
     past, future = batch.xy[:, :, :p], batch.xy[:, :, p:]
+    step_s = float((manifest.get("config") or {}).get("step_s", 0.1))
     ego = batch.destinations[:, 0] if known_ego_destination else np.full(len(batch.xy), -1)
     predictors = [(name, Predictor(c, samples=samples, seed=seed, latent_temperature=latent_temperature))
                   for name, c in zip(_names(ckpts), ckpts)]
@@ -153,7 +185,8 @@ def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, 
         example[name] = pred
     return {"results": results, "n_agents": n_agents, "batch": batch, "predictions": example,
             "window_config": window_cfg.to_dict(), "known_ego_destination": known_ego_destination,
-            "samples": samples, "latent_temperature": latent_temperature, "seed": seed, "data": str(data_dir)}
+            "samples": samples, "latent_temperature": latent_temperature, "seed": seed, "data": str(data_dir),
+            "history_accel_mps2": history_acceleration(past, step_s)}
 
 
 def _n_agents(data_dir: Path, manifest: dict) -> int:
@@ -225,6 +258,22 @@ def markdown_table(report: dict) -> str:
     drawn = "" if temperature == 1.0 else f" (std x {temperature:g})"
     lines.append(f"{w} test windows of {report['data']}; {report['samples']} latent samples{drawn}, distinct modes, {ego}; "
                  f"mean ± std over windows; two-sided Wilcoxon signed-rank tests against MTP.")
+    if "history_accel_mps2" in report:
+        lines += ["", breakdown_table(report)]
+    return "\n".join(lines)
+
+
+def breakdown_table(report: dict) -> str:
+    """minADE (m) by the largest |acceleration| of an agent at the end of the history (markdown)."""
+    rows = accel_breakdown(report)
+    names = [r.name for r in _ordered(report["results"])]
+    lines = ["| max agent acceleration, last 0.3 s observed (m/s²) | windows | " + " | ".join(names) + " |",
+             "|---|---|" + "---|" * len(names)]
+    for row in rows:
+        vals = ["—" if row[n] is None else f"{row[n]:.3f}" for n in names]
+        lines.append(f"| {row['bin']} | {row['windows']} | " + " | ".join(vals) + " |")
+    lines += ["", "minADE (m) per bin. A model that sees only the last graph (MTP-fc) has no acceleration in its "
+              "input; the bins show whether the others' history helps where it would matter."]
     return "\n".join(lines)
 
 
@@ -257,11 +306,12 @@ def write_outputs(report: dict, out_dir: Path | str, json_path: Path | str | Non
     batch = report["batch"]
     with per.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["episode_id", "start_step", "model", "minADE_m", "minFDE_m", "modes"])
+        w.writerow(["episode_id", "start_step", "model", "minADE_m", "minFDE_m", "modes", "history_accel_mps2"])
+        accel = report["history_accel_mps2"]
         for r in results:
             for i in range(len(r.min_ade)):
                 w.writerow([int(batch.episode_ids[i]), int(batch.starts[i]), r.name, f"{r.min_ade[i]:.5f}",
-                            f"{r.min_fde[i]:.5f}", int(r.n_modes[i])])
+                            f"{r.min_fde[i]:.5f}", int(r.n_modes[i]), f"{accel[i]:.3f}"])
     written["per_window"] = per
     if json_path is not None:
         jp = Path(json_path)
@@ -274,7 +324,8 @@ def write_outputs(report: dict, out_dir: Path | str, json_path: Path | str | Non
                                "window_config": report["window_config"],
                                "modes_per_window": {r.name: float(r.n_modes.mean()) for r in results},
                                "true_mode_hit_rate": {r.name: float(r.mode_hit.mean()) for r in results
-                                                      if r.mode_hit is not None}}}
+                                                      if r.mode_hit is not None},
+                               "minADE_by_history_accel": accel_breakdown(report)}}
         jp.write_text(json.dumps(payload, indent=2) + "\n")
         written["json"] = jp
     if figure:
