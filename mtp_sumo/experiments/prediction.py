@@ -88,8 +88,7 @@ def accel_breakdown(report: dict) -> list[dict]:
     """minADE mean per model in bins of :func:`history_acceleration`: ``[{"bin", "windows", NAME: m}]``."""
     accel = report["history_accel_mps2"]
     rows = []
-    edges = ACCEL_BINS_MPS2
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in zip(ACCEL_BINS_MPS2[:-1], ACCEL_BINS_MPS2[1:]):
         sel = (accel >= lo) & (accel < hi)
         label = f"< {hi:g}" if lo == 0 else (f">= {lo:g}" if np.isinf(hi) else f"{lo:g}–{hi:g}")
         row = {"bin": label, "windows": int(sel.sum())}
@@ -258,8 +257,7 @@ def markdown_table(report: dict) -> str:
     drawn = "" if temperature == 1.0 else f" (std x {temperature:g})"
     lines.append(f"{w} test windows of {report['data']}; {report['samples']} latent samples{drawn}, distinct modes, {ego}; "
                  f"mean ± std over windows; two-sided Wilcoxon signed-rank tests against MTP.")
-    if "history_accel_mps2" in report:
-        lines += ["", breakdown_table(report)]
+    lines += ["", breakdown_table(report)]
     return "\n".join(lines)
 
 
