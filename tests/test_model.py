@@ -408,6 +408,9 @@ def test_history_acceleration_of_known_motions():
     accel = history_acceleration(past, 0.1)
     assert accel[0] == pytest.approx(0.0, abs=1e-3)
     assert accel[1] == pytest.approx(3.0, abs=1e-2)  # the braking agent, whichever agent it is
+    # short histories (a checkpoint may be trained on fewer past steps): as far back as they go
+    assert history_acceleration(past[:, :, -4:], 0.1)[1] == pytest.approx(3.0, abs=1e-2)
+    assert np.all(history_acceleration(past[:, :, -2:], 0.1) == 0.0)
     ade = np.array([0.1, 0.7])
     report = {"history_accel_mps2": accel,
               "results": [ModelResult("MTP", "mtp", ade, ade, np.ones(2), None, None)]}

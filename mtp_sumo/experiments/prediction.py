@@ -77,10 +77,14 @@ def history_acceleration(past_xy: np.ndarray, step_s: float) -> np.ndarray:
 
     ``past_xy (W, n, P, 2)`` m. Speeds from consecutive positions; the acceleration is the change of
     speed between the step ending 3 steps before the last observed one and the step ending at it,
-    over those 3 steps. Only observed positions are used.
+    over those 3 steps (over P - 2 steps for a history shorter than 5; zero for one of 2 steps or
+    fewer, which shows no acceleration). Only observed positions are used.
     """
     speed = np.linalg.norm(np.diff(past_xy.astype(np.float64), axis=2), axis=-1) / step_s  # (W, n, P-1)
-    accel = (speed[:, :, -1] - speed[:, :, -4]) / (3.0 * step_s)
+    span = min(3, speed.shape[2] - 1)
+    if span < 1:
+        return np.zeros(past_xy.shape[0])
+    accel = (speed[:, :, -1] - speed[:, :, -1 - span]) / (span * step_s)
     return np.abs(accel).max(axis=1)
 
 
