@@ -11,6 +11,7 @@ is drawn uniformly from it with the trial's seed.
 
 from __future__ import annotations
 
+import re
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Optional, TypeVar, Union
@@ -91,33 +92,123 @@ class DriverRegime(str, Enum):
     decentralized = "decentralized"  #: each driver yields by its own gap acceptance (evaluation)
 
 
+class CarFollowingModel(str, Enum):
+    """SUMO's car-following models a profile can choose (vType ``carFollowModel``)."""
+
+    EIDM = "EIDM"  #: Extended IDM (Salles et al. 2020): reaction time, drifting errors, drive-off curve, jerk limit
+    IDM = "IDM"  #: Intelligent Driver Model (Treiber et al. 2000)
+    Krauss = "Krauss"  #: SUMO's default; ``imperfection`` (sigma) is a random slow-down every step
+
+
+#: extra vType attributes a profile may fix per car-following model (``car_following_params``); they
+#: are SUMO's own names (sumo.dlr.de/docs/Definition_of_Vehicles,_Vehicle_Types,_and_Routes.html)
+CAR_FOLLOWING_PARAMS: dict[str, frozenset[str]] = {
+    "EIDM": frozenset({"treaction", "sigmaerror", "sigmagap", "sigmaleader", "tPersDrive", "tPersEstimate",
+                       "jerkmax", "epsilonacc", "taccmax", "Mflatness", "Mbegin", "c_coolness", "delta",
+                       "stepping"}),
+    "IDM": frozenset({"delta", "stepping"}),
+    "Krauss": frozenset(),
+}
+
+
 class DriverProfile(_Frozen):
-    """A distribution of driver parameters; each vehicle draws its own values."""
+    """A distribution of driver parameters; each vehicle draws its own values once, when it is created.
+
+    Two layers drive a car. SUMO's car-following model (``car_following_model`` with its vType
+    parameters) drives it whenever it has nothing to yield to: launches, braking toward a stop,
+    following, start-up delay. The yielding layer (:mod:`mtp_sumo.sim.drivers`) decides who goes first
+    at the junction, with the per-driver memory below, and constrains a car only when it must yield:
+    a SUMO stop before the line, and a speed cap while it creeps. Where each default range comes from
+    is in the README ("Drivers") and ``docs/drivers.md``.
+    """
 
     target_speed_kmh: tuple[float, float]
     accel_mps2: tuple[float, float] = (2.0, 3.0)
     decel_mps2: tuple[float, float] = (4.0, 5.0)
+    #: SUMO's car-following model and the vType attributes it takes (fixed per profile)
+    car_following_model: CarFollowingModel = CarFollowingModel.EIDM
+    car_following_params: dict[str, float] = Field(default_factory=dict)
+    headway_s: tuple[float, float] = (1.0, 1.5)  #: SUMO ``tau``: the desired time headway
+    min_gap_m: tuple[float, float] = (1.5, 2.5)  #: SUMO ``minGap``: the standstill gap to a leader
+    imperfection: tuple[float, float] = (0.0, 0.0)  #: SUMO ``sigma`` (Krauss: random slow-down, no memory)
+    #: SUMO ``startupDelay``: extra seconds before a stopped car moves off (fixed per profile)
+    startup_delay_s: Float = Field(0.5, ge=0.0, le=5.0)
+    #: margin (s) by which a driver wants to clear a conflict zone before another car can reach it;
+    #: drawn once per driver, it shrinks by ``gap_shrink_per_s`` per second waited, down to ``gap_min_s``
     gap_acceptance_s: tuple[float, float] = (1.5, 2.5)
+    gap_shrink_per_s: tuple[float, float] = (0.05, 0.15)
+    gap_min_s: tuple[float, float] = (0.3, 0.6)
+    #: the driver acts on what it saw this long ago (a delay line over the observed cars)
     reaction_time_s: tuple[float, float] = (0.5, 1.0)
+    #: relative error of its estimate of when another car arrives: a slowly drifting (Ornstein-Uhlenbeck)
+    #: error with this standard deviation and correlation time
+    perception_error: tuple[float, float] = (0.05, 0.15)
+    perception_correlation_s: Float = Field(10.0, gt=0.0, le=600.0)
+    #: probability that a driver who has begun to yield comes to a full stop before going (others roll
+    #: through once the gap opens); drawn once per driver
+    full_stop_prob: Float = Field(0.68, ge=0.0, le=1.0)
+    #: a waiting driver first stops this far before its stop position, then, after ``creep_after_s`` of
+    #: waiting, creeps up to it at no more than ``creep_speed_mps``
+    creep_distance_m: tuple[float, float] = (0.0, 2.0)
+    creep_after_s: tuple[float, float] = (1.0, 3.0)
+    creep_speed_mps: Float = Field(1.0, gt=0.0, le=5.0)
+    #: probability that a driver ignores conflicting cars altogether (drawn once per driver: a trait)
     ignore_conflict_prob: Float = Field(0.0, ge=0.0, le=1.0)
 
     _speed = field_validator("target_speed_kmh", mode="before")(range_field(ge=1.0, le=150.0))
     _accel = field_validator("accel_mps2", mode="before")(range_field(ge=0.1, le=10.0))
     _decel = field_validator("decel_mps2", mode="before")(range_field(ge=0.5, le=12.0))
+    _headway = field_validator("headway_s", mode="before")(range_field(ge=0.1, le=5.0))
+    _min_gap = field_validator("min_gap_m", mode="before")(range_field(ge=0.0, le=10.0))
+    _sigma = field_validator("imperfection", mode="before")(range_field(ge=0.0, le=1.0))
     _gap = field_validator("gap_acceptance_s", mode="before")(range_field(ge=0.0, le=20.0))
-    _react = field_validator("reaction_time_s", mode="before")(range_field(ge=0.0, le=5.0))
+    _shrink = field_validator("gap_shrink_per_s", mode="before")(range_field(ge=0.0, le=5.0))
+    _gap_min = field_validator("gap_min_s", mode="before")(range_field(ge=0.0, le=20.0))
+    _react = field_validator("reaction_time_s", mode="before")(range_field(ge=0.0, le=3.0))
+    _perc = field_validator("perception_error", mode="before")(range_field(ge=0.0, le=1.0))
+    _creep_d = field_validator("creep_distance_m", mode="before")(range_field(ge=0.0, le=10.0))
+    _creep_t = field_validator("creep_after_s", mode="before")(range_field(ge=0.0, le=60.0))
+
+    @model_validator(mode="after")
+    def _check_car_following(self) -> "DriverProfile":
+        allowed = CAR_FOLLOWING_PARAMS[self.car_following_model.value]
+        for key, value in self.car_following_params.items():
+            if key not in allowed:
+                known = ", ".join(sorted(allowed)) or "none"
+                raise ValueError(f"car_following_params.{key}: not a parameter of SUMO's "
+                                 f"{self.car_following_model.value} model (known: {known})")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"car_following_params.{key}: must be a number >= 0")
+        return self
 
 
-#: The paper's three CARLA behaviours as distributions. Target speeds follow the paper
-#: (cautious U[10,25], normal U[20,40], aggressive U[30,45] km/h); the rest are ours.
+#: The paper's three CARLA behaviours as distributions. Target speeds follow the paper (cautious
+#: U[10,25], normal U[20,40], aggressive U[30,45] km/h); the sources of the other ranges are in the
+#: README ("Drivers"). EIDM's own reaction time ``treaction`` and drive-off time ``taccmax`` vary by
+#: profile inside the bounds calibrated on drone data (0.2-0.9 s and 0.5-5 s).
 DEFAULT_PROFILES: dict[str, DriverProfile] = {
-    "cautious": DriverProfile(target_speed_kmh=(10.0, 25.0), accel_mps2=(1.0, 2.0), decel_mps2=(3.5, 4.5),
-                              gap_acceptance_s=(2.5, 3.5), reaction_time_s=(0.8, 1.2), ignore_conflict_prob=0.0),
-    "normal": DriverProfile(target_speed_kmh=(20.0, 40.0), accel_mps2=(2.0, 3.0), decel_mps2=(4.0, 5.0),
-                            gap_acceptance_s=(1.0, 2.0), reaction_time_s=(0.6, 1.0), ignore_conflict_prob=0.4),
-    "aggressive": DriverProfile(target_speed_kmh=(30.0, 45.0), accel_mps2=(3.0, 4.0), decel_mps2=(4.5, 6.0),
-                                gap_acceptance_s=(0.3, 0.8), reaction_time_s=(0.4, 0.7), ignore_conflict_prob=0.9),
+    "cautious": DriverProfile(
+        target_speed_kmh=(10.0, 25.0), accel_mps2=(1.0, 2.0), decel_mps2=(3.5, 4.5),
+        car_following_params={"treaction": 0.8, "taccmax": 1.6}, headway_s=(1.4, 2.0), min_gap_m=(2.0, 3.0),
+        startup_delay_s=1.0, gap_acceptance_s=(2.5, 3.5), gap_shrink_per_s=(0.05, 0.1), gap_min_s=(1.5, 2.0),
+        reaction_time_s=(0.9, 1.4), perception_error=(0.05, 0.1), full_stop_prob=0.9,
+        creep_distance_m=(1.0, 2.5), creep_after_s=(2.0, 4.0), ignore_conflict_prob=0.0),
+    "normal": DriverProfile(
+        target_speed_kmh=(20.0, 40.0), accel_mps2=(2.0, 3.0), decel_mps2=(4.0, 5.0),
+        car_following_params={"treaction": 0.5, "taccmax": 1.2}, headway_s=(1.0, 1.5), min_gap_m=(1.5, 2.5),
+        startup_delay_s=0.6, gap_acceptance_s=(1.0, 2.0), gap_shrink_per_s=(0.05, 0.15), gap_min_s=(0.4, 0.8),
+        reaction_time_s=(0.7, 1.2), perception_error=(0.05, 0.15), full_stop_prob=0.68,
+        creep_distance_m=(0.5, 2.0), creep_after_s=(1.0, 3.0), ignore_conflict_prob=0.6),
+    "aggressive": DriverProfile(
+        target_speed_kmh=(30.0, 45.0), accel_mps2=(3.0, 4.0), decel_mps2=(4.5, 6.0),
+        car_following_params={"treaction": 0.3, "taccmax": 0.8}, headway_s=(0.6, 1.0), min_gap_m=(1.0, 2.0),
+        startup_delay_s=0.3, gap_acceptance_s=(0.3, 0.8), gap_shrink_per_s=(0.1, 0.2), gap_min_s=(0.1, 0.3),
+        reaction_time_s=(0.5, 0.9), perception_error=(0.1, 0.2), full_stop_prob=0.17,
+        creep_distance_m=(0.0, 1.0), creep_after_s=(0.5, 1.5), ignore_conflict_prob=0.9),
 }
+
+_PROFILE_NAME = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
+
 
 def _check_arm(value: str) -> str:
     if value not in ARM_NAMES:
@@ -237,6 +328,9 @@ class Scenario(_Frozen):
             if agent.arm in used:
                 raise ValueError(f"agents.{i}.arm: arm {agent.arm!r} is already used by {used[agent.arm]}")
             used[agent.arm] = f"agents.{i}"
+        for name in self.profiles:
+            if not _PROFILE_NAME.match(name):
+                raise ValueError(f"profiles.{name}: a profile name takes letters, digits, _ and - only")
         known = {**DEFAULT_PROFILES, **self.profiles}
         for where, profile in [("ego", self.ego.profile)] + [(f"agents.{i}", a.profile)
                                                              for i, a in enumerate(self.agents)]:
@@ -248,6 +342,10 @@ class Scenario(_Frozen):
 
     def profile(self, name: str) -> DriverProfile:
         return {**DEFAULT_PROFILES, **self.profiles}[name]
+
+    def all_profiles(self) -> dict[str, DriverProfile]:
+        """The built-in profiles with the scenario's own merged over them."""
+        return {**DEFAULT_PROFILES, **self.profiles}
 
 
 def _format_validation_error(err: ValidationError) -> ConfigError:

@@ -94,7 +94,7 @@ class StageTimes:
     each lap is a no-op call (harness_speed.py: no difference beyond its run-to-run noise)."""
 
     STAGES = ("sumo_step", "states", "history", "record", "collisions_sumo", "collisions_geometric",
-              "min_distance", "ego_checks", "drivers", "set_speed", "observation", "controller")
+              "min_distance", "ego_checks", "drivers", "constraints", "observation", "controller")
 
     def __init__(self) -> None:
         self.ns: dict[str, int] = {}
@@ -137,6 +137,7 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
     params = {v.vehicle_id: v.params for v in spec.vehicles}
     origin_arms = {v.vehicle_id: v.movement[0] for v in spec.vehicles}
 
+    session.use_profiles(scenario.all_profiles())
     session.reset(spec.seed)
     for vehicle in spec.vehicles:
         session.add_vehicle(vehicle)
@@ -207,11 +208,11 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
 
         # background drivers (and the ego while it is not controlled)
         exclude = _EGO_ONLY if phase == "controlled" else _NOBODY
-        commands = drivers.commands(states, t, exclude)
+        constraints = drivers.commands(states, t, exclude)
         lap("drivers")
-        for vid, speed in commands.items():
-            session.set_speed(vid, speed)
-        lap("set_speed")
+        for vid, constraint in constraints.items():
+            session.constrain(vid, constraint)
+        lap("constraints")
 
         if phase == "controlled":
             obs = Observation(

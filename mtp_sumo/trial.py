@@ -35,7 +35,12 @@ def trial_seed(run_seed: int, trial: int) -> int:
 
 @dataclass(frozen=True)
 class DriverParams:
-    """One vehicle's drawn driver parameters (SI units)."""
+    """One vehicle's driver, drawn once when the trial (or episode) is drawn (SI units).
+
+    The first seven fields are what every regime uses; the rest are the decentralized drivers'
+    persistent traits (:mod:`mtp_sumo.sim.drivers`) and SUMO's car-following parameters (the vType
+    the session copies for the vehicle). Their defaults are neutral: no delay, no error, no creeping.
+    """
 
     profile: str
     target_speed_mps: float
@@ -43,7 +48,20 @@ class DriverParams:
     decel_mps2: float
     gap_acceptance_s: float
     reaction_time_s: float
+    #: the profile's probability of being a driver who ignores conflicting cars (kept for reference)
     ignore_conflict_prob: float
+    ignores_conflicts: bool = False  #: the trait drawn from ``ignore_conflict_prob``
+    headway_s: float = 1.0  #: SUMO tau
+    min_gap_m: float = 2.0  #: SUMO minGap
+    imperfection: float = 0.0  #: SUMO sigma
+    gap_shrink_per_s: float = 0.0
+    gap_min_s: float = 0.0
+    perception_error: float = 0.0  #: std of the drifting relative error of arrival-time estimates
+    perception_correlation_s: float = 10.0
+    full_stop: bool = True  #: a driver who has begun to yield stops fully before going
+    creep_distance_m: float = 0.0
+    creep_after_s: float = 0.0
+    creep_speed_mps: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -73,16 +91,37 @@ def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
     return float(rng.uniform(lo, hi)) if hi > lo else float(lo)
 
 
-def draw_params(rng: np.random.Generator, name: str, profile: DriverProfile) -> DriverParams:
-    """Draw one vehicle's parameters from a profile (always the same number of draws)."""
+def draw_params(rng: np.random.Generator, name: str, profile: DriverProfile,
+                target_speed_mps: float | None = None, accel_mps2: float | None = None,
+                decel_mps2: float | None = None) -> DriverParams:
+    """Draw one vehicle's driver from a profile (always the same number of draws, in a fixed order).
+
+    ``target_speed_mps`` / ``accel_mps2`` / ``decel_mps2``, if given, replace the profile's draws (the
+    dataset grid sets them); the draws still happen, so the other traits do not depend on them.
+    """
+    speed = _uniform(rng, profile.target_speed_kmh) * KMH
+    accel = _uniform(rng, profile.accel_mps2)
+    decel = _uniform(rng, profile.decel_mps2)
     return DriverParams(
         profile=name,
-        target_speed_mps=_uniform(rng, profile.target_speed_kmh) * KMH,
-        accel_mps2=_uniform(rng, profile.accel_mps2),
-        decel_mps2=_uniform(rng, profile.decel_mps2),
+        target_speed_mps=speed if target_speed_mps is None else float(target_speed_mps),
+        accel_mps2=accel if accel_mps2 is None else float(accel_mps2),
+        decel_mps2=decel if decel_mps2 is None else float(decel_mps2),
         gap_acceptance_s=_uniform(rng, profile.gap_acceptance_s),
         reaction_time_s=_uniform(rng, profile.reaction_time_s),
         ignore_conflict_prob=profile.ignore_conflict_prob,
+        ignores_conflicts=bool(rng.random() < profile.ignore_conflict_prob),
+        headway_s=_uniform(rng, profile.headway_s),
+        min_gap_m=_uniform(rng, profile.min_gap_m),
+        imperfection=_uniform(rng, profile.imperfection),
+        gap_shrink_per_s=_uniform(rng, profile.gap_shrink_per_s),
+        gap_min_s=_uniform(rng, profile.gap_min_s),
+        perception_error=_uniform(rng, profile.perception_error),
+        perception_correlation_s=profile.perception_correlation_s,
+        full_stop=bool(rng.random() < profile.full_stop_prob),
+        creep_distance_m=_uniform(rng, profile.creep_distance_m),
+        creep_after_s=_uniform(rng, profile.creep_after_s),
+        creep_speed_mps=profile.creep_speed_mps,
     )
 
 

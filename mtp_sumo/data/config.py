@@ -26,8 +26,31 @@ from typing import Any, Optional
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from mtp_sumo.config import (ConfigError, Float, Int, NetworkConfig, _Frozen, range_field, read_yaml_mapping,
-                             validate_mapping)
+from mtp_sumo.config import (DEFAULT_PROFILES, ConfigError, DriverProfile, DriverRegime, Float, Int, NetworkConfig,
+                             _Frozen, _PROFILE_NAME, range_field, read_yaml_mapping, validate_mapping)
+
+
+class DatasetDrivers(_Frozen):
+    """Who drives a dataset's agents.
+
+    ``decentralized`` (the shipped configs): the drivers the ego meets in the scenarios, each agent's
+    profile drawn uniformly from ``profiles`` with the episode's seed and its traits from that profile;
+    the grid still sets its target speed, acceleration and deceleration. Episodes in which cars collide
+    are pruned and counted. ``coordinated``: the paper's protocol, a central priority with PID speed
+    tracking (``profiles`` is then unused).
+    """
+
+    regime: DriverRegime = DriverRegime.coordinated
+    profiles: tuple[str, ...] = ("cautious", "normal", "aggressive")
+
+    @field_validator("profiles", mode="before")
+    @classmethod
+    def _names(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            return (value,)
+        if isinstance(value, (list, tuple)) and not value:
+            raise ValueError("needs at least one profile")
+        return value
 
 
 def _values(value: Any) -> tuple[float, ...]:
@@ -103,6 +126,8 @@ class DatasetConfig(_Frozen):
     step_s: Float = Field(0.1, gt=0.0, le=1.0)
     shard_size: Int = Field(1000, ge=1, le=1_000_000)
     expected_episodes: Optional[Int] = Field(None, ge=1)
+    drivers: DatasetDrivers = DatasetDrivers()
+    profiles: dict[str, DriverProfile] = Field(default_factory=dict)  #: merged over the built-in profiles
 
     _speeds = field_validator("target_speeds_mps", mode="before")(_bounded_values(0.5, 50.0))
     _accels = field_validator("accels_mps2", mode="before")(_bounded_values(0.1, 10.0))
@@ -114,11 +139,23 @@ class DatasetConfig(_Frozen):
 
         if self.arm_length_m is not None and self.network.net_file is not None:
             raise ValueError("arm_length_m: only for the bundled network (network.net_file: null)")
+        for name in self.profiles:
+            if not _PROFILE_NAME.match(name):
+                raise ValueError(f"profiles.{name}: a profile name takes letters, digits, _ and - only")
+        known = self.all_profiles()
+        for i, name in enumerate(self.drivers.profiles):
+            if name not in known:
+                raise ValueError(f"drivers.profiles.{i}: unknown driver profile {name!r} "
+                                 f"(known: {', '.join(sorted(known))})")
         if self.expected_episodes is not None:
             size = grid_size(self)
             if size != self.expected_episodes:
                 raise ValueError(f"expected_episodes: the grid has {size} episodes, not {self.expected_episodes}")
         return self
+
+    def all_profiles(self) -> dict[str, DriverProfile]:
+        """The built-in profiles with the config's own merged over them."""
+        return {**DEFAULT_PROFILES, **self.profiles}
 
     def canonical_json(self) -> str:
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))

@@ -44,12 +44,14 @@ from mtp_sumo.network import Intersection
 from mtp_sumo.sim.drivers import make_drivers
 from mtp_sumo.sim.session import SumoError, SumoSession
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
-from mtp_sumo.trial import DriverParams, VehicleSpec
+from mtp_sumo.trial import DriverParams, VehicleSpec, draw_params
 
 #: neutral values of the parameters the coordinated drivers do not use
 NEUTRAL_GAP_ACCEPTANCE_S = 0.0
 NEUTRAL_REACTION_TIME_S = 1.0
 NEUTRAL_IGNORE_PROB = 0.0
+#: the episode seed's stream for the decentralized drivers' draws
+DRIVER_STREAM = 3
 #: the stop that keeps a finished agent in the network sits this far before its exit lane's end (m)
 PARKING_MARGIN_M = 1.0
 
@@ -80,14 +82,32 @@ def agent_id(i: int) -> str:
     return f"a{i}"
 
 
-def vehicle_specs(spec: EpisodeSpec, intersection: Intersection) -> list[VehicleSpec]:
-    out = []
-    for i in range(spec.n_agents):
-        movement = intersection.movements[(spec.origins[i], spec.destinations[i])]
-        params = DriverParams(
+def draw_drivers(config: DatasetConfig, spec: EpisodeSpec) -> list[DriverParams]:
+    """Each agent's driver: the grid's target speed, acceleration and deceleration, and, with the
+    decentralized drivers, a profile drawn uniformly from ``drivers.profiles`` and its traits, from the
+    episode's seed (a stream of its own, so the start distances do not move). Coordinated: neutral traits
+    (gap 0 s, no ignoring, reaction 1 s), which those drivers do not use."""
+    if config.drivers.regime.value == "coordinated":
+        return [DriverParams(
             profile="grid", target_speed_mps=spec.target_speeds_mps[i], accel_mps2=spec.accels_mps2[i],
             decel_mps2=spec.decels_mps2[i], gap_acceptance_s=NEUTRAL_GAP_ACCEPTANCE_S,
             reaction_time_s=NEUTRAL_REACTION_TIME_S, ignore_conflict_prob=NEUTRAL_IGNORE_PROB)
+            for i in range(spec.n_agents)]
+    rng = np.random.default_rng([spec.seed, DRIVER_STREAM])
+    profiles = config.all_profiles()
+    names = config.drivers.profiles
+    out = []
+    for i in range(spec.n_agents):
+        name = names[int(rng.integers(0, len(names)))]
+        out.append(draw_params(rng, name, profiles[name], target_speed_mps=spec.target_speeds_mps[i],
+                               accel_mps2=spec.accels_mps2[i], decel_mps2=spec.decels_mps2[i]))
+    return out
+
+
+def vehicle_specs(spec: EpisodeSpec, intersection: Intersection, config: DatasetConfig) -> list[VehicleSpec]:
+    out = []
+    for i, params in enumerate(draw_drivers(config, spec)):
+        movement = intersection.movements[(spec.origins[i], spec.destinations[i])]
         out.append(VehicleSpec(
             vehicle_id=agent_id(i), is_ego=False, movement=movement.key, params=params,
             start_s=movement.s_at_distance_before_centre(spec.start_distances_m[i]),
@@ -120,7 +140,7 @@ class SnapshotSession(SumoSession):
         if self.gui:
             super().reset(seed)
             return
-        if not self._running or self._snapshot is None:
+        if not self._running or self._snapshot is None or self._profiles_changed:
             super().reset(self.snapshot_seed)
             self._snapshot = str(self._tmp / "t0.state.xml")
             self.sumo.simulation.saveState(self._snapshot)
@@ -144,6 +164,7 @@ class SnapshotSession(SumoSession):
         self._length.clear()
         self._controlled_by.clear()
         self._speed_cmd.clear()
+        self._constraint.clear()
         self.time_s = 0.0
 
     def abandon(self) -> None:
@@ -158,6 +179,8 @@ class EpisodeRunner:
         self.config = config
         self.session = session
         self.intersection = session.intersection
+        self.regime = config.drivers.regime.value
+        session.use_profiles(config.all_profiles())
         self._end_s: dict[tuple[int, int], float] = {}
         self._park: dict[tuple[int, int], tuple[str, float]] = {}
         for key, movement in self.intersection.movements.items():
@@ -172,7 +195,7 @@ class EpisodeRunner:
         config, session = self.config, self.session
         step_s = config.step_s
         n = spec.n_agents
-        vehicles = vehicle_specs(spec, self.intersection)
+        vehicles = vehicle_specs(spec, self.intersection, config)
         ids = [v.vehicle_id for v in vehicles]
         end_s = [self._end_s[v.movement] for v in vehicles]
         # past this arc length (front bumper) an agent is inside or beyond the junction: the drivers
@@ -186,13 +209,16 @@ class EpisodeRunner:
             session.add_vehicle(v)
             edge, pos = self._park[v.movement]
             session.sumo.vehicle.setStop(v.vehicle_id, edge, pos=pos, laneIndex=0, duration=1e6)
-        drivers = make_drivers("coordinated", self.intersection, params, step_s, spec.seed)
+        drivers = make_drivers(self.regime, self.intersection, params, step_s, spec.seed)
+        # the decentralized drivers release every car once it is past its line, for good; the coordinated
+        # ones keep tracking their target speeds with their PID controllers
+        release_when_free = self.regime == "decentralized"
 
         n_steps = int(round(config.time_limit_s / step_s))
         samples: list[tuple[float, ...]] = []  # per step: x, y, heading, speed of agent 0, then agent 1, ...
         times: list[float] = []
         commands = drivers.commands
-        set_speed = session.set_speed
+        constrain = session.constrain
         agents = list(zip(ids, end_s, free_s))
         for _ in range(n_steps):
             session.step()
@@ -226,9 +252,9 @@ class EpisodeRunner:
                 return self._label(spec, traj, np.asarray(times))
             if all_free:
                 continue
-            for vid, speed in commands(states, t).items():
-                set_speed(vid, speed)
-            all_free = free
+            for vid, constraint in commands(states, t).items():
+                constrain(vid, constraint)
+            all_free = free and release_when_free
         late = [vid for vid, s_end in zip(ids, end_s) if states[vid].s_m < s_end]
         return EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not {config.end_distance_m:g} m "
                                                    f"past the centre after {config.time_limit_s:g} s")

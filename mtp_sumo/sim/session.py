@@ -15,6 +15,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Mapping
 
 import traci.constants as tc
 
@@ -23,6 +24,10 @@ from mtp_sumo.network import Intersection
 from mtp_sumo.sumo_tools import sumo_binary
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_sumo_angle
 from mtp_sumo.trial import VehicleSpec
+
+if TYPE_CHECKING:
+    from mtp_sumo.config import DriverProfile
+    from mtp_sumo.sim.drivers import Constraint
 
 BASE_VTYPE = "mtp_car"
 _POS, _ANGLE, _SPEED, _DIST, _LANE = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_DISTANCE,
@@ -41,14 +46,30 @@ class DisplayError(UserError, RuntimeError):
     """sumo-gui was asked for without a display."""
 
 
-def _vtype_xml() -> str:
-    return (
-        '<additional>\n'
-        f'    <vType id="{BASE_VTYPE}" vClass="passenger" length="{CAR_LENGTH_M}" width="{CAR_WIDTH_M}" '
-        'minGap="2.0" carFollowModel="Krauss" sigma="0" speedDev="0" speedFactor="1" tau="1.0" '
-        'accel="2.6" decel="4.5" emergencyDecel="9.0" impatience="0" '
-        'jmIgnoreJunctionFoeProb="1" jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100"/>\n'
-        '</additional>\n')
+def vtype_id(profile: str) -> str:
+    """The base vType of a driver profile (each vehicle gets its own copy of it)."""
+    return f"{BASE_VTYPE}.{profile}"
+
+
+def _vtype_xml(profiles: Mapping[str, "DriverProfile"]) -> str:
+    """The base vType (Krauss, sigma 0: the dataset grid's coordinated drivers) and one per profile.
+
+    A profile's vType carries what TraCI cannot set per vehicle: the car-following model, its own
+    parameters and ``startupDelay``. What is drawn per driver (speed, accel, decel, tau, minGap, sigma)
+    is set on the vehicle's copy in :meth:`SumoSession.add_vehicle`.
+    """
+    common = (f'vClass="passenger" length="{CAR_LENGTH_M}" width="{CAR_WIDTH_M}" speedDev="0" speedFactor="1" '
+              'impatience="0" jmIgnoreJunctionFoeProb="1" jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100"')
+    lines = ['<additional>',
+             f'    <vType id="{BASE_VTYPE}" {common} minGap="2.0" carFollowModel="Krauss" sigma="0" tau="1.0" '
+             'accel="2.6" decel="4.5" emergencyDecel="9.0"/>']
+    for name, profile in sorted(profiles.items()):
+        extra = "".join(f' {k}="{v:g}"' for k, v in sorted(profile.car_following_params.items()))
+        lines.append(f'    <vType id="{vtype_id(name)}" {common} minGap="2.0" '
+                     f'carFollowModel="{profile.car_following_model.value}" sigma="0" tau="1.0" accel="2.6" '
+                     f'decel="4.5" emergencyDecel="9.0" startupDelay="{profile.startup_delay_s:g}"{extra}/>')
+    lines.append('</additional>')
+    return "\n".join(lines) + "\n"
 
 
 @dataclass(frozen=True)
@@ -71,7 +92,7 @@ class SumoSession:
     """
 
     def __init__(self, intersection: Intersection, step_s: float = 0.1, gui: bool = False,
-                 gui_delay_ms: int = 0):
+                 gui_delay_ms: int = 0, profiles: Mapping[str, "DriverProfile"] | None = None):
         self.intersection = intersection
         self.step_s = step_s
         self.gui = gui
@@ -85,17 +106,33 @@ class SumoSession:
             self.sumo = libsumo
         self._tmp = Path(tempfile.mkdtemp(prefix="mtp_sumo_"))
         self._vtype_file = self._tmp / "vtypes.add.xml"
-        self._vtype_file.write_text(_vtype_xml())
+        self._profiles_xml = ""
+        self.use_profiles(profiles)
         self._running = False
         self._specs: dict[str, VehicleSpec] = {}
         self._length: dict[str, float] = {}
         self._fixed: dict[str, tuple[float, float, tuple[int, int]]] = {}  # start_s, half length, movement
         self._controlled_by: dict[str, str] = {}
         self._speed_cmd: dict[str, float] = {}
+        self._constraint: dict[str, "Constraint"] = {}
         self._drawn: dict[str, list[str]] = {}
         self.time_s = 0.0
 
     # ----------------------------------------------------------------- lifecycle
+    def use_profiles(self, profiles: Mapping[str, "DriverProfile"] | None) -> None:
+        """Define one vType per driver profile (None: the built-in profiles); takes effect at the next
+        :meth:`reset`, which reloads SUMO if the set changed."""
+        if profiles is None:
+            from mtp_sumo.config import DEFAULT_PROFILES
+
+            profiles = DEFAULT_PROFILES
+        xml = _vtype_xml(profiles)
+        self._profile_names = frozenset(profiles)
+        if xml != self._profiles_xml:
+            self._vtype_file.write_text(xml)
+            self._profiles_xml = xml
+            self._profiles_changed = True
+
     def _args(self, seed: int) -> list[str]:
         return [
             "-n", str(self.intersection.net_file), "-a", str(self._vtype_file),
@@ -129,7 +166,9 @@ class SumoSession:
         self._fixed.clear()
         self._controlled_by.clear()
         self._speed_cmd.clear()
+        self._constraint.clear()
         self._drawn: dict[str, list[str]] = {}
+        self._profiles_changed = False
         self.time_s = 0.0
 
     def _start_gui(self, args: list[str]):
@@ -180,16 +219,18 @@ class SumoSession:
 
     # ----------------------------------------------------------------- vehicles
     def add_vehicle(self, spec: VehicleSpec) -> None:
-        """Insert a vehicle with its own vType copy carrying its drawn parameters."""
+        """Insert a vehicle with its own copy of its profile's vType, carrying its drawn parameters."""
         p = spec.params
         vtype = f"vt_{spec.vehicle_id}"
         v = self.sumo.vehicletype
-        v.copy(BASE_VTYPE, vtype)
+        v.copy(vtype_id(p.profile) if p.profile in self._profile_names else BASE_VTYPE, vtype)
         v.setMaxSpeed(vtype, p.target_speed_mps)
         v.setAccel(vtype, p.accel_mps2)
         v.setDecel(vtype, p.decel_mps2)
         v.setEmergencyDecel(vtype, max(9.0, p.decel_mps2))
-        v.setTau(vtype, max(0.3, p.reaction_time_s))
+        v.setTau(vtype, p.headway_s)
+        v.setMinGap(vtype, p.min_gap_m)
+        v.setImperfection(vtype, p.imperfection)
         movement = self.intersection.movements[spec.movement]
         lane_index = movement.lanes[0].rsplit("_", 1)[1]
         depart = "now" if spec.depart_time_s <= self.time_s + 1e-9 else f"{spec.depart_time_s:.3f}"
@@ -241,8 +282,52 @@ class SumoSession:
         self.sumo.vehicle.setSpeed(vehicle_id, value)
         self._speed_cmd[vehicle_id] = value
 
+    def constrain(self, vehicle_id: str, constraint: "Constraint") -> bool:
+        """Apply a driver's constraint (:class:`mtp_sumo.sim.drivers.Constraint`), changing only what
+        differs from the last one: a SUMO stop at an arc length on the approach (added with a long
+        duration, cancelled by re-issuing it with duration 0), a speed cap (``setMaxSpeed``; released to
+        the drawn target speed) and an imposed speed (``setSpeed``; released with -1). Between them SUMO's
+        car-following model stays in charge. Returns False if SUMO refused the stop (the car can no
+        longer brake for it); it then drives on unconstrained by a stop."""
+        from mtp_sumo.sim.drivers import FREE
+
+        old = self._constraint.get(vehicle_id, FREE)
+        if old == constraint:
+            return True
+        ok = True
+        if old.stop_s != constraint.stop_s:
+            spec = self._specs[vehicle_id]
+            edge, lane = self._approach_lane(spec.movement)
+            if old.stop_s is not None:
+                self.sumo.vehicle.setStop(vehicle_id, edge, pos=old.stop_s, laneIndex=lane,
+                                          duration=0)
+            if constraint.stop_s is not None:
+                try:
+                    self.sumo.vehicle.setStop(vehicle_id, edge, pos=constraint.stop_s, laneIndex=lane,
+                                              duration=1e6)
+                except self.errors:
+                    ok = False
+                    constraint = type(constraint)(None, constraint.max_speed_mps, constraint.speed_mps)
+        if old.max_speed_mps != constraint.max_speed_mps:
+            cap = constraint.max_speed_mps
+            self.sumo.vehicle.setMaxSpeed(vehicle_id, self._specs[vehicle_id].params.target_speed_mps
+                                          if cap is None else float(cap))
+        if old.speed_mps != constraint.speed_mps:
+            self.set_speed(vehicle_id, constraint.speed_mps)
+        self._constraint[vehicle_id] = constraint
+        return ok
+
+    def _approach_lane(self, movement: tuple[int, int]) -> tuple[str, int]:
+        lane = self.intersection.movements[movement].lanes[0]
+        edge, index = lane.rsplit("_", 1)
+        return edge, int(index)
+
     def take_over(self, vehicle_id: str, controller: str) -> None:
-        """Every SUMO check off: the controller's setSpeed is exact from now on."""
+        """Every SUMO check off: the controller's setSpeed is exact from now on (the driver's
+        constraints are lifted first)."""
+        from mtp_sumo.sim.drivers import FREE
+
+        self.constrain(vehicle_id, FREE)
         self.sumo.vehicle.setSpeedMode(vehicle_id, SPEED_MODE_EXACT)
         self._controlled_by[vehicle_id] = controller
 

@@ -30,8 +30,12 @@
 # most episodes. arm_length_m: 500 rebuilds the bundled cross with 500 m arms: the junction, its
 # lanes and the frame are identical; an agent that has finished simply drives on.
 #
-# Drivers: the coordinated layer (mtp_sumo.sim.drivers.CoordinatedDrivers); episodes in which two
-# cars touch anyway are pruned and counted (manifest pruned_collisions).
+# Drivers: the same decentralized drivers the ego meets in the scenarios (mtp_sumo.sim.drivers.
+# DecentralizedDrivers over SUMO's EIDM), each agent's profile drawn uniformly from the three built-in
+# ones with the episode's seed, non-yielding drivers included; the grid sets each agent's target speed,
+# acceleration and deceleration. Episodes in which cars collide are pruned and counted (manifest
+# pruned_collisions), as the paper did. `drivers: {regime: coordinated}` is the paper's protocol (a
+# central priority with PID speed tracking).
 name: two_agent
 network:
   net_file: null          # the bundled networks/cross.net.xml
@@ -48,3 +52,6 @@ time_limit_s: 60
 step_s: 0.1               # 10 Hz, as in the paper
 shard_size: 1000
 expected_episodes: 132300
+drivers:
+  regime: decentralized
+  profiles: [cautious, normal, aggressive]
