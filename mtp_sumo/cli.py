@@ -90,7 +90,7 @@ def _cmd_dataset_info(args: argparse.Namespace) -> int:
 
     from mtp_sumo.data.inspect import dataset_info, format_info
 
-    info = dataset_info(Path(args.dir))
+    info = dataset_info(Path(args.dir), history=not args.no_history)
     print(json.dumps(info, indent=2) if args.json else format_info(info))
     return 0
 
@@ -192,6 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     dinfo = dataset_sub.add_parser("info", help="counts, mode distribution, speed statistics")
     dinfo.add_argument("dir", help="a dataset folder")
     dinfo.add_argument("--json", action="store_true", help="print JSON")
+    dinfo.add_argument("--no-history", action="store_true",
+                       help="skip the history figure (how much the past predicts beyond the last state)")
     dinfo.set_defaults(func=_cmd_dataset_info)
 
     net = sub.add_parser("network", help="build or inspect networks")

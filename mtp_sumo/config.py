@@ -330,7 +330,7 @@ class Scenario(_Frozen):
             used[agent.arm] = f"agents.{i}"
         for name in self.profiles:
             if not _PROFILE_NAME.match(name):
-                raise ValueError(f"profiles.{name}: a profile name takes letters, digits, _ and - only")
+                raise ValueError(f"profiles: the profile name {name!r} may hold letters, digits, _ and - only")
         known = {**DEFAULT_PROFILES, **self.profiles}
         for where, profile in [("ego", self.ego.profile)] + [(f"agents.{i}", a.profile)
                                                              for i, a in enumerate(self.agents)]:

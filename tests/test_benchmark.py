@@ -49,3 +49,26 @@ def test_benchmark_on_a_local_ray_instance_matches_local(tmp_path):
     for c in ("autopilot", "mpc"):
         local = (tmp_path / "local/two_agent_easy" / c / "results.csv").read_bytes()
         assert local == (tmp_path / "ray/two_agent_easy" / c / "results.csv").read_bytes()
+
+
+def test_table_counts_trials_that_ended_in_a_sumo_error(tmp_path):
+    """table.md says how many trials of a cell ended in a SUMO error (they are left out of C and T)."""
+    from mtp_sumo.experiments.navigation import markdown_table, summarise
+
+    for controller, errors in (("autopilot", ["", "", "SumoError: boom"]), ("mpc", ["", "", ""])):
+        d = tmp_path / "s" / controller
+        d.mkdir(parents=True)
+        pd.DataFrame({"trial": [0, 1, 2], "seed": [1, 2, 3], "controller": controller, "collided": [1, 0, 0],
+                      "collided_sumo": 0, "collided_geometric": 0, "arrived": [0, 1, 0],
+                      "time_to_destination_s": [30.0, 12.0, 30.0], "min_distance_m": 3.0, "takeover_time_s": 1.0,
+                      "handback_time_s": 5.0, "background_collisions": 0, "error": errors}).to_csv(
+            d / "results.csv", index=False)
+        pd.DataFrame({"trial": [0, 1, 2], "controller": controller, "planning_calls": 0, "planning_p50_ms": float("nan"),
+                      "planning_p95_ms": float("nan"), "planning_max_ms": float("nan")}).to_csv(
+            d / "timing.csv", index=False)
+    summary = summarise({("s", "autopilot"): tmp_path / "s/autopilot", ("s", "mpc"): tmp_path / "s/mpc"}, "mpc")
+    row = summary[summary.controller == "autopilot"].iloc[0]
+    assert row.errors == 1 and row.trials == 2 and row.collision_rate == 0.5
+    table = markdown_table(summary, "mpc")
+    assert "50 ± 35 (1 SUMO error)" in table
+    assert "left out of C and T" in table

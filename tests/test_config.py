@@ -66,6 +66,18 @@ def test_profiles_merge_over_defaults():
     ({"ego": {"arm": "up"}}, "ego.arm", "unknown arm"),
     ({"ego": {"mtpnav": {"latent_temperature": 0}}}, "ego.mtpnav.latent_temperature", "greater than 0"),
     ({"agents": [{"arm": "south", "destination": "east"}]}, "agents.0.arm", "already used by ego"),
+    ({"profiles": {"p": {"target_speed_kmh": 30, "car_following_model": "Wiedemann"}}},
+     "profiles.p.car_following_model", "EIDM"),
+    ({"profiles": {"p": {"target_speed_kmh": 30, "reaction_time_s": -0.5}}}, "profiles.p.reaction_time_s",
+     "below the minimum"),
+    ({"profiles": {"p": {"target_speed_kmh": 30, "car_following_model": "IDM",
+                         "car_following_params": {"treaction": 0.5}}}},
+     "profiles.p.car_following_params.treaction", "not a parameter of SUMO's IDM"),
+    ({"profiles": {"p": {"target_speed_kmh": 30, "full_stop_prob": 1.5}}}, "profiles.p.full_stop_prob",
+     "less than or equal to 1"),
+    ({"profiles": {"p": {"target_speed_kmh": 30, "startup_delay_s": -1}}}, "profiles.p.startup_delay_s",
+     "greater than or equal to 0"),
+    ({"profiles": {"bad name": {"target_speed_kmh": 30}}}, "profiles", "letters, digits"),
     ({"agents": [{"arm": a, "destination": "south" if a != "south" else "north"}
                  for a in ("west", "north", "east", "south")]}, "agents", "arms"),
 ])

@@ -31,8 +31,47 @@ def test_dataset_info_counts_and_modes(small_dataset, capsys):
     assert 0 < sum(m["share"] for m in info["top_modes"]) <= 1.0 + 1e-9
     assert 0 <= info["speed_mps"]["min"] and info["speed_mps"]["max"] < 13.0
     assert len(info["positive_winding_share_per_pair"]) == 3
+    assert info["drivers"]["regime"] == "decentralized"
+    assert set(info["history"]) >= {"ade_last_state_m", "ade_history_m", "history_gain"} or "error" in info["history"]
     assert main(["dataset", "info", str(small_dataset)]) == 0
-    assert "distinct modes" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "distinct modes" in out and "history" in out
+    assert main(["dataset", "info", str(small_dataset), "--json", "--no-history"]) == 0
+    assert json.loads(capsys.readouterr().out)["history"] is None
+
+
+def _synthetic_windows(n_windows: int, oscillating: bool, seed: int):
+    """Two agents on straight crossing paths; speeds constant per window, or 5 + 2 sin(2 pi k / 20 + phase)
+    (at a given speed the last state cannot tell speeding up from slowing down)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    k = np.arange(40)
+    if oscillating:
+        phase = rng.uniform(0, 2 * np.pi, (n_windows, 2, 1))
+        v = 5 + 2 * np.sin(2 * np.pi * k / 20 + phase)
+    else:
+        v = np.repeat(rng.uniform(3, 7, (n_windows, 2, 1)), 40, axis=2)
+    s = rng.uniform(-40, -20, (n_windows, 2, 1)) + np.cumsum(0.1 * v, axis=2)
+    xy = np.zeros((n_windows, 2, 40, 2))
+    xy[:, 0, :, 0], xy[:, 1, :, 1] = s[:, 0], s[:, 1]
+    return xy, np.array([[3, 0]] * n_windows), np.array([[1, 2]] * n_windows)
+
+
+def test_history_figure_sees_what_only_the_history_holds():
+    """The history figure is near 0 where the last state holds everything (constant speeds) and large
+    where only the past tells (oscillating speeds with a random phase)."""
+    from mtp_sumo.data.history import _ade, _agent_frame_features, _fit
+
+    def ades(oscillating: bool) -> tuple[float, float]:
+        last, hist, y = _agent_frame_features(*_synthetic_windows(4000, oscillating, 0), past=15)
+        t_last, t_hist, t_y = _agent_frame_features(*_synthetic_windows(1000, oscillating, 1), past=15)
+        return _ade(_fit(last, y), t_last, t_y), _ade(_fit(hist, y), t_hist, t_y)
+
+    last, hist = ades(True)
+    assert 1 - hist / last > 0.5
+    last, hist = ades(False)
+    assert last < 0.01 and hist < 0.01  # the last state already holds it all: nothing for the past to add
 
 
 def test_plot_episode_and_dataset(small_dataset, tmp_path, capsys):

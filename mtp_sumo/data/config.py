@@ -141,7 +141,7 @@ class DatasetConfig(_Frozen):
             raise ValueError("arm_length_m: only for the bundled network (network.net_file: null)")
         for name in self.profiles:
             if not _PROFILE_NAME.match(name):
-                raise ValueError(f"profiles.{name}: a profile name takes letters, digits, _ and - only")
+                raise ValueError(f"profiles: the profile name {name!r} may hold letters, digits, _ and - only")
         known = self.all_profiles()
         for i, name in enumerate(self.drivers.profiles):
             if name not in known:

@@ -10,8 +10,10 @@ import numpy as np
 from mtp_sumo.data.store import open_dataset
 
 
-def dataset_info(root: Path, top_modes: int = 10) -> dict:
-    """Counts, the mode distribution and speed statistics of a dataset folder."""
+def dataset_info(root: Path, top_modes: int = 10, history: bool = True) -> dict:
+    """Counts, the mode distribution and speed statistics of a dataset folder; with ``history``, also
+    how much the agents' past predicts their future beyond their last state
+    (:func:`mtp_sumo.data.history.history_gain`)."""
     ds = open_dataset(root, verify=False)
     m = ds.manifest
     episodes = ds.episodes_table()
@@ -38,7 +40,15 @@ def dataset_info(root: Path, top_modes: int = 10) -> dict:
         "speed_mps": _stats(speeds),
         "target_speed_mps": _stats(target),
         "episode_duration_s": _stats(per_episode_steps * float(m["config"]["step_s"])),
+        "drivers": m["config"].get("drivers", {"regime": "coordinated"}),
+        "history": _history(root) if history else None,
     }
+
+
+def _history(root: Path) -> dict:
+    from mtp_sumo.data.history import history_gain
+
+    return history_gain(root)
 
 
 def _stats(values: np.ndarray) -> dict:
@@ -53,7 +63,7 @@ def _stats(values: np.ndarray) -> dict:
 def format_info(info: dict) -> str:
     lines = [f"{info['root']}: {info['name']}, {info['n_agents']} agents",
              f"  episodes {info['episodes']}, pruned (collisions) {info['pruned_collisions']}, "
-             f"failed {info['failed']}, shards {info['shards']}",
+             f"failed {info['failed']}, shards {info['shards']}; drivers {info['drivers'].get('regime')}",
              f"  distinct modes {info['distinct_modes']}; most common:"]
     for row in info["top_modes"]:
         lines.append(f"    {row['mode']:32s} {row['episodes']:8d}  {100 * row['share']:5.1f}%")
@@ -64,4 +74,13 @@ def format_info(info: dict) -> str:
         if s:
             lines.append(f"  {label:22s} mean {s['mean']:.2f} ± {s['std']:.2f}, p5 {s['p5']:.2f}, "
                          f"median {s['p50']:.2f}, p95 {s['p95']:.2f}, max {s['max']:.2f}")
+    h = info.get("history")
+    if h:
+        if "error" in h:
+            lines.append(f"  history figure: {h['error']}")
+        else:
+            lines.append(f"  history figure: a regressor on the whole 15-step history predicts the next 2.5 s with "
+                         f"ADE {h['ade_history_m']:.3f} m, one on the last state {h['ade_last_state_m']:.3f} m: "
+                         f"history gain {100 * h['history_gain']:.1f}% ({h['test_windows']} held-out windows; "
+                         f"near 0: MTP-fc can match MTP on this data)")
     return "\n".join(lines)

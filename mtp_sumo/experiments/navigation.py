@@ -119,13 +119,17 @@ def markdown_table(summary: pd.DataFrame, reference: str | None) -> str:
                 stars = f" (p={r.wilcoxon_p_time:.2g})"
             t_cells.append(f"{r.time_mean_s:.2f} ± {r.time_std_s:.2f}{stars}")
             timeouts = round(r.timeout_rate * r.trials)
-            note = f" ({timeouts} timeout{'s' if timeouts != 1 else ''})" if timeouts else ""
+            notes = [f"{timeouts} timeout{'s' if timeouts != 1 else ''}"] if timeouts else []
+            if r.errors:
+                notes.append(f"{r.errors} SUMO error{'s' if r.errors != 1 else ''}")
+            note = f" ({', '.join(notes)})" if notes else ""
             c_cells.append(f"{100 * r.failure_rate:.0f} ± {100 * r.failure_se:.0f}{note}")
         lines.append(f"| {c} | T (s) | " + " | ".join(t_cells) + " |")
         lines.append("| | C (%) | " + " | ".join(c_cells) + " |")
     lines.append("")
     lines.append("C: trials in which the ego collided or had not reached its destination by the time limit "
-                 "(as in the paper; timeouts in brackets); T: time to destination, the time limit for those.")
+                 "(as in the paper; timeouts in brackets); T: time to destination, the time limit for those. "
+                 "Trials that ended in a SUMO error are counted in brackets and left out of C and T.")
     if reference:
         lines.append(f"p: two-sided Wilcoxon signed-rank test of the paired times against {reference}.")
     return "\n".join(lines) + "\n"

@@ -53,7 +53,7 @@ class RunSummary:
         return (f"{controller}: {self.trials} trials, ego collisions {100 * self.collision_rate:.1f}%, "
                 f"time to destination {self.time_mean_s:.2f} ± {self.time_std_s:.2f} s, "
                 f"background collisions in {self.background_collision_trials} trials"
-                + (f", {self.errors} failed" if self.errors else ""))
+                + f", SUMO errors in {self.errors} trials" + (" (left out of the rates)" if self.errors else ""))
 
 
 def _timing_row(r: TrialResult) -> dict:

@@ -33,6 +33,14 @@ def load_predictor(checkpoint: str | None, n_agents: int, samples: int):
     return Predictor(ckpt, samples=samples).warm_up()
 
 
+def fastest_target_speed_mps(scenario) -> float:
+    """The highest target speed (m/s) any of the scenario's agents can draw from its profiles."""
+    names = [n for a in scenario.agents for n in ((a.profile,) if isinstance(a.profile, str) else a.profile)]
+    if not names:
+        return 12.5
+    return max(scenario.profile(n).target_speed_kmh[1] for n in names) / 3.6
+
+
 def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
     """The controller called ``name`` for a trial of ``scenario`` (None for ``autopilot``: the ego
     keeps its driver model). ``seed`` seeds anything random in the planner (MTP's latent samples)."""
@@ -57,9 +65,10 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
         return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against,
                                          brake_decels=cfg.brake_decels, accelerate=cfg.accelerate,
                                          constant_velocity_weight=cfg.constant_velocity_weight,
-                                         non_yielding_accel_mps2=cfg.non_yielding_accel_mps2), tracker)
+                                         non_yielding_accel_mps2=cfg.non_yielding_accel_mps2,
+                                         non_yielding_max_speed_mps=fastest_target_speed_mps(scenario)), tracker)
     raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
 
 
 __all__ = ["CONTROLLERS", "Controller", "EgoCommand", "Observation", "PlannedTrajectory", "Planner", "Tracker",
-           "load_predictor", "make_controller"]
+           "fastest_target_speed_mps", "load_predictor", "make_controller"]

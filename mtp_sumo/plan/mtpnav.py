@@ -83,7 +83,7 @@ class MTPnav(Planner):
       collision-free (J_col = 0); otherwise the mode's own trajectory.
     * ``constant_velocity_weight``: J_col also counts each other agent not yielding along each path
       it may take (drivers who ignore the ego: from its current speed, speeding up at
-      ``non_yielding_accel_mps2`` toward 12 m/s; each path weighted by the modes' probability of that
+      ``non_yielding_accel_mps2`` toward the fastest target speed of the scenario's agent profiles; each path weighted by the modes' probability of that
       destination), with this weight (the modes get 1 minus it).
 
     A fifth lives in the predictor: the scenario's ``ego.mtpnav.latent_temperature`` (default 2.5; 1 is
@@ -95,12 +95,13 @@ class MTPnav(Planner):
     def __init__(self, predictor: ModePredictor, weights: CostWeights | None = None, speed_smoothing_steps: int = 5,
                  collision_against: str = "all", brake_decels: Sequence[float] = (1.0, 1.5),
                  accelerate: bool = True, constant_velocity_weight: float = 0.3,
-                 non_yielding_accel_mps2: float = 2.0):
+                 non_yielding_accel_mps2: float = 2.0, non_yielding_max_speed_mps: float = 12.5):
         super().__init__()
         self.accelerate = accelerate
         self.cv_weight = constant_velocity_weight
         self.non_yielding_accel = non_yielding_accel_mps2
-        self.non_yielding_max_speed = 12.0  #: m/s, the fastest target speed of the drivers
+        #: m/s, the fastest target speed of the scenario's drivers (:func:`fastest_target_speed_mps`)
+        self.non_yielding_max_speed = float(non_yielding_max_speed_mps)
         self.predictor = predictor
         self.collision_against = collision_against
         self.brake_decels = tuple(brake_decels)  #: multiples of the ego's deceleration
