@@ -53,11 +53,11 @@ def _bare(config, items) -> tuple[float, float]:
     from mtp_sumo.sim.session import SumoSession
 
     intersection = dataset_intersection(config)
-    session = SumoSession(intersection, config.step_s)
+    session = SumoSession(intersection, config.step_s, profiles=config.all_profiles())
     session.reset(0)  # start SUMO outside the timing, like the generator's warm-up
     sumo = session.sumo
     specs = [(episode_spec(config, eid), T) for eid, T in items]
-    vehicles = [vehicle_specs(spec, intersection) for spec, _ in specs]
+    vehicles = [vehicle_specs(spec, intersection, config) for spec, _ in specs]
     t0, c0 = time.perf_counter(), time.thread_time()
     for (spec, T), vs in zip(specs, vehicles):
         session.reset(spec.seed)

@@ -252,7 +252,7 @@ def leaves(session, scenario, intersection, spec, recorded) -> None:
     zone = next(iter(intersection.conflicts.values()))
     rows.append(("  window(state, in, out)", us(lambda: d.window(st, zone.a_in_s, zone.a_out_s)),
                  "2 per conflicting pair decision"))
-    rows.append(("  _must_yield(me, other)", us(lambda: d._must_yield(a, b)), "per pair on a decision step"))
+    rows.append(("  _must_yield(me, other, gap)", us(lambda: d._must_yield(a, b, 1.0)), "per pair on a decision step"))
     rows.append(("  Intersection.conflict(a, b)", us(lambda: intersection.conflict(a.movement, b.movement)),
                  "per pair x movement"))
 

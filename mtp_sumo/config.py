@@ -186,22 +186,28 @@ class DriverProfile(_Frozen):
 #: U[10,25], normal U[20,40], aggressive U[30,45] km/h); the sources of the other ranges are in the
 #: README ("Drivers"). EIDM's own reaction time ``treaction`` and drive-off time ``taccmax`` vary by
 #: profile inside the bounds calibrated on drone data (0.2-0.9 s and 0.5-5 s).
+#: EIDM's own driving and estimation errors draw from SUMO's random-number generators, whose state
+#: depends on what the SUMO instance ran before (its vehicle count picks the generator), so an episode
+#: would depend on its worker; the drivers' drifting perception error is drawn in Python from the
+#: episode's seed instead (:class:`mtp_sumo.sim.drivers.DecentralizedDrivers`), and SUMO's are off
+_NO_SUMO_NOISE = {"sigmaerror": 0.0, "sigmagap": 0.0, "sigmaleader": 0.0}
+
 DEFAULT_PROFILES: dict[str, DriverProfile] = {
     "cautious": DriverProfile(
         target_speed_kmh=(10.0, 25.0), accel_mps2=(1.0, 2.0), decel_mps2=(3.5, 4.5),
-        car_following_params={"treaction": 0.8, "taccmax": 1.6}, headway_s=(1.4, 2.0), min_gap_m=(2.0, 3.0),
+        car_following_params={"treaction": 0.8, "taccmax": 1.6, **_NO_SUMO_NOISE}, headway_s=(1.4, 2.0), min_gap_m=(2.0, 3.0),
         startup_delay_s=1.0, gap_acceptance_s=(2.5, 3.5), gap_shrink_per_s=(0.05, 0.1), gap_min_s=(1.5, 2.0),
         reaction_time_s=(0.9, 1.4), perception_error=(0.05, 0.1), full_stop_prob=0.9,
         creep_distance_m=(1.0, 2.5), creep_after_s=(2.0, 4.0), ignore_conflict_prob=0.0),
     "normal": DriverProfile(
         target_speed_kmh=(20.0, 40.0), accel_mps2=(2.0, 3.0), decel_mps2=(4.0, 5.0),
-        car_following_params={"treaction": 0.5, "taccmax": 1.2}, headway_s=(1.0, 1.5), min_gap_m=(1.5, 2.5),
+        car_following_params={"treaction": 0.5, "taccmax": 1.2, **_NO_SUMO_NOISE}, headway_s=(1.0, 1.5), min_gap_m=(1.5, 2.5),
         startup_delay_s=0.6, gap_acceptance_s=(1.0, 2.0), gap_shrink_per_s=(0.05, 0.15), gap_min_s=(0.4, 0.8),
         reaction_time_s=(0.7, 1.2), perception_error=(0.05, 0.15), full_stop_prob=0.68,
         creep_distance_m=(0.5, 2.0), creep_after_s=(1.0, 3.0), ignore_conflict_prob=0.6),
     "aggressive": DriverProfile(
         target_speed_kmh=(30.0, 45.0), accel_mps2=(3.0, 4.0), decel_mps2=(4.5, 6.0),
-        car_following_params={"treaction": 0.3, "taccmax": 0.8}, headway_s=(0.6, 1.0), min_gap_m=(1.0, 2.0),
+        car_following_params={"treaction": 0.3, "taccmax": 0.8, **_NO_SUMO_NOISE}, headway_s=(0.6, 1.0), min_gap_m=(1.0, 2.0),
         startup_delay_s=0.3, gap_acceptance_s=(0.3, 0.8), gap_shrink_per_s=(0.1, 0.2), gap_min_s=(0.1, 0.3),
         reaction_time_s=(0.5, 0.9), perception_error=(0.1, 0.2), full_stop_prob=0.17,
         creep_distance_m=(0.0, 1.0), creep_after_s=(0.5, 1.5), ignore_conflict_prob=0.9),

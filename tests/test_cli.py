@@ -114,6 +114,13 @@ BAD_INPUTS = [
     ("missing_scenario_file", None, [], ["missing.yaml"]),
     ("invalid_yaml", "ego: {arm: south\n  bad: [\n", [], ["scenario.yaml", "YAML"]),
     ("not_a_mapping", "- 1\n- 2\n", [], ["mapping"]),
+    ("unknown_car_following_model", {"profiles": {"p": {"target_speed_kmh": 30, "car_following_model": "W99"}}},
+     [], ["profiles.p.car_following_model"]),
+    ("negative_reaction_time", {"profiles": {"p": {"target_speed_kmh": 30, "reaction_time_s": -0.2}}}, [],
+     ["profiles.p.reaction_time_s"]),
+    ("car_following_param_of_another_model",
+     {"profiles": {"p": {"target_speed_kmh": 30, "car_following_model": "Krauss",
+                         "car_following_params": {"taccmax": 1}}}}, [], ["car_following_params.taccmax", "Krauss"]),
     ("negative_seed_argument", {}, ["--seed", "-1"], ["--seed"]),
     ("zero_trials_argument", {}, ["--trials", "0"], ["--trials"]),
 ]

@@ -32,6 +32,7 @@ SMALL = {
     "name": "small", "n_agents": 2, "seed": 7, "arm_length_m": 500,
     "target_speeds_mps": [5.6, 11.2], "accels_mps2": [1.0, 4.0],
     "start_distance_m": [35, 65], "end_distance_m": 30, "time_limit_s": 60, "shard_size": 50,
+    "drivers": {"regime": "decentralized"},  # the shipped configs' drivers (the traffic the ego meets)
 }
 
 
@@ -120,6 +121,12 @@ def test_config_errors_name_the_field():
         _config(n_agents=5)
     with pytest.raises(ConfigError, match="unknown key"):
         _config(speed=3)
+    with pytest.raises(ConfigError, match="drivers.profiles.1: unknown driver profile 'sleepy'"):
+        _config(drivers={"regime": "decentralized", "profiles": ["normal", "sleepy"]})
+    with pytest.raises(ConfigError, match="drivers.regime"):
+        _config(drivers={"regime": "anarchic"})
+    with pytest.raises(ConfigError, match="profiles.p.reaction_time_s"):
+        _config(profiles={"p": {"target_speed_kmh": 30, "reaction_time_s": -1}})
     assert _config(accels_mps2={"start": 1, "stop": 4, "num": 2}).accels_mps2 == (1.0, 4.0)
 
 
@@ -469,3 +476,33 @@ def test_a_task_that_kills_its_worker_fails_alone_and_the_rest_complete(kind, tm
             cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
     assert isinstance(results.pop(3), TaskFailed)
     assert results == {x: x * 10 for x in range(12) if x != 3}  # 5 recovered, bystanders unharmed
+
+
+def test_decentralized_episodes_draw_each_agents_driver_from_its_seed():
+    """Each agent gets a profile from the config's list and that profile's traits, drawn from the episode's
+    seed alone (the same spec gives the same drivers); the grid's speed and acceleration are kept."""
+    from mtp_sumo.data.episode import draw_drivers
+
+    config = _config(drivers={"regime": "decentralized", "profiles": ["normal", "aggressive"]})
+    drawn = [draw_drivers(config, episode_spec(config, k)) for k in range(40)]
+    assert drawn[7] == draw_drivers(config, episode_spec(config, 7))
+    profiles = {p.profile for d in drawn for p in d}
+    assert profiles == {"normal", "aggressive"}
+    spec = episode_spec(config, 3)
+    for p, v, a in zip(draw_drivers(config, spec), spec.target_speeds_mps, spec.accels_mps2):
+        assert (p.target_speed_mps, p.accel_mps2) == (v, a)
+    assert any(p.ignores_conflicts for d in drawn for p in d) and not all(p.ignores_conflicts for d in drawn for p in d)
+    coordinated = draw_drivers(_config(drivers={"regime": "coordinated"}), spec)
+    assert {p.profile for p in coordinated} == {"grid"} and not any(p.ignores_conflicts for p in coordinated)
+
+
+def test_coordinated_regime_episode_runs_and_nobody_collides(runner):
+    """The paper's protocol (central priority, PID speed tracking) on the same grid: episodes finish, and
+    its always-yielding drivers do not collide."""
+    config = _config(drivers={"regime": "coordinated"})
+    r = EpisodeRunner(config, SnapshotSession(dataset_intersection(config), config.step_s, snapshot_seed=config.seed))
+    try:
+        statuses = [run_with_retry(r, episode_spec(config, k)).status for k in range(0, 64, 4)]
+    finally:
+        r.close()
+    assert statuses.count(STATUS_OK) == len(statuses), statuses
