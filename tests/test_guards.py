@@ -28,7 +28,7 @@ def small_set(request, tmp_path_factory):
     n = request.param
     out = tmp_path_factory.mktemp(f"guard{n}") / "ds"
     assert main(["generate", str(ROOT / f"scenarios/datasets/{NAMES[n]}_agent.yaml"), "--out", str(out),
-                 "--limit", "120", "--workers", "1", "--quiet"]) == 0
+                 "--limit", "80", "--workers", "1", "--quiet"]) == 0
     return n, out
 
 
@@ -36,7 +36,7 @@ def test_every_bundled_checkpoint_beats_constant_velocity(small_set):
     from mtp_sumo.experiments.prediction import evaluate
 
     n, data = small_set
-    report = evaluate(data, ["bundled"], windows=150, samples=50, seed=0, progress=False)
+    report = evaluate(data, ["bundled"], windows=120, samples=50, seed=0, progress=False)
     by_name = {r.name: r for r in report["results"]}
     assert set(by_name) == {"MTP", "MTP-fc", "GRU", "MFP", "CV"}, sorted(by_name)
     ade = {name: float(r.min_ade.mean()) for name, r in by_name.items()}

@@ -206,3 +206,18 @@ def test_each_trial_samples_at_its_scenarios_latent_temperature():
     second = make_controller("mtpnav", base, seed=1)
     assert second.planner.predictor is first.planner.predictor
     assert second.planner.predictor.latent_temperature == base.ego.mtpnav.latent_temperature
+
+
+def test_non_yielding_top_speed_comes_from_the_scenario_profiles():
+    """MTPnav's non-yielding hypothesis speeds drivers up to the fastest target speed their profiles allow
+    (not a literal): 45 km/h with aggressive agents, 40 km/h with only normal ones, a custom profile's own."""
+    from mtp_sumo.config import parse_scenario
+    from mtp_sumo.plan import fastest_target_speed_mps
+
+    def scenario(profile, profiles=None):
+        return parse_scenario({"agents": [{"arm": "west", "destination": "east", "profile": profile}],
+                               "profiles": profiles or {}})
+
+    assert fastest_target_speed_mps(scenario(["aggressive", "normal"])) == pytest.approx(45 / 3.6)
+    assert fastest_target_speed_mps(scenario("normal")) == pytest.approx(40 / 3.6)
+    assert fastest_target_speed_mps(scenario("racer", {"racer": {"target_speed_kmh": [50, 72]}})) == pytest.approx(20.0)
