@@ -20,6 +20,25 @@ class UsageError(UserError):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+def _check_controller_arg(field: str, name: str) -> None:
+    """A built-in controller, or a module:Class that imports and is a Planner subclass (one error line)."""
+    from mtp_sumo.config import _check_controller
+    from mtp_sumo.plan import Planner, resolve_plugin
+
+    try:
+        _check_controller(name)
+    except ValueError as exc:
+        raise ConfigError(field, str(exc)) from None
+    if ":" in name:
+        resolve_plugin(name, Planner, field)
+
+
+def controller_names(name: str) -> str:
+    from mtp_sumo.plan import controller_names as label
+
+    return label(name)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from mtp_sumo.experiments.run import run_scenario, summarise
     from mtp_sumo.sim.session import check_display
@@ -29,17 +48,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError("--screenshot", "needs --gui")
     if args.gui:
         check_display()
-    controller = args.controller or scenario.ego.controller.value
+    controller = args.controller or scenario.ego.controller
+    _check_controller_arg("--controller" if args.controller else "ego.controller", controller)
     trials = args.trials if args.trials is not None else scenario.trials
     seed = args.seed if args.seed is not None else scenario.simulation.seed
     if trials < 1:
         raise ConfigError("--trials", f"must be at least 1, got {trials}")
     if not 0 <= seed < 2**31:
         raise ConfigError("--seed", f"must be in [0, 2^31), got {seed}")
-    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{controller}"
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{controller_names(controller)}"
     results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet,
                            screenshot_dir=Path(args.screenshot) if args.screenshot else None)
-    print(summarise(results).line(controller))
+    print(summarise(results).line(controller_names(controller)))
     print(f"wrote {out / 'results.csv'}, trajectories.parquet, collisions.csv, timing.csv")
     return 0
 
@@ -48,10 +68,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     from mtp_sumo.experiments.navigation import markdown_table, run_benchmark
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    known = [c.value for c in Controller]
     for c in controllers:
-        if c not in known:
-            raise ConfigError("--controllers", f"unknown controller {c!r} (known: {', '.join(known)})")
+        _check_controller_arg("--controllers", c)
     if args.trials < 1:
         raise ConfigError("--trials", f"must be at least 1, got {args.trials}")
     if args.workers < 1:
@@ -144,8 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run trials of a scenario in SUMO")
     run.add_argument("scenario", help="scenario YAML, e.g. scenarios/three_agent_hard.yaml")
-    run.add_argument("--controller", choices=[c.value for c in Controller],
-                     help="ego controller (default: the scenario's ego.controller)")
+    run.add_argument("--controller", metavar="NAME",
+                     help="ego controller: autopilot, mpc, mtpnav, or module:Class of your own "
+                          "mtp_sumo.plan.Planner subclass (default: the scenario's ego.controller)")
     run.add_argument("--trials", type=int, help="number of trials (default: the scenario's)")
     run.add_argument("--seed", type=int, help="run seed; trial k's seed derives from it and k")
     run.add_argument("--out", help="output folder (default runs/NAME-CONTROLLER)")
@@ -157,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("benchmark", help="paired trials of several controllers (the paper's Table 2)")
     bench.add_argument("scenarios", nargs="+", help="scenario YAMLs")
     bench.add_argument("--trials", type=int, default=50)
-    bench.add_argument("--controllers", default="autopilot,mpc", help="comma-separated")
+    bench.add_argument("--controllers", default="autopilot,mpc",
+                       help="comma-separated: autopilot, mpc, mtpnav, or module:Class plug-ins")
     bench.add_argument("--seed", type=int, default=2020)
     bench.add_argument("--workers", type=int, default=1, help="processes (one SUMO each)")
     bench.add_argument("--executor", choices=["local", "ray"], default="local")

@@ -76,6 +76,21 @@ def _optional(check):
     return inner
 
 
+_IMPORT_STRING = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
+
+
+def _check_controller(value: Any) -> Any:
+    """A built-in controller name, or a ``module:Class`` import string of a user's Planner."""
+    if isinstance(value, Controller):
+        return value.value
+    if not isinstance(value, str):
+        raise ValueError("expected a controller name or a module:Class import string")
+    if value in {c.value for c in Controller} or _IMPORT_STRING.match(value):
+        return value
+    raise ValueError(f"unknown controller {value!r} (expected one of {', '.join(c.value for c in Controller)}, "
+                     "or module:Class naming a mtp_sumo.plan.Planner subclass)")
+
+
 class Controller(str, Enum):
     autopilot = "autopilot"  #: the ego keeps its SUMO driver model (the paper's homogeneous baseline)
     mpc = "mpc"  #: reactive MPC over the ego's speed profile, others at constant velocity
@@ -262,6 +277,9 @@ class MTPnavConfig(_Frozen):
     #: paper's protocol; 2.5, the default, finds the rarer modes that a confident model under-samples)
     latent_temperature: Float = Field(2.5, gt=0.0, le=10.0)
     checkpoint: Optional[Path] = None  #: None: the bundled MTP model for the scenario's agent count
+    #: ``module:Class`` of a user's predictor (the protocol of :class:`mtp_sumo.plan.PredictorProtocol`),
+    #: constructed with ``n_agents`` and ``samples``; None: the MTP model (``checkpoint``)
+    predictor: Optional[str] = Field(None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 
 
 class EgoConfig(_Frozen):
@@ -269,7 +287,10 @@ class EgoConfig(_Frozen):
     destination: str = "north"
     start_distance_m: tuple[float, float] = (50.0, 50.0)
     profile: Union[str, tuple[str, ...]] = "normal"
-    controller: Controller = Controller.mpc
+    #: autopilot | mpc | mtpnav, or module:Class of a user's mtp_sumo.plan.Planner subclass
+    controller: str = Controller.mpc.value
+    #: keyword options a user's planner is constructed with (built-in controllers take none)
+    planner_options: dict[str, Any] = Field(default_factory=dict)
     control_mode: ControlMode = ControlMode.route
     takeover_radius_m: Float = Field(25.0, gt=0.0, le=200.0)
     arrival_distance_m: Float = Field(40.0, gt=0.0, le=500.0)  #: past the centre, on the exit arm
@@ -277,6 +298,7 @@ class EgoConfig(_Frozen):
 
     _arm = field_validator("arm", "destination")(_check_arm)
     _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
+    _controller = field_validator("controller", mode="before")(_check_controller)
 
     @model_validator(mode="after")
     def _distinct(self) -> "EgoConfig":

@@ -1,4 +1,4 @@
-"""The closed loop of one trial, top to bottom in :func:`run_trial`.
+"""The closed loop of one trial: :class:`ClosedLoop` (a stepper), and :func:`run_trial` looping over it.
 
     reset SUMO -> insert vehicles -> every step:
         SUMO step -> read states -> record -> check collisions (SUMO + own boxes)
@@ -22,7 +22,7 @@ import numpy as np
 from mtp_sumo.collisions import colliding_pairs
 from mtp_sumo.config import Scenario
 from mtp_sumo.network import Intersection
-from mtp_sumo.plan import Controller, Observation, make_controller
+from mtp_sumo.plan import Controller, EgoCommand, Observation, controller_names, make_controller
 from mtp_sumo.sim.drivers import make_drivers
 from mtp_sumo.sim.session import SumoSession
 from mtp_sumo.state import VehicleState
@@ -94,7 +94,7 @@ class StageTimes:
     each lap is a no-op call (harness_speed.py: no difference beyond its run-to-run noise)."""
 
     STAGES = ("sumo_step", "states", "history", "record", "collisions_sumo", "collisions_geometric",
-              "min_distance", "ego_checks", "drivers", "constraints", "observation", "controller")
+              "min_distance", "ego_checks", "drivers", "observation", "controller")
 
     def __init__(self) -> None:
         self.ns: dict[str, int] = {}
@@ -117,45 +117,120 @@ def _min_distance_to_ego(states: dict[str, VehicleState]) -> float:
     return min(math.hypot(s.x_m - ego.x_m, s.y_m - ego.y_m) for vid, s in states.items() if vid != EGO_ID)
 
 
-def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
-              controller_name: str, record: bool = True, on_step=None,
-              stage_times: StageTimes | None = None) -> TrialResult:
-    """Run one trial in ``session`` and return its result (trajectory rows if ``record``).
+class TrafficLoop:
+    """The loop every episode shares, trials and dataset episodes alike: SUMO step -> states ->
+    collisions (SUMO's and the project's own boxes) -> the drivers' constraints.
 
-    ``on_step(session, states, controller)`` is called after each control step (sumo-gui overlays).
-    ``stage_times``, if given, accumulates the loop's time per stage (profiling).
+    :class:`ClosedLoop` (a navigation trial) builds on it; so does the dataset episode runner
+    (:class:`mtp_sumo.data.episode.EpisodeRunner`), which records every agent and stops at the first
+    collision instead.
     """
-    step_s = scenario.simulation.step_s
-    result = TrialResult(trial=spec.trial, seed=spec.seed, controller=controller_name)
-    controller: Controller | None = make_controller(controller_name, scenario, seed=spec.seed)
 
-    ego_spec = spec.ego
-    ego_path = intersection.movements[ego_spec.movement]
-    takeover_s = ego_path.s_at_distance_before_centre(scenario.ego.takeover_radius_m)
-    handback_s = ego_path.s_at_distance_after_centre(scenario.ego.takeover_radius_m)
-    arrival_s = ego_path.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
-    params = {v.vehicle_id: v.params for v in spec.vehicles}
-    origin_arms = {v.vehicle_id: v.movement[0] for v in spec.vehicles}
+    def __init__(self, session: SumoSession, intersection: Intersection, step_s: float):
+        self.session, self.intersection, self.step_s = session, intersection, step_s
+        self.drivers = None
 
-    session.use_profiles(scenario.all_profiles())
-    session.reset(spec.seed)
-    for vehicle in spec.vehicles:
-        session.add_vehicle(vehicle)
-    drivers = make_drivers(scenario.drivers.regime.value, intersection, params, step_s, spec.seed)
-    collisions = _CollisionLog()
-    history: dict[str, deque] = {}
-    phase = "approach"  # -> "controlled" -> "handed_back"
+    def start(self, vehicles, regime: str, seed: int, parking: dict[str, tuple[str, float]] | None = None) -> None:
+        """Reload SUMO with ``seed``, insert ``vehicles`` (each parked for good at ``parking[id]`` =
+        (edge, position), if given) and make their drivers."""
+        session = self.session
+        session.reset(seed)
+        for vehicle in vehicles:
+            session.add_vehicle(vehicle)
+            if parking is not None:
+                session.park(vehicle.vehicle_id, *parking[vehicle.vehicle_id])
+        self.drivers = make_drivers(regime, self.intersection, {v.vehicle_id: v.params for v in vehicles},
+                                    self.step_s, seed)
 
-    n_steps = int(round(scenario.simulation.time_limit_s / step_s))
-    lap = _no_lap if stage_times is None else stage_times.lap
-    lap("setup")
-    for _ in range(n_steps):
-        session.step()
-        t = session.time_s
+    def step(self) -> tuple[float, dict[str, VehicleState]]:
+        """One SUMO step: the time (s) and every vehicle's state."""
+        self.session.step()
+        return self.session.time_s, self.session.states()
+
+    def sumo_collisions(self):
+        """SUMO's collisions this step (:class:`mtp_sumo.sim.session.SumoCollision`)."""
+        return self.session.collisions()
+
+    @staticmethod
+    def geometric_collisions(states: dict[str, VehicleState]) -> list[tuple[str, str]]:
+        """Pairs of cars whose boxes overlap (:func:`mtp_sumo.collisions.colliding_pairs`)."""
+        return colliding_pairs(states)
+
+    def drive(self, states: dict[str, VehicleState], time_s: float, exclude: frozenset[str] = frozenset()) -> None:
+        """The drivers' constraints for every car but ``exclude``, applied in SUMO."""
+        constrain = self.session.constrain
+        for vid, constraint in self.drivers.commands(states, time_s, exclude).items():
+            constrain(vid, constraint)
+
+
+class ClosedLoop(TrafficLoop):
+    """One trial as a stepper: the closed loop that ``run``, ``benchmark``, sumo-gui and the Gymnasium
+    environment (:mod:`mtp_sumo.env`) all drive.
+
+    ::
+
+        loop = ClosedLoop(session, scenario, intersection, spec, controller)
+        loop.reset()
+        while not loop.done:
+            obs = loop.advance()          # SUMO step -> states -> history -> record -> collisions
+            if obs is not None:           #   -> arrival -> take-over / hand-back -> drivers
+                loop.apply(command)       # the ego's command for the next step (controller or caller)
+        result = loop.finish()
+
+    :meth:`advance` runs one simulation step and everything up to the ego's command; it returns the
+    :class:`~mtp_sumo.plan.Observation` while the ego is controlled (between take-over and hand-back),
+    else None. ``controller`` is the :class:`~mtp_sumo.plan.Controller` that takes over the ego (None:
+    the ego keeps its driver model, the autopilot; it is only used for its name and its ``reset`` here:
+    who computes the command is up to the caller). ``events`` holds the collisions reported in the
+    last step.
+    """
+
+    def __init__(self, session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
+                 controller: Controller | None, controller_name: str | None = None, record: bool = True,
+                 stage_times: StageTimes | None = None, takes_over: bool | None = None):
+        super().__init__(session, intersection, scenario.simulation.step_s)
+        self.scenario, self.spec = scenario, spec
+        self.controller = controller
+        self.takes_over = controller is not None if takes_over is None else takes_over
+        self.record = record
+        name = controller_name or (controller.name if controller is not None else "autopilot")
+        self.result = TrialResult(trial=spec.trial, seed=spec.seed, controller=name)
+        self.lap = _no_lap if stage_times is None else stage_times.lap
+        ego_path = intersection.movements[spec.ego.movement]
+        self.ego_path = ego_path
+        self.takeover_s = ego_path.s_at_distance_before_centre(scenario.ego.takeover_radius_m)
+        self.handback_s = ego_path.s_at_distance_after_centre(scenario.ego.takeover_radius_m)
+        self.arrival_s = ego_path.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
+        self.params = {v.vehicle_id: v.params for v in spec.vehicles}
+        self.origin_arms = {v.vehicle_id: v.movement[0] for v in spec.vehicles}
+        self.n_steps = int(round(scenario.simulation.time_limit_s / self.step_s))
+        self.steps = 0
+        self.phase = "approach"  # -> "controlled" -> "handed_back"
+        self.done = False
+        self.ended = False  #: the ego collided or arrived (``done`` is also set at the time limit)
+        self.states: dict[str, VehicleState] = {}
+        self.events: list[CollisionEvent] = []
+        self.history: dict[str, deque] = {}
+        self.collision_log = _CollisionLog()
+
+    def reset(self) -> None:
+        """Reload SUMO with the trial's seed and insert its vehicles (no step yet)."""
+        self.session.use_profiles(self.scenario.all_profiles())
+        self.start(self.spec.vehicles, self.scenario.drivers.regime.value, self.spec.seed)
+        self.lap("setup")
+
+    def advance(self) -> Observation | None:
+        """One step of the loop up to the ego's command (see the class doc)."""
+        session, result, lap = self.session, self.result, self.lap
+        if self.done:
+            raise RuntimeError("the trial is over: call finish()")
+        t, states = self.step()
+        self.states = states
+        self.steps += 1
         lap("sumo_step")
-        states = session.states()
         lap("states")
-        if controller is not None:  # only controllers read the history
+        if self.takes_over:  # only controllers read the history
+            history, step_s = self.history, self.step_s
             for vid, st in states.items():
                 h = history.get(vid)
                 if h is None:
@@ -166,17 +241,23 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
                     x, y, heading, v = h[-1]
                     h.append((x + v * step_s * math.cos(heading), y + v * step_s * math.sin(heading), heading, v))
         lap("history")
-        if record:
+        if self.record:
             result.trajectory.extend((t, vid, st.x_m, st.y_m, st.heading_rad, st.speed_mps, st.controlled_by)
                                      for vid, st in states.items())
         lap("record")
 
         # collisions: SUMO's junction/lane checks and our own boxes, both recorded
-        for c in session.collisions():
-            collisions.add(t, c.collider, c.victim, "sumo")
+        collisions = self.collision_log
+        self.events = []
+        for c in self.sumo_collisions():
+            event = collisions.add(t, c.collider, c.victim, "sumo")
+            if event is not None:
+                self.events.append(event)
         lap("collisions_sumo")
-        for a, b in colliding_pairs(states):
-            collisions.add(t, a, b, "geometric")
+        for a, b in self.geometric_collisions(states):
+            event = collisions.add(t, a, b, "geometric")
+            if event is not None:
+                self.events.append(event)
         lap("collisions_geometric")
         result.min_distance_m = min(result.min_distance_m, _min_distance_to_ego(states))
         lap("min_distance")
@@ -185,60 +266,87 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
             result.collided = True
             result.collided_sumo = any(e.source == "sumo" for e in ego_hits)
             result.collided_geometric = any(e.source == "geometric" for e in ego_hits)
-            break
+            self.done = self.ended = True
+            return None
 
         ego = states.get(EGO_ID)
-        if ego is not None and ego.s_m >= arrival_s:
+        if ego is not None and ego.s_m >= self.arrival_s:
             result.arrived = True
-            result.time_to_destination_s = t - ego_spec.depart_time_s
-            break
+            result.time_to_destination_s = t - self.spec.ego.depart_time_s
+            self.done = self.ended = True
+            return None
 
         # the ego: take over inside the radius, hand back once across
-        if controller is not None and ego is not None:
-            if phase == "approach" and ego.s_m >= takeover_s:
-                session.take_over(EGO_ID, controller.name)
-                controller.reset()
+        if self.takes_over and ego is not None:
+            if self.phase == "approach" and ego.s_m >= self.takeover_s:
+                session.take_over(EGO_ID, result.controller)
+                if self.controller is not None:
+                    self.controller.reset()
                 result.takeover_time_s = t
-                phase = "controlled"
-            elif phase == "controlled" and ego.s_m >= handback_s:
+                self.phase = "controlled"
+            elif self.phase == "controlled" and ego.s_m >= self.handback_s:
                 session.hand_back(EGO_ID)
                 result.handback_time_s = t
-                phase = "handed_back"
+                self.phase = "handed_back"
         lap("ego_checks")
 
         # background drivers (and the ego while it is not controlled)
-        exclude = _EGO_ONLY if phase == "controlled" else _NOBODY
-        constraints = drivers.commands(states, t, exclude)
+        self.drive(states, t, _EGO_ONLY if self.phase == "controlled" else _NOBODY)
         lap("drivers")
-        for vid, constraint in constraints.items():
-            session.constrain(vid, constraint)
-        lap("constraints")
+        if self.steps >= self.n_steps:
+            self.done = True
+        if self.phase != "controlled":
+            return None
+        obs = Observation(
+            time_s=t, step_s=self.step_s, ego=ego, others=tuple(s for v, s in states.items() if v != EGO_ID),
+            history={vid: np.asarray(h) for vid, h in self.history.items()},
+            origin_arms=self.origin_arms, ego_movement=self.ego_path, ego_params=self.spec.ego.params,
+            intersection=self.intersection)
+        lap("observation")
+        return obs
 
-        if phase == "controlled":
-            obs = Observation(
-                time_s=t, step_s=step_s, ego=ego, others=tuple(s for v, s in states.items() if v != EGO_ID),
-                history={vid: np.asarray(h) for vid, h in history.items()},
-                origin_arms=origin_arms, ego_movement=ego_path, ego_params=ego_spec.params,
-                intersection=intersection)
-            lap("observation")
-            command = controller.step(obs)
-            if command.pose is not None:
-                session.move_to(EGO_ID, *command.pose, speed_mps=command.speed_mps)
-            else:
-                session.set_speed(EGO_ID, command.speed_mps)
-            lap("controller")
-        if on_step is not None:
-            on_step(session, states, controller)
+    def apply(self, command: EgoCommand) -> None:
+        """The controlled ego's command for the next step: a speed along its route, or a pose."""
+        if command.pose is not None:
+            self.session.move_to(EGO_ID, *command.pose, speed_mps=command.speed_mps)
+        else:
+            self.session.set_speed(EGO_ID, command.speed_mps)
 
-    if not result.arrived:
-        result.time_to_destination_s = scenario.simulation.time_limit_s
-    if result.collided:
-        result.time_to_destination_s = scenario.simulation.time_limit_s
-    result.collisions = collisions.events
-    result.background_collisions = len({(e.a, e.b) for e in collisions.events if not e.involves_ego})
-    if controller is not None:
-        result.planning_runtimes_s = list(controller.planner.runtimes_s)
-        log = getattr(controller.planner, "log", [])
-        result.planning_log = [{**entry, "runtime_ms": 1e3 * rt} for entry, rt in
-                               zip(log, controller.planner.runtimes_s)]
-    return result
+    def finish(self) -> TrialResult:
+        """The trial's result: the time limit counts for a collision or no arrival (the paper's penalty)."""
+        result = self.result
+        self.done = True
+        if not result.arrived or result.collided:
+            result.time_to_destination_s = self.scenario.simulation.time_limit_s
+        result.collisions = self.collision_log.events
+        result.background_collisions = len({(e.a, e.b) for e in result.collisions if not e.involves_ego})
+        if self.controller is not None:
+            planner = self.controller.planner
+            result.planning_runtimes_s = list(planner.runtimes_s)
+            log = getattr(planner, "log", [])
+            result.planning_log = [{**entry, "runtime_ms": 1e3 * rt} for entry, rt in zip(log, planner.runtimes_s)]
+        return result
+
+
+def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
+              controller_name: str, record: bool = True, on_step=None,
+              stage_times: StageTimes | None = None) -> TrialResult:
+    """Run one trial in ``session`` and return its result (trajectory rows if ``record``): a short loop
+    over :class:`ClosedLoop`, the controller computing the ego's command while it is in control.
+
+    ``on_step(session, states, controller)`` is called after each control step (sumo-gui overlays).
+    ``stage_times``, if given, accumulates the loop's time per stage (profiling).
+    """
+    controller: Controller | None = make_controller(controller_name, scenario, seed=spec.seed)
+    loop = ClosedLoop(session, scenario, intersection, spec, controller, controller_names(controller_name),
+                      record=record,
+                      stage_times=stage_times)
+    loop.reset()
+    while not loop.done:
+        obs = loop.advance()
+        if obs is not None:
+            loop.apply(controller.step(obs))
+            loop.lap("controller")
+        if on_step is not None and not loop.ended:
+            on_step(session, loop.states, controller)
+    return loop.finish()

@@ -79,7 +79,7 @@ def run_one_trial(intersection):
     """
 
     def run(scenario, controller: str | None = None, trial: int = 0, seed: int = 0):
-        controller = controller or scenario.ego.controller.value
+        controller = controller or scenario.ego.controller
         spec = sample_trial(scenario, intersection, trial, run_seed=seed)
         session = SumoSession(intersection, scenario.simulation.step_s)
         try:

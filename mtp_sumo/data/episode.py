@@ -22,8 +22,9 @@ speed (m/s). Label: the winding number of every unordered pair over the whole re
 episode (:func:`mtp_sumo.topology.pairwise_winding_numbers`, clockwise positive) and the mode
 ``(S, D, W)`` (:func:`mtp_sumo.topology.episode_mode`).
 
-Layering note: :class:`SnapshotSession` talks to libsumo through ``SumoSession.sumo`` (it imports
-only ``traci.constants``); it belongs in :mod:`mtp_sumo.sim.session` once that module takes it.
+The step, the collision checks and the drivers are :class:`mtp_sumo.rollout.TrafficLoop`'s, the same
+as the navigation trials' (:class:`mtp_sumo.rollout.ClosedLoop` builds on it); the SUMO calls are all
+in :mod:`mtp_sumo.sim.session` (:class:`~mtp_sumo.sim.session.SnapshotSession`).
 
 The coordinated drivers do not use the gap-acceptance, reaction and ignore parameters of
 :class:`~mtp_sumo.trial.DriverParams`; they are set to neutral values (gap 0 s, ignore 0,
@@ -35,14 +36,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import traci.constants as tc
 
-from mtp_sumo.collisions import colliding_pairs
 from mtp_sumo.data.config import DatasetConfig
 from mtp_sumo.data.grid import EpisodeSpec
 from mtp_sumo.network import Intersection
-from mtp_sumo.sim.drivers import make_drivers
-from mtp_sumo.sim.session import SumoError, SumoSession
+from mtp_sumo.rollout import TrafficLoop
+from mtp_sumo.sim.session import SnapshotSession, SumoError, SumoSession  # noqa: F401 (SnapshotSession: re-exported)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
 from mtp_sumo.trial import DriverParams, VehicleSpec, draw_params
 
@@ -115,63 +114,6 @@ def vehicle_specs(spec: EpisodeSpec, intersection: Intersection, config: Dataset
     return out
 
 
-class SnapshotSession(SumoSession):
-    """A :class:`SumoSession` whose ``reset`` restores a snapshot of the empty network at t = 0.
-
-    ``simulation.loadState`` of that snapshot takes about 0.6 ms where ``simulation.load`` takes
-    about 4 ms (most of a bare episode). The snapshot is taken once per SUMO instance, right after
-    a full reset with the fixed seed ``snapshot_seed``, with SUMO's random-number state saved in it
-    (``--save-state.rng``); every episode starts from that same state, so what an episode does
-    never depends on the episodes the instance ran before it (tests/test_generate.py checks that
-    episodes come out identical in any order and as with a full reload). The per-episode seed is
-    not given to SUMO: the bundled vType has ``sigma=0`` and ``speedDev=0``, so SUMO draws nothing
-    that changes a trajectory; the episode's randomness (start distances) is drawn in Python.
-    """
-
-    def __init__(self, *args, snapshot_seed: int = 0, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.snapshot_seed = int(snapshot_seed)
-        self._snapshot: str | None = None
-
-    def _args(self, seed: int) -> list[str]:
-        return [*super()._args(seed), "--save-state.rng", "true"]
-
-    def reset(self, seed: int) -> None:
-        if self.gui:
-            super().reset(seed)
-            return
-        if not self._running or self._snapshot is None or self._profiles_changed:
-            super().reset(self.snapshot_seed)
-            self._snapshot = str(self._tmp / "t0.state.xml")
-            self.sumo.simulation.saveState(self._snapshot)
-        try:
-            # subscriptions of vehicles that loadState removes would go stale (a new vehicle of the
-            # same id then reads frozen values): drop them first
-            vids = self.sumo.vehicle.getIDList()
-            for vid in vids:
-                self.sumo.vehicle.unsubscribe(vid)
-                self.sumo.vehicle.remove(vid)
-            if vids:
-                self.sumo.simulationStep()
-            self.sumo.simulation.loadState(self._snapshot)
-            # loadState drops subscriptions: SumoSession.step reads departures from this one
-            self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
-        except self.errors as exc:
-            self.abandon()
-            raise SumoError(str(exc)) from exc
-        # the bookkeeping SumoSession.reset clears (vehicles and their vTypes went with the state)
-        self._specs.clear()
-        self._length.clear()
-        self._controlled_by.clear()
-        self._speed_cmd.clear()
-        self._constraint.clear()
-        self.time_s = 0.0
-
-    def abandon(self) -> None:
-        super().abandon()
-        self._snapshot = None
-
-
 class EpisodeRunner:
     """Runs episodes of one dataset config in one session (one per worker process)."""
 
@@ -202,14 +144,9 @@ class EpisodeRunner:
         # never make it yield again, so once every agent is past it the drivers are not asked any more
         free_s = [self.intersection.movements[v.movement].stop_line_s for v in vehicles]
         all_free = False
-        params = {v.vehicle_id: v.params for v in vehicles}
 
-        session.reset(spec.seed)
-        for v in vehicles:
-            session.add_vehicle(v)
-            edge, pos = self._park[v.movement]
-            session.sumo.vehicle.setStop(v.vehicle_id, edge, pos=pos, laneIndex=0, duration=1e6)
-        drivers = make_drivers(self.regime, self.intersection, params, step_s, spec.seed)
+        loop = TrafficLoop(session, self.intersection, step_s)
+        loop.start(vehicles, self.regime, spec.seed, parking={v.vehicle_id: self._park[v.movement] for v in vehicles})
         # the decentralized drivers release every car once it is past its line, for good; the coordinated
         # ones keep tracking their target speeds with their PID controllers
         release_when_free = self.regime == "decentralized"
@@ -217,13 +154,9 @@ class EpisodeRunner:
         n_steps = int(round(config.time_limit_s / step_s))
         samples: list[tuple[float, ...]] = []  # per step: x, y, heading, speed of agent 0, then agent 1, ...
         times: list[float] = []
-        commands = drivers.commands
-        constrain = session.constrain
         agents = list(zip(ids, end_s, free_s))
         for _ in range(n_steps):
-            session.step()
-            t = session.time_s
-            states = session.states()
+            t, states = loop.step()
             if len(states) != n:
                 missing = [vid for vid in ids if vid not in states]
                 raise RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
@@ -238,12 +171,12 @@ class EpisodeRunner:
                 if st.s_m <= s_free:
                     free = False
             samples.append(sample)
-            hits = session.collisions()
+            hits = loop.sumo_collisions()
             if hits:
                 c = hits[0]
                 return EpisodeResult(spec, STATUS_COLLISION, f"sumo {c.kind} collision {c.collider}-{c.victim} "
                                                              f"at t={t:.1f} s")
-            pairs = colliding_pairs(states)
+            pairs = loop.geometric_collisions(states)
             if pairs:
                 a, b = pairs[0]
                 return EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
@@ -252,8 +185,7 @@ class EpisodeRunner:
                 return self._label(spec, traj, np.asarray(times))
             if all_free:
                 continue
-            for vid, constraint in commands(states, t).items():
-                constrain(vid, constraint)
+            loop.drive(states, t)
             all_free = free and release_when_free
         late = [vid for vid, s_end in zip(ids, end_s) if states[vid].s_m < s_end]
         return EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not {config.end_distance_m:g} m "

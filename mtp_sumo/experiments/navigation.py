@@ -50,7 +50,9 @@ def _run_job(job: _Job) -> tuple[str, str, str]:
     scenario = load_scenario(job.scenario_path)
     run_scenario(scenario, job.controller, job.trials, job.seed, Path(job.out_dir), progress=False,
                  echo=lambda _line: None)
-    return scenario.name, job.controller, job.out_dir
+    from mtp_sumo.plan import controller_names
+
+    return scenario.name, controller_names(job.controller), job.out_dir
 
 
 def _paired_p(a: np.ndarray, b: np.ndarray) -> float:
@@ -169,7 +171,9 @@ def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: in
 
     out_dir = Path(out_dir)
     names = [load_scenario(p).name for p in scenario_paths]  # validates every scenario up front
-    jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / name / c).resolve()))
+    from mtp_sumo.plan import controller_names
+
+    jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / name / controller_names(c)).resolve()))
             for p, name in zip(scenario_paths, names) for c in controllers]
     runs: dict[tuple[str, str], Path] = {}
     start = time.perf_counter()
@@ -189,8 +193,9 @@ def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: in
                 runs[(s, c)] = Path(d)
                 bar.update()
     bar.close()
-    runs = {(n, c): runs[(n, c)] for n in names for c in controllers}  # table order = argument order
-    reference = reference if reference in controllers else None
+    labels = [controller_names(c) for c in controllers]
+    runs = {(n, c): runs[(n, c)] for n in names for c in labels}  # table order = argument order
+    reference = controller_names(reference) if reference and controller_names(reference) in labels else None
     summary = summarise(runs, reference)
     summary.to_csv(out_dir / "summary.csv", index=False, float_format="%.4f", lineterminator="\n")
     (out_dir / "table.md").write_text(markdown_table(summary, reference))

@@ -1,9 +1,22 @@
-"""Planners, trackers and the controller registry the closed loop draws from."""
+"""Planners, trackers and the controller registry the closed loop draws from.
+
+Built in: ``autopilot`` (no take-over), ``mpc`` and ``mtpnav``. Any other controller is a
+``module:Class`` import string naming a user's :class:`Planner` subclass (resolved with
+``pkgutil.resolve_name``, constructed with the scenario's ``ego.planner_options`` as keyword
+arguments, paired with the scenario's tracker). MTPnav runs on the MTP model, or on a user's
+predictor (``ego.mtpnav.predictor: module:Class``) that follows :class:`PredictorProtocol`.
+"""
 
 from __future__ import annotations
 
+import pkgutil
 from functools import lru_cache
 from pathlib import Path
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from mtp_sumo.errors import UserError
 
 from mtp_sumo.plan.base import Controller, EgoCommand, Observation, PlannedTrajectory, Planner, Tracker
 from mtp_sumo.plan.costs import CostWeights
@@ -12,6 +25,51 @@ from mtp_sumo.plan.tracker import PurePursuitTracker, SpeedTracker
 
 #: controllers that take over the ego; "autopilot" is absent on purpose: it never takes over
 CONTROLLERS = ("autopilot", "mpc", "mtpnav")
+
+
+class PluginError(UserError, ValueError):
+    """A ``module:Class`` plug-in that cannot be imported, is of the wrong kind, or rejects its options."""
+
+
+@runtime_checkable
+class PredictorProtocol(Protocol):
+    """What MTPnav needs of a predictor (the bundled :class:`mtp_sumo.predict.Predictor` is one).
+
+    ``predict(history, origins, ego_destination)``: ``history`` is ``(n_agents, H, 4)`` (x_m, y_m,
+    heading_rad, speed_mps; the ego first, then the others by id; H <= 15, oldest first), ``origins``
+    the ``n_agents`` origin arms, ``ego_destination`` the ego's destination arm. It returns a
+    :class:`mtp_sumo.predict.Prediction`: ``probabilities (M,)`` summing to 1, ``trajectories
+    (M, n_agents, F, 2)`` future centre positions at 0.1 s steps (the ego's own row is a candidate plan),
+    and ``modes`` (a :class:`mtp_sumo.topology.Mode` per row, or None). A user's class is constructed
+    as ``Class(n_agents=n)``.
+    """
+
+    n_agents: int
+
+    def predict(self, history: np.ndarray, origins: Sequence[int], ego_destination: int | None = None): ...
+
+
+def resolve_plugin(spec: str, base: type | None, what: str):
+    """The object a ``module:Class`` string names; PluginError (one line) if it cannot be had."""
+    try:
+        obj = pkgutil.resolve_name(spec)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise PluginError(f"{what} {spec!r} cannot be imported: {type(exc).__name__}: {exc}") from None
+    if base is not None and not (isinstance(obj, type) and issubclass(obj, base)):
+        raise PluginError(f"{what} {spec!r} is not a subclass of {base.__module__}.{base.__qualname__}")
+    return obj
+
+
+def _construct(cls, what: str, spec: str, **kwargs):
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise PluginError(f"{what} {spec!r} cannot be constructed with {kwargs or 'no arguments'}: {exc}") from None
+
+
+def controller_names(name: str) -> str:
+    """The label a controller's results carry (the import string's class name for a plug-in)."""
+    return name.rsplit(":", 1)[-1].rsplit(".", 1)[-1] if ":" in name else name
 
 
 @lru_cache(maxsize=4)
@@ -47,6 +105,10 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
     if name == "autopilot":
         return None
     tracker: Tracker = PurePursuitTracker() if scenario.ego.control_mode.value == "kinematic" else SpeedTracker()
+    if ":" in name:  # a user's planner
+        cls = resolve_plugin(name, Planner, "controller")
+        planner = _construct(cls, "controller", name, **scenario.ego.planner_options)
+        return Controller(controller_names(name), planner, tracker)
     if name == "mpc":
         return Controller(name, ReactiveMPC(), tracker)
     if name == "mtpnav":
@@ -54,13 +116,21 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
 
         cfg = scenario.ego.mtpnav
         n_agents = len(scenario.agents) + 1
-        predictor = load_predictor(str(cfg.checkpoint) if cfg.checkpoint else None, n_agents, cfg.samples)
+        if cfg.predictor is not None:
+            cls = resolve_plugin(cfg.predictor, None, "ego.mtpnav.predictor")
+            predictor = _construct(cls, "ego.mtpnav.predictor", cfg.predictor, n_agents=n_agents)
+            if not isinstance(predictor, PredictorProtocol):
+                raise PluginError(f"ego.mtpnav.predictor {cfg.predictor!r} lacks n_agents or predict() "
+                                  "(see mtp_sumo.plan.PredictorProtocol)")
+        else:
+            predictor = load_predictor(str(cfg.checkpoint) if cfg.checkpoint else None, n_agents, cfg.samples)
         if predictor.n_agents != n_agents:
             from mtp_sumo.model.checkpoint import CheckpointError
 
-            raise CheckpointError(f"the MTP model predicts {predictor.n_agents} agents, the scenario has {n_agents}")
-        predictor.generator.manual_seed(int(seed))
-        predictor.latent_temperature = cfg.latent_temperature  # the predictor is shared; set per trial
+            raise CheckpointError(f"the predictor predicts {predictor.n_agents} agents, the scenario has {n_agents}")
+        if hasattr(predictor, "generator"):  # the MTP predictor: seeded latent samples, its temperature
+            predictor.generator.manual_seed(int(seed))
+            predictor.latent_temperature = cfg.latent_temperature  # the predictor is shared; set per trial
         weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
         return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against,
                                          brake_decels=cfg.brake_decels, accelerate=cfg.accelerate,
@@ -70,5 +140,6 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
     raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")
 
 
-__all__ = ["CONTROLLERS", "Controller", "EgoCommand", "Observation", "PlannedTrajectory", "Planner", "Tracker",
+__all__ = ["CONTROLLERS", "Controller", "EgoCommand", "Observation", "PlannedTrajectory", "Planner", "PluginError",
+           "PredictorProtocol", "Tracker", "controller_names", "resolve_plugin",
            "fastest_target_speed_mps", "load_predictor", "make_controller"]

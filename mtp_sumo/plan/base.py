@@ -2,9 +2,13 @@
 (trajectory -> vehicle command), kept apart as in nuPlan. The planner base class
 times every call, which is how planning latency is reported.
 
-The closed loop (:mod:`mtp_sumo.rollout`) only knows :class:`Controller`; a new
-planner (MTPnav) plugs in by subclassing :class:`Planner` and registering it in
-:mod:`mtp_sumo.plan`.
+The closed loop (:mod:`mtp_sumo.rollout`) only knows :class:`Controller`. A new planner plugs in
+by subclassing :class:`Planner` and implementing ``compute_trajectory(obs) -> PlannedTrajectory``;
+a user's lives in their own module and is named by an import string (``--controller
+my_module:MyPlanner``, or the scenario's ``ego.controller``), constructed with the scenario's
+``ego.planner_options`` and paired with the scenario's tracker (:func:`mtp_sumo.plan.make_controller`).
+:class:`Observation`, :class:`PlannedTrajectory` and :class:`Planner` are the public API: their
+fields stay.
 """
 
 from __future__ import annotations

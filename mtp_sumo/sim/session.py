@@ -343,6 +343,10 @@ class SumoSession:
         self.sumo.vehicle.moveToXY(vehicle_id, "", -1, fx, fy, heading_to_sumo_angle(heading_rad), keepRoute=2)
         self.set_speed(vehicle_id, speed_mps)
 
+    def park(self, vehicle_id: str, edge_id: str, pos_m: float, lane_index: int = 0) -> None:
+        """A stop (for good) at ``pos_m`` on ``edge_id``: keeps a finished dataset agent in the network."""
+        self.sumo.vehicle.setStop(vehicle_id, edge_id, pos=pos_m, laneIndex=lane_index, duration=1e6)
+
     def remove(self, vehicle_id: str) -> None:
         self.sumo.vehicle.remove(vehicle_id)
 
@@ -371,3 +375,60 @@ class SumoSession:
         cx, cy = self.intersection.centre
         self.sumo.gui.setBoundary("View #0", cx - half_width_m, cy - half_width_m, cx + half_width_m,
                                   cy + half_width_m)
+
+
+class SnapshotSession(SumoSession):
+    """A :class:`SumoSession` whose ``reset`` restores a snapshot of the empty network at t = 0.
+
+    ``simulation.loadState`` of that snapshot takes about 0.6 ms where ``simulation.load`` takes
+    about 4 ms (most of a bare episode). The snapshot is taken once per SUMO instance, right after
+    a full reset with the fixed seed ``snapshot_seed``, with SUMO's random-number state saved in it
+    (``--save-state.rng``); every episode starts from that same state, so what an episode does
+    never depends on the episodes the instance ran before it (tests/test_generate.py checks that
+    episodes come out identical in any order and as with a full reload). The per-episode seed is
+    not given to SUMO: the bundled vType has ``sigma=0`` and ``speedDev=0``, so SUMO draws nothing
+    that changes a trajectory; the episode's randomness (start distances) is drawn in Python.
+    """
+
+    def __init__(self, *args, snapshot_seed: int = 0, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.snapshot_seed = int(snapshot_seed)
+        self._snapshot: str | None = None
+
+    def _args(self, seed: int) -> list[str]:
+        return [*super()._args(seed), "--save-state.rng", "true"]
+
+    def reset(self, seed: int) -> None:
+        if self.gui:
+            super().reset(seed)
+            return
+        if not self._running or self._snapshot is None or self._profiles_changed:
+            super().reset(self.snapshot_seed)
+            self._snapshot = str(self._tmp / "t0.state.xml")
+            self.sumo.simulation.saveState(self._snapshot)
+        try:
+            # subscriptions of vehicles that loadState removes would go stale (a new vehicle of the
+            # same id then reads frozen values): drop them first
+            vids = self.sumo.vehicle.getIDList()
+            for vid in vids:
+                self.sumo.vehicle.unsubscribe(vid)
+                self.sumo.vehicle.remove(vid)
+            if vids:
+                self.sumo.simulationStep()
+            self.sumo.simulation.loadState(self._snapshot)
+            # loadState drops subscriptions: SumoSession.step reads departures from this one
+            self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
+        except self.errors as exc:
+            self.abandon()
+            raise SumoError(str(exc)) from exc
+        # the bookkeeping SumoSession.reset clears (vehicles and their vTypes went with the state)
+        self._specs.clear()
+        self._length.clear()
+        self._controlled_by.clear()
+        self._speed_cmd.clear()
+        self._constraint.clear()
+        self.time_s = 0.0
+
+    def abandon(self) -> None:
+        super().abandon()
+        self._snapshot = None

@@ -1,0 +1,285 @@
+"""mtp-sumo as a library: one steppable closed loop, the Gymnasium environment, plug-in planners and
+predictors, and the examples."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import pytest
+
+import mtp_sumo.env  # noqa: F401  (registers mtp_sumo/Intersection-v0)
+from mtp_sumo.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = str(ROOT / "scenarios" / "three_agent_hard.yaml")
+
+# ----------------------------------------------------------------------------- one loop, same bytes
+
+#: results.csv of 3 trials (seed 1) of every shipped scenario, SHA-256 prefixes, measured with the loop
+#: as it was before it became a stepper (run_trial's own for-loop; commit 8e0cd0c's drivers)
+GOLDEN_RESULTS = {
+    ("two_agent_easy", "autopilot"): "d02abe931910db49",
+    ("two_agent_easy", "mpc"): "997259fc03b8716a",
+    ("two_agent_hard", "autopilot"): "4edaeb36ceb28a2f",
+    ("two_agent_hard", "mpc"): "8eb5d752fbaff5ec",
+    ("three_agent_easy", "autopilot"): "a24c15ccd13bf274",
+    ("three_agent_easy", "mpc"): "fbf1323aa4be79a6",
+    ("three_agent_hard", "autopilot"): "9eb63c8d65bbafe6",
+    ("three_agent_hard", "mpc"): "a1db1a5410a98b9e",
+    ("four_agent_easy", "autopilot"): "797213db79f2dc51",
+    ("four_agent_easy", "mpc"): "0d15396c7986d39d",
+    ("four_agent_hard", "autopilot"): "9eb63c8d65bbafe6",
+    ("four_agent_hard", "mpc"): "071137e2b3e4ed0d",
+}
+#: tests/test_generate.py's SMALL config, 100 episodes: the manifest and every shard, likewise
+GOLDEN_DATASETS = {"decentralized": "a710daafe5be24a0", "coordinated": "e656c5987f2bb345"}
+
+
+@pytest.mark.parametrize("scenario, controller", sorted(GOLDEN_RESULTS), ids=lambda v: str(v))
+def test_shipped_scenarios_give_the_same_results_as_before_the_stepper(scenario, controller, tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", str(ROOT / f"scenarios/{scenario}.yaml"), "--controller", controller, "--trials", "3",
+                 "--seed", "1", "--out", str(out), "--quiet"]) == 0
+    digest = hashlib.sha256((out / "results.csv").read_bytes()).hexdigest()[:16]
+    assert digest == GOLDEN_RESULTS[(scenario, controller)]
+
+
+@pytest.mark.parametrize("regime", sorted(GOLDEN_DATASETS))
+def test_dataset_bytes_are_the_same_as_before_the_stepper(regime, tmp_path):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_generate import SMALL, _content
+
+    from mtp_sumo.data.config import parse_dataset
+    from mtp_sumo.data.generate import generate
+
+    out = tmp_path / "ds"
+    generate(parse_dataset({**SMALL, "drivers": {"regime": regime}}), out, workers=1, limit=100, progress=False)
+    digest = hashlib.sha256(json.dumps(_content(out), sort_keys=True).encode()).hexdigest()[:16]
+    assert digest == GOLDEN_DATASETS[regime]
+
+
+def test_stepping_the_closed_loop_by_hand_is_run_trial(intersection):
+    """Driving ClosedLoop with the controller by hand gives exactly run_trial's result."""
+    from mtp_sumo.config import load_scenario
+    from mtp_sumo.plan import make_controller
+    from mtp_sumo.rollout import ClosedLoop, run_trial
+    from mtp_sumo.sim.session import SumoSession
+    from mtp_sumo.trial import sample_trial
+
+    scenario = load_scenario(SCENARIO)
+    spec = sample_trial(scenario, intersection, 2, run_seed=4)
+    session = SumoSession(intersection, 0.1)
+    try:
+        reference = run_trial(session, scenario, intersection, spec, "mpc")
+        controller = make_controller("mpc", scenario, seed=spec.seed)
+        loop = ClosedLoop(session, scenario, intersection, spec, controller)
+        loop.reset()
+        controlled = 0
+        while not loop.done:
+            obs = loop.advance()
+            if obs is not None:
+                controlled += 1
+                loop.apply(controller.step(obs))
+        result = loop.finish()
+    finally:
+        session.close()
+    assert controlled > 10
+    for field in ("collided", "arrived", "time_to_destination_s", "min_distance_m", "takeover_time_s",
+                  "handback_time_s", "trajectory", "collisions"):
+        a, b = getattr(result, field), getattr(reference, field)
+        assert a == b or (isinstance(a, float) and np.isnan(a) and np.isnan(b)), field
+
+
+# ----------------------------------------------------------------------------- the environment
+
+@pytest.fixture
+def env():
+    e = gym.make("mtp_sumo/Intersection-v0", scenario=SCENARIO)
+    yield e
+    e.close()
+
+
+def test_env_passes_gymnasium_and_sb3_checkers(env):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(env.unwrapped, skip_render_check=True)  # the render check needs a display: test_gui_render below
+    sb3_check_env(env.unwrapped, warn=True)
+    assert env.observation_space.dtype == np.float32 and env.observation_space.shape == (3 + 7 * 2,)
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+def test_env_reset_and_step_are_deterministic(env):
+    a, _ = env.reset(seed=123)
+    b, _ = env.reset(seed=123)
+    assert np.array_equal(a, b)
+    runs = []
+    for _ in range(2):
+        env.reset(seed=7)
+        runs.append([env.step(np.array([0.3], np.float32)) for _ in range(5)])
+    for (o1, r1, t1, u1, i1), (o2, r2, t2, u2, i2) in zip(*runs):
+        assert np.array_equal(o1, o2) and r1 == r2 and (t1, u1) == (t2, u2) and i1 == i2
+
+
+def test_env_episode_ends_with_collision_or_crossing_and_reports_each_reward_term(env):
+    """Full throttle collides in some of these trials and crosses in others; the reward is the sum of its
+    terms, and arrival / collision appear only at the end."""
+    outcomes = set()
+    for seed in range(8):
+        obs, _ = env.reset(seed=seed)
+        assert env.observation_space.contains(obs)
+        done, steps, info = False, 0, {}
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(np.array([1.0], np.float32))
+            assert reward == pytest.approx(sum(info["reward_terms"].values()))
+            assert set(info["reward_terms"]) == {"arrival", "collision", "time", "comfort"}
+            done, steps = terminated or truncated, steps + 1
+        assert terminated and not truncated
+        outcomes.add("collided" if info["collided"] else "crossed")
+        assert info["reward_terms"]["collision"] == (-1.0 if info["collided"] else 0.0)
+        assert info["reward_terms"]["arrival"] == (1.0 if info["crossed"] else 0.0)
+    assert outcomes == {"collided", "crossed"}
+
+
+def test_env_truncates_at_the_time_limit_and_takes_discrete_actions(tmp_path, write_yaml):
+    import yaml
+
+    data = yaml.safe_load(Path(SCENARIO).read_text())
+    data["simulation"]["time_limit_s"] = 8.0
+    path = write_yaml(data)
+    env = gym.make("mtp_sumo/Intersection-v0", scenario=str(path), action_type="discrete", history_steps=3)
+    try:
+        assert env.action_space == gym.spaces.Discrete(3)
+        assert env.observation_space.shape == (3 * (3 + 7 * 2),)
+        obs, _ = env.reset(seed=1)
+        done = False
+        while not done:  # "slower" from take-over on: it stops before the junction and waits out the clock
+            obs, reward, terminated, truncated, info = env.step(0)
+            done = terminated or truncated
+        assert truncated and not terminated and not info["crossed"]
+    finally:
+        env.close()
+
+
+def test_two_envs_in_one_process_fail_loudly_when_interleaved():
+    a = gym.make("mtp_sumo/Intersection-v0", scenario=SCENARIO)
+    b = gym.make("mtp_sumo/Intersection-v0", scenario=SCENARIO)
+    try:
+        a.reset(seed=0)
+        b.reset(seed=0)
+        with pytest.raises(RuntimeError, match="AsyncVectorEnv"):
+            a.step(np.array([0.0], np.float32))
+        b.step(np.array([0.0], np.float32))  # the one that reset last works
+    finally:
+        a.close()
+        b.close()
+
+
+def test_async_vector_env_runs_two_envs_like_two_single_ones():
+    """Two environments in two processes (one libsumo each) give what each gives alone, step for step
+    until its first episode ends (the vector env then resets it)."""
+    make = lambda: gym.make("mtp_sumo.env:mtp_sumo/Intersection-v0", scenario=SCENARIO)  # noqa: E731
+    vec = gym.vector.AsyncVectorEnv([make, make])
+    action = np.full((2, 1), 0.5, np.float32)
+    try:
+        obs, _ = vec.reset(seed=[11, 12])
+        steps = []
+        for _ in range(4):
+            o, r, term, trunc, _ = vec.step(action)
+            steps.append((o, r, term | trunc))
+    finally:
+        vec.close()
+    for k, seed in enumerate((11, 12)):
+        single = gym.make("mtp_sumo/Intersection-v0", scenario=SCENARIO)
+        try:
+            o, _ = single.reset(seed=seed)
+            assert np.array_equal(o, obs[k])
+            compared = 0
+            for o_vec, r_vec, done_vec in steps:
+                o, r, terminated, truncated, _ = single.step(action[k])
+                assert np.array_equal(o, o_vec[k]) and r == pytest.approx(float(r_vec[k]))
+                compared += 1
+                if done_vec[k]:
+                    break
+            assert compared >= 1
+        finally:
+            single.close()
+
+
+@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb-run (make test installs it)")
+def test_gui_render_gives_rgb_frames(tmp_path):
+    script = tmp_path / "render.py"
+    script.write_text(
+        "import numpy as np, gymnasium as gym, mtp_sumo.env\n"
+        "from gymnasium.utils.env_checker import check_env\n"
+        f"env = gym.make('mtp_sumo/Intersection-v0', scenario={SCENARIO!r}, render_mode='rgb_array')\n"
+        "env.reset(seed=0)\n"
+        "for _ in range(3): env.step(np.array([0.0], np.float32))\n"
+        "frame = env.render()\n"
+        "print('FRAME', frame.shape, frame.dtype, int(frame.std() > 1))\n"
+        "env.close()\n")
+    proc = subprocess.run(["xvfb-run", "-a", sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=180, cwd=ROOT, env={**os.environ})
+    assert "FRAME" in proc.stdout, proc.stdout + proc.stderr
+    line = next(line for line in proc.stdout.splitlines() if line.startswith("FRAME"))
+    assert "uint8" in line and line.endswith(" 1") and ", 3)" in line
+
+
+# ----------------------------------------------------------------------------- plug-ins and examples
+
+def test_plugin_planner_runs_with_its_options_and_in_benchmark(tmp_path, write_yaml, monkeypatch):
+    import yaml
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    data = yaml.safe_load(Path(SCENARIO).read_text())
+    data["ego"]["controller"] = "examples.custom_planner:GapPlanner"
+    data["ego"]["planner_options"] = {"gap_s": 5.0}
+    path = write_yaml(data)
+    assert main(["run", str(path), "--trials", "3", "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    results = pd.read_csv(tmp_path / "run" / "results.csv")
+    assert set(results["controller"]) == {"GapPlanner"} and results["error"].isna().all()
+    assert main(["benchmark", SCENARIO, "--trials", "2", "--controllers", "mpc,examples.custom_planner:GapPlanner",
+                 "--out", str(tmp_path / "bench"), "--quiet"]) == 0
+    assert set(pd.read_csv(tmp_path / "bench" / "summary.csv")["controller"]) == {"mpc", "GapPlanner"}
+    data["ego"]["planner_options"] = {"no_such_option": 1}
+    assert main(["run", str(write_yaml(data, "bad.yaml")), "--trials", "1", "--out", str(tmp_path / "x"),
+                 "--quiet"]) == 2
+
+
+@pytest.mark.parametrize("spec, needle", [("no_such_module:Planner", "cannot be imported"),
+                                          ("numpy:ndarray", "is not a subclass"),
+                                          ("not an import string", "unknown controller")])
+def test_bad_plugin_is_one_line_exit_2(spec, needle, run_cli, tmp_path):
+    proc = run_cli("run", SCENARIO, "--controller", spec, "--trials", "1", "--out", tmp_path / "o", "--quiet")
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+def test_plugin_predictor_drives_mtpnav(tmp_path, write_yaml, monkeypatch):
+    import yaml
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    data = yaml.safe_load(Path(SCENARIO).read_text())
+    data["ego"]["mtpnav"] = {"predictor": "examples.custom_predictor:KeepOrStop"}
+    assert main(["run", str(write_yaml(data)), "--trials", "3", "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    planning = pd.read_parquet(tmp_path / "run" / "planning.parquet")
+    assert set(planning["mode_keys"].map(tuple)) <= {("future0", "future1")}
+    assert len(planning) > 10
+
+
+def test_ppo_example_trains_and_evaluates(monkeypatch):
+    """A few thousand PPO steps on two environments in two processes: the loop runs end to end."""
+    monkeypatch.syspath_prepend(str(ROOT))
+    from examples.ppo_intersection import main as ppo_main
+
+    report = ppo_main(["--steps", "2048", "--envs", "2", "--eval-episodes", "2"])
+    assert report["crossed"] + report["collided"] + report["timeout"] == 2
