@@ -25,7 +25,7 @@ SCENARIO = str(ROOT / "scenarios" / "three_agent_hard.yaml")
 # ----------------------------------------------------------------------------- one loop, same bytes
 
 #: results.csv of 3 trials (seed 1) of every shipped scenario, SHA-256 prefixes, measured with the loop
-#: as it was before it became a stepper (run_trial's own for-loop; commit 8e0cd0c's drivers)
+#: as it was before it became a stepper (run_trial's own for-loop, commit 7c778ec)
 GOLDEN_RESULTS = {
     ("two_agent_easy", "autopilot"): "d02abe931910db49",
     ("two_agent_easy", "mpc"): "997259fc03b8716a",
