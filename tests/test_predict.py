@@ -215,3 +215,17 @@ def test_latent_temperature_finds_more_modes_and_one_keeps_the_models_own():
     assert 0.5 < wide.probabilities[0] < 0.9 and abs(wide.probabilities.sum() - 1.0) < 1e-9
     with pytest.raises(ValueError, match="latent_temperature"):
         Predictor.bundled(3, latent_temperature=0.0)
+
+
+def test_two_checkpoints_of_the_same_file_name_get_distinct_table_names(tmp_path):
+    """evaluate-prediction keys its tables by name: the same file name in two folders must not collide."""
+    import shutil
+
+    from mtp_sumo.experiments.prediction import _names
+    from mtp_sumo.model.checkpoint import bundled_checkpoints, load_checkpoint
+
+    src = bundled_checkpoints(3)[0]
+    (tmp_path / "new").mkdir()
+    shutil.copy(src, tmp_path / "new" / src.name)
+    names = _names([load_checkpoint(src), load_checkpoint(tmp_path / "new" / src.name)])
+    assert len(set(names)) == 2, names

@@ -129,6 +129,9 @@ def _names(ckpts: list[Checkpoint]) -> list[str]:
     out = []
     for c, name in zip(ckpts, names):
         out.append(name if names.count(name) == 1 else f"{name} ({c.path.stem})")
+    for k, name in enumerate(out):  # the same file name in two folders: name the folder too
+        if out.count(name) > 1:
+            out[k] = f"{names[k]} ({ckpts[k].path.parent.name}/{ckpts[k].path.stem})"
     return out
 
 
