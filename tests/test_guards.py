@@ -1,9 +1,13 @@
 """Cheap guards on what we ship: the bundled models are good, and MTPnav gets through.
 
-* every bundled checkpoint (MTP, MTP-fc, GRU, MFP for 2, 3 and 4 agents) loads and beats constant
-  velocity by a clear margin on the test windows of a small dataset generated here from the shipped
-  dataset config (the same drivers, episodes the models may or may not have seen: the guard is about
-  a broken or mis-shipped model, which is far worse than CV, not about generalisation);
+* every bundled checkpoint (MTP, MTP-fc, GRU and MFP for 2, 3 and 4 agents) loads and predicts
+  finite futures on the test windows of a small dataset generated here from the shipped dataset config
+  (the same drivers; episodes the models may or may not have seen: the guard is about a broken or
+  mis-shipped model, not about generalisation): MTP and MTP-fc beat constant velocity there by a clear
+  margin, and the baselines GRU and MFP are at least not broken (within twice CV's error). GRU and MFP
+  are not held to the margin because they do not have it: on the new drivers GRU is level with or worse
+  than constant velocity, and the bundled MFP models were trained on the old coordinated data (README,
+  Table 1; the paper's baselines, kept for the comparison);
 * MTPnav on a handful of fixed trials of each agent count's Hard scenario arrives without colliding.
 """
 
@@ -11,16 +15,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mtp_sumo.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = {2: "two", 3: "three", 4: "four"}
-#: a mode-conditioned model's minADE must be below this share of constant velocity's
+#: MTP's and MTP-fc's minADE must be below this share of constant velocity's
 MODE_MODEL_MARGIN = 0.8
-#: MFP (the paper's weakest baseline, three joint futures) must be below this share
-MFP_MARGIN = 0.95
+#: a baseline (GRU, MFP) that is not broken stays below this multiple of constant velocity's minADE
+BASELINE_LIMIT = 2.0
+#: episodes generated per agent count (about a tenth of them are test episodes)
+EPISODES = {2: 300, 3: 300, 4: 200}
 
 
 @pytest.fixture(scope="module", params=[2, 3, 4], ids=lambda n: f"{n}agents")
@@ -28,7 +35,7 @@ def small_set(request, tmp_path_factory):
     n = request.param
     out = tmp_path_factory.mktemp(f"guard{n}") / "ds"
     assert main(["generate", str(ROOT / f"scenarios/datasets/{NAMES[n]}_agent.yaml"), "--out", str(out),
-                 "--limit", "80", "--workers", "1", "--quiet"]) == 0
+                 "--limit", str(EPISODES[n]), "--workers", "1", "--quiet"]) == 0
     return n, out
 
 
@@ -36,13 +43,15 @@ def test_every_bundled_checkpoint_beats_constant_velocity(small_set):
     from mtp_sumo.experiments.prediction import evaluate
 
     n, data = small_set
-    report = evaluate(data, ["bundled"], windows=120, samples=50, seed=0, progress=False)
+    report = evaluate(data, ["bundled"], windows=300, samples=50, seed=0, progress=False)
     by_name = {r.name: r for r in report["results"]}
     assert set(by_name) == {"MTP", "MTP-fc", "GRU", "MFP", "CV"}, sorted(by_name)
+    for name, r in by_name.items():
+        assert np.isfinite(r.min_ade).all() and np.isfinite(r.min_fde).all(), name
     ade = {name: float(r.min_ade.mean()) for name, r in by_name.items()}
     cv = ade.pop("CV")
     bad = {name: value for name, value in ade.items()
-           if not value < (MFP_MARGIN if name == "MFP" else MODE_MODEL_MARGIN) * cv}
+           if not value < (MODE_MODEL_MARGIN if name in ("MTP", "MTP-fc") else BASELINE_LIMIT) * cv}
     assert not bad, f"{n} agents, CV minADE {cv:.3f} m; not clearly below it: " + ", ".join(
         f"{name} {value:.3f} m" for name, value in bad.items())
 
