@@ -53,9 +53,10 @@ def _usage(message: str) -> Exception:
 def add_parsers(subparsers) -> None:
     """Register ``generate`` on an ``argparse`` subparsers object."""
     gen = subparsers.add_parser("generate", help="generate a trajectory dataset (Parquet shards) from SUMO",
-                                description="Run every episode of a dataset grid in SUMO with the coordinated "
-                                            "drivers and write Parquet shards plus manifest.json. Rerunning "
-                                            "the same command resumes an interrupted run.")
+                                description="Run every episode of a dataset grid in SUMO with the config's drivers "
+                                            "(decentralized traffic drivers or the paper's coordinated "
+                                            "protocol) and write Parquet shards plus manifest.json. "
+                                            "Rerunning the same command resumes an interrupted run.")
     gen.add_argument("dataset", help="dataset YAML, e.g. scenarios/datasets/three_agent.yaml")
     gen.add_argument("--out", required=True, help="output folder (created; resumed if it holds this dataset)")
     gen.add_argument("--workers", type=_positive, help="worker processes (default: the CPUs available)")
