@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mtp_sumo.config import ConfigError, Controller, load_scenario
+from mtp_sumo.config import ConfigError, load_scenario
 from mtp_sumo.data import cli as data_cli
 from mtp_sumo.model import cli as model_cli
 from mtp_sumo.errors import UserError

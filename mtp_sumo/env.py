@@ -59,7 +59,7 @@ from mtp_sumo.network import resolve_intersection
 from mtp_sumo.plan import EgoCommand
 from mtp_sumo.rollout import ClosedLoop
 from mtp_sumo.sim.session import SumoSession, check_display
-from mtp_sumo.trial import EGO_ID, sample_trial
+from mtp_sumo.trial import sample_trial
 
 ENV_ID = "mtp_sumo/Intersection-v0"
 DEFAULT_REWARD_WEIGHTS = {"arrival": 1.0, "collision": 1.0, "time": 1.0, "comfort": 1.0}
