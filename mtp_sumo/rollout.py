@@ -129,6 +129,7 @@ class TrafficLoop:
     def __init__(self, session: SumoSession, intersection: Intersection, step_s: float):
         self.session, self.intersection, self.step_s = session, intersection, step_s
         self.drivers = None
+        self.lap = _no_lap  #: a StageTimes.lap when profiling
 
     def start(self, vehicles, regime: str, seed: int, parking: dict[str, tuple[str, float]] | None = None) -> None:
         """Reload SUMO with ``seed``, insert ``vehicles`` (each parked for good at ``parking[id]`` =
@@ -145,7 +146,10 @@ class TrafficLoop:
     def step(self) -> tuple[float, dict[str, VehicleState]]:
         """One SUMO step: the time (s) and every vehicle's state."""
         self.session.step()
-        return self.session.time_s, self.session.states()
+        self.lap("sumo_step")
+        states = self.session.states()
+        self.lap("states")
+        return self.session.time_s, states
 
     def sumo_collisions(self):
         """SUMO's collisions this step (:class:`mtp_sumo.sim.session.SumoCollision`)."""
@@ -181,8 +185,7 @@ class ClosedLoop(TrafficLoop):
     :class:`~mtp_sumo.plan.Observation` while the ego is controlled (between take-over and hand-back),
     else None. ``controller`` is the :class:`~mtp_sumo.plan.Controller` that takes over the ego (None:
     the ego keeps its driver model, the autopilot; it is only used for its name and its ``reset`` here:
-    who computes the command is up to the caller). ``events`` holds the collisions reported in the
-    last step.
+    who computes the command is up to the caller).
     """
 
     def __init__(self, session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
@@ -195,13 +198,13 @@ class ClosedLoop(TrafficLoop):
         self.record = record
         name = controller_name or (controller.name if controller is not None else "autopilot")
         self.result = TrialResult(trial=spec.trial, seed=spec.seed, controller=name)
-        self.lap = _no_lap if stage_times is None else stage_times.lap
+        if stage_times is not None:
+            self.lap = stage_times.lap
         ego_path = intersection.movements[spec.ego.movement]
         self.ego_path = ego_path
         self.takeover_s = ego_path.s_at_distance_before_centre(scenario.ego.takeover_radius_m)
         self.handback_s = ego_path.s_at_distance_after_centre(scenario.ego.takeover_radius_m)
         self.arrival_s = ego_path.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
-        self.params = {v.vehicle_id: v.params for v in spec.vehicles}
         self.origin_arms = {v.vehicle_id: v.movement[0] for v in spec.vehicles}
         self.n_steps = int(round(scenario.simulation.time_limit_s / self.step_s))
         self.steps = 0
@@ -209,7 +212,6 @@ class ClosedLoop(TrafficLoop):
         self.done = False
         self.ended = False  #: the ego collided or arrived (``done`` is also set at the time limit)
         self.states: dict[str, VehicleState] = {}
-        self.events: list[CollisionEvent] = []
         self.history: dict[str, deque] = {}
         self.collision_log = _CollisionLog()
 
@@ -227,8 +229,6 @@ class ClosedLoop(TrafficLoop):
         t, states = self.step()
         self.states = states
         self.steps += 1
-        lap("sumo_step")
-        lap("states")
         if self.takes_over:  # only controllers read the history
             history, step_s = self.history, self.step_s
             for vid, st in states.items():
@@ -248,16 +248,11 @@ class ClosedLoop(TrafficLoop):
 
         # collisions: SUMO's junction/lane checks and our own boxes, both recorded
         collisions = self.collision_log
-        self.events = []
         for c in self.sumo_collisions():
-            event = collisions.add(t, c.collider, c.victim, "sumo")
-            if event is not None:
-                self.events.append(event)
+            collisions.add(t, c.collider, c.victim, "sumo")
         lap("collisions_sumo")
         for a, b in self.geometric_collisions(states):
-            event = collisions.add(t, a, b, "geometric")
-            if event is not None:
-                self.events.append(event)
+            collisions.add(t, a, b, "geometric")
         lap("collisions_geometric")
         result.min_distance_m = min(result.min_distance_m, _min_distance_to_ego(states))
         lap("min_distance")

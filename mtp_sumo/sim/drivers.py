@@ -287,6 +287,12 @@ class DecentralizedDrivers(_YieldingLayer):
         self.ids = sorted(params)  # a fixed order for the random draws
         self.rng = rng
         self.error = {vid: float(params[vid].perception_error * rng.standard_normal()) for vid in self.ids}
+        # per driver, the Ornstein-Uhlenbeck step: error' = decay * error + kick * N(0, 1)
+        self._ou: dict[str, tuple[float, float]] = {}
+        for vid in self.ids:
+            p = params[vid]
+            decay = math.exp(-step_s / p.perception_correlation_s)
+            self._ou[vid] = (decay, p.perception_error * math.sqrt(1.0 - decay * decay))
         self.delay_steps = {vid: int(round(params[vid].reaction_time_s / step_s)) for vid in self.ids}
         self.seen: deque[dict[str, VehicleState]] = deque(maxlen=max(self.delay_steps.values(), default=0) + 1)
         self.next_decision_s: dict[str, float] = {}
@@ -310,10 +316,8 @@ class DecentralizedDrivers(_YieldingLayer):
     def _drift(self) -> None:
         """One step of every driver's Ornstein-Uhlenbeck perception error (drawn in a fixed order)."""
         for vid in self.ids:
-            p = self.params[vid]
-            a = math.exp(-self.step_s / p.perception_correlation_s)
-            z = self.rng.standard_normal()
-            self.error[vid] = a * self.error[vid] + p.perception_error * math.sqrt(1.0 - a * a) * z
+            decay, kick = self._ou[vid]
+            self.error[vid] = decay * self.error[vid] + kick * self.rng.standard_normal()
 
     def observed(self, vehicle_id: str) -> dict[str, VehicleState]:
         """What the driver sees: the others as they were its reaction time ago (cars that had not

@@ -8,6 +8,7 @@ SUMO's junction collisions are read only on the steps where SUMO reports some.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import math
 import os
@@ -161,14 +162,18 @@ class SumoSession:
         except self._errors() as exc:
             self._running = False
             raise SumoError(str(exc)) from exc
+        self._fixed.clear()
+        self._drawn: dict[str, list[str]] = {}
+        self._profiles_changed = False
+        self._clear_vehicles()
+
+    def _clear_vehicles(self) -> None:
+        """Forget the vehicles of the last trial (their specs, controllers and constraints)."""
         self._specs.clear()
         self._length.clear()
-        self._fixed.clear()
         self._controlled_by.clear()
         self._speed_cmd.clear()
         self._constraint.clear()
-        self._drawn: dict[str, list[str]] = {}
-        self._profiles_changed = False
         self.time_s = 0.0
 
     def _start_gui(self, args: list[str]):
@@ -231,12 +236,11 @@ class SumoSession:
         v.setTau(vtype, p.headway_s)
         v.setMinGap(vtype, p.min_gap_m)
         v.setImperfection(vtype, p.imperfection)
-        movement = self.intersection.movements[spec.movement]
-        lane_index = movement.lanes[0].rsplit("_", 1)[1]
+        lane_index = self._approach_lane(spec.movement)[1]
         depart = "now" if spec.depart_time_s <= self.time_s + 1e-9 else f"{spec.depart_time_s:.3f}"
         self.sumo.vehicle.add(
             spec.vehicle_id, f"r_{spec.movement[0]}_{spec.movement[1]}", typeID=vtype, depart=depart,
-            departLane=lane_index, departPos=f"{spec.start_s:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
+            departLane=str(lane_index), departPos=f"{spec.start_s:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
         self._fixed[spec.vehicle_id] = (spec.start_s, 0.5 * CAR_LENGTH_M, spec.movement)
@@ -282,19 +286,18 @@ class SumoSession:
         self.sumo.vehicle.setSpeed(vehicle_id, value)
         self._speed_cmd[vehicle_id] = value
 
-    def constrain(self, vehicle_id: str, constraint: "Constraint") -> bool:
+    def constrain(self, vehicle_id: str, constraint: "Constraint") -> None:
         """Apply a driver's constraint (:class:`mtp_sumo.sim.drivers.Constraint`), changing only what
         differs from the last one: a SUMO stop at an arc length on the approach (added with a long
         duration, cancelled by re-issuing it with duration 0), a speed cap (``setMaxSpeed``; released to
         the drawn target speed) and an imposed speed (``setSpeed``; released with -1). Between them SUMO's
-        car-following model stays in charge. Returns False if SUMO refused the stop (the car can no
-        longer brake for it); it then drives on unconstrained by a stop."""
+        car-following model stays in charge. If SUMO refuses the stop (the car can no longer brake for
+        it), the car drives on unconstrained by a stop."""
         from mtp_sumo.sim.drivers import FREE
 
         old = self._constraint.get(vehicle_id, FREE)
         if old == constraint:
-            return True
-        ok = True
+            return
         if old.stop_s != constraint.stop_s:
             spec = self._specs[vehicle_id]
             edge, lane = self._approach_lane(spec.movement)
@@ -306,8 +309,7 @@ class SumoSession:
                     self.sumo.vehicle.setStop(vehicle_id, edge, pos=constraint.stop_s, laneIndex=lane,
                                               duration=1e6)
                 except self.errors:
-                    ok = False
-                    constraint = type(constraint)(None, constraint.max_speed_mps, constraint.speed_mps)
+                    constraint = dataclasses.replace(constraint, stop_s=None)
         if old.max_speed_mps != constraint.max_speed_mps:
             cap = constraint.max_speed_mps
             self.sumo.vehicle.setMaxSpeed(vehicle_id, self._specs[vehicle_id].params.target_speed_mps
@@ -315,7 +317,6 @@ class SumoSession:
         if old.speed_mps != constraint.speed_mps:
             self.set_speed(vehicle_id, constraint.speed_mps)
         self._constraint[vehicle_id] = constraint
-        return ok
 
     def _approach_lane(self, movement: tuple[int, int]) -> tuple[str, int]:
         lane = self.intersection.movements[movement].lanes[0]
@@ -386,8 +387,9 @@ class SnapshotSession(SumoSession):
     (``--save-state.rng``); every episode starts from that same state, so what an episode does
     never depends on the episodes the instance ran before it (tests/test_generate.py checks that
     episodes come out identical in any order and as with a full reload). The per-episode seed is
-    not given to SUMO: the bundled vType has ``sigma=0`` and ``speedDev=0``, so SUMO draws nothing
-    that changes a trajectory; the episode's randomness (start distances) is drawn in Python.
+    not given to SUMO: the vTypes have ``sigma=0`` and ``speedDev=0`` and the built-in profiles
+    switch EIDM's own random errors off, so SUMO draws nothing that changes a trajectory; the
+    episode's randomness (start distances, the drivers' traits and errors) is drawn in Python.
     """
 
     def __init__(self, *args, snapshot_seed: int = 0, **kwargs):
@@ -421,13 +423,7 @@ class SnapshotSession(SumoSession):
         except self.errors as exc:
             self.abandon()
             raise SumoError(str(exc)) from exc
-        # the bookkeeping SumoSession.reset clears (vehicles and their vTypes went with the state)
-        self._specs.clear()
-        self._length.clear()
-        self._controlled_by.clear()
-        self._speed_cmd.clear()
-        self._constraint.clear()
-        self.time_s = 0.0
+        self._clear_vehicles()  # they and their vTypes went with the state
 
     def abandon(self) -> None:
         super().abandon()
