@@ -8,10 +8,14 @@ by the trajectory model in one batch (``mtp_sumo.predict.Predictor.predict``).
     python benchmarks/prediction_latency.py --data data/three    # histories from real test windows
     python benchmarks/prediction_latency.py --checkpoint 3=path.pt --agents 3
     python benchmarks/prediction_latency.py --latent-temperature 2.5  # as MTPnav samples (more modes)
+    python benchmarks/prediction_latency.py --backend torch        # eager PyTorch only
 
-Prints p50 / p95 / mean (ms) and the mean number of modes per agent count; the last line is one
-JSON object, with the machine's 1-minute load average before and after (other processes inflate
-p95 most; measure on an otherwise idle machine). Target: p95 <= 20 ms for three agents.
+Prints p50 / p95 / mean (ms) and the mean number of modes per agent count, for the compiled path
+(``mtp_sumo.model.fast``, the default) and, as the reference measured in the same run on the same
+scenes, eager PyTorch (``--reference-calls 0`` skips it); ``speedup_p95`` is reference p95 / p95. The
+last line is one JSON object (``results["3"]["p95_ms"]``), with the machine's 1-minute load average
+before and after (other processes inflate p95 most; measure on an otherwise idle machine).
+Targets (issue 14): p95 <= 4 / 5 / 8 ms for two / three / four agents.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mtp_sumo.model.checkpoint import bundled_mtp  # noqa: E402
 from mtp_sumo.predict import Predictor  # noqa: E402
 
-TARGET_P95_MS_3 = 20.0
+TARGET_P95_MS = {2: 4.0, 3: 5.0, 4: 8.0}
 ARMS = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
 
 
@@ -102,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--no-jit", action="store_true", help="eager PyTorch (no traced steps)")
+    ap.add_argument("--backend", choices=["numba", "torch"], default="numba",
+                    help="numba: the compiled path (default); torch: eager PyTorch")
+    ap.add_argument("--reference-calls", type=int, default=100,
+                    help="calls of the eager-PyTorch reference on the same scenes (0: skip)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--latent-temperature", type=float, default=1.0,
                     help="latent samples' std times this (1: the model's own; MTPnav's default is 2.5)")
@@ -114,25 +121,35 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.agents:
         path = paths.get(n) or bundled_mtp(n)
         t0 = time.perf_counter()
-        predictor = Predictor(path, samples=args.samples, seed=args.seed, jit=not args.no_jit,
-                              latent_temperature=args.latent_temperature)
+        predictor = Predictor(path, samples=args.samples, seed=args.seed, fast=args.backend == "numba",
+                              latent_temperature=args.latent_temperature).warm_up()
         setup_ms = (time.perf_counter() - t0) * 1e3
         scenes = data_scenes(args.data, n, 200, args.seed) if args.data else synthetic_scenes(n, 200, args.seed)
         r = measure(predictor, scenes, args.calls, args.warmup)
+        r["backend"] = predictor.backend
         r["setup_ms"] = round(setup_ms, 1)
         r["checkpoint"] = str(path)
+        line = (f"{n} agents ({r['backend']}): p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  "
+                f"mean {r['mean_ms']:.2f} ms  modes {r['modes_mean']:.1f} (max {r['modes_max']})  "
+                f"setup {setup_ms:.0f} ms")
+        if args.reference_calls > 0 and r["backend"] != "torch":
+            eager = Predictor(path, samples=args.samples, seed=args.seed, fast=False,
+                              latent_temperature=args.latent_temperature)
+            ref = measure(eager, scenes, args.reference_calls, min(args.warmup, 10))
+            r["reference"] = {"backend": "torch", **{k: ref[k] for k in ("p50_ms", "p95_ms", "mean_ms", "calls")}}
+            r["speedup_p95"] = round(ref["p95_ms"] / r["p95_ms"], 2)
+            line += f"  | eager torch p95 {ref['p95_ms']:.2f} ms: {r['speedup_p95']:.2f}x"
+        if n in TARGET_P95_MS:
+            r["target_p95_ms"] = TARGET_P95_MS[n]
+            r["target_met"] = r["p95_ms"] <= TARGET_P95_MS[n]
         results[str(n)] = r
-        print(f"{n} agents: p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  mean {r['mean_ms']:.2f} ms  "
-              f"modes {r['modes_mean']:.1f} (max {r['modes_max']})  setup {setup_ms:.0f} ms", flush=True)
+        print(line, flush=True)
     out = {"benchmark": "prediction_latency", "threads": args.threads, "samples": args.samples,
-           "jit": not args.no_jit, "latent_temperature": args.latent_temperature,
+           "backend": args.backend, "latent_temperature": args.latent_temperature,
            "histories": str(args.data) if args.data else "synthetic",
            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
            # other work on the machine inflates p95 most: the 1-minute load average before and after
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}
-    if "3" in results:
-        out["target_p95_ms_3_agents"] = TARGET_P95_MS_3
-        out["target_met"] = results["3"]["p95_ms"] <= TARGET_P95_MS_3
     print(json.dumps(out))
     return 0
 

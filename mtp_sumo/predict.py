@@ -24,6 +24,7 @@ one future with probability 1.
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,7 +38,10 @@ from mtp_sumo.model.graph import N_DEST, CompleteGraph, symmetric_windings
 from mtp_sumo.model.mtp import ModelConfig
 from mtp_sumo.topology import Mode, ordered_pairs, unordered_pairs
 
+log = logging.getLogger(__name__)
+
 MODE_KINDS = ("mtp", "mtp-fc", "gru")
+FAST_KINDS = ("mtp", "mtp-fc")  #: kinds with a compiled inference path (mtp_sumo.model.fast)
 #: counterclockwise rotations by 0, 1, 2, 3 quarter turns (exact); arm a + k = arm a turned by k
 QUARTER_TURNS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]],
                          dtype=np.float32)
@@ -160,17 +164,17 @@ class Predictor:
         checkpoint: a path or a loaded :class:`~mtp_sumo.model.checkpoint.Checkpoint`.
         samples: latent samples per scene (100, as in the paper).
         seed: seed of the latent samples (a generator owned by the predictor).
-        jit: on first use, trace the mode predictor's history pass and the whole reconstruction
-            (``torch.jit.trace`` + freeze + ``optimize_for_inference``; a few seconds once per loaded
-            checkpoint; the same numbers up to float rounding, about 2x faster calls); eager mode if
-            tracing fails. MTP and MTP-fc only.
+        fast: run MTP and MTP-fc through their compiled inference path (:mod:`mtp_sumo.model.fast`:
+            the same functions as numba kernels, about 3x less time per call than TorchScript; compiled
+            once per machine and cached on disk, weights copied once per loaded checkpoint). If it cannot
+            be built, a warning is logged once per checkpoint and eager PyTorch is used from then on.
         chunk: largest batch of reconstructions run at once.
         latent_temperature: the latent samples are drawn with their standard deviation times this
             (1: the model's own distribution, as in the paper's protocol; above 1 finds more of the
             less likely modes and flattens the probabilities).
     """
 
-    def __init__(self, checkpoint: Path | str | Checkpoint, samples: int = 100, seed: int = 0, jit: bool = True,
+    def __init__(self, checkpoint: Path | str | Checkpoint, samples: int = 100, seed: int = 0, fast: bool = True,
                  chunk: int = 4096, latent_temperature: float = 1.0):
         if not latent_temperature > 0.0:
             raise ValueError(f"latent_temperature must be positive, got {latent_temperature}")
@@ -183,7 +187,7 @@ class Predictor:
         self.chunk = chunk
         self.generator = torch.Generator().manual_seed(seed)
         self.graph = CompleteGraph(self.config.n_agents)
-        self._jit = jit and self.config.kind in ("mtp", "mtp-fc")
+        self._want_fast = fast and self.config.kind in FAST_KINDS
         self._cv = ConstantVelocity(self.config.future)
 
     @classmethod
@@ -194,7 +198,7 @@ class Predictor:
     @classmethod
     def constant_velocity(cls, n_agents: int, past: int = 15, future: int = 25) -> "Predictor":
         cfg = ModelConfig(kind="cv", n_agents=n_agents, past=past, future=future)
-        return cls(Checkpoint(cfg, {}, {}), jit=False)
+        return cls(Checkpoint(cfg, {}, {}), fast=False)
 
     @property
     def n_agents(self) -> int:
@@ -283,8 +287,11 @@ class Predictor:
         origins_t = torch.from_numpy(origins)
         ego_t = torch.from_numpy(ego)
         mode = self.ckpt.modules["mode"]
-        self._ensure_traced(xy.shape[2])
-        pairs = mode.history_params(xy, fast=self._jit)
+        fast = self._fast()
+        if fast is not None:
+            pairs = [(torch.from_numpy(mu), torch.from_numpy(lv)) for mu, lv in fast.history_params(xy.numpy())]
+        else:
+            pairs = mode.history_params(xy)
         zs = []
         for mu, lv in pairs:
             eps = torch.randn((b, self.samples) + tuple(mu.shape[1:]), generator=self.generator)
@@ -304,33 +311,48 @@ class Predictor:
         traj = self.reconstruct(xy[window], ec, dn)
         return BatchPrediction(window.numpy(), prob.numpy(), traj.numpy(), ec.numpy(), dn.numpy(), kept.numpy())
 
+    @property
+    def backend(self) -> str:
+        """What runs the model: ``"numba"`` (the compiled path) or ``"torch"`` (eager PyTorch). For MTP and
+        MTP-fc this builds the compiled path if it is not built yet."""
+        return "numba" if self._fast() is not None else "torch"
+
     def warm_up(self) -> "Predictor":
-        """Trace now (a few seconds, once per checkpoint) rather than in the first prediction call, so
-        that a planner's first call is as fast as the others. Returns self."""
-        if self.kind in ("mtp", "mtp-fc"):
-            self._ensure_traced(self.config.past)
+        """Build (and on a new machine compile) the fast path now rather than in the first prediction
+        call, so that a planner's first call is as fast as the others. Returns self."""
+        self._fast()
         return self
 
-    def _ensure_traced(self, past: int) -> None:
-        """Trace the mode predictor's history pass and the whole reconstruction once per checkpoint (the
-        traced graphs live on the modules, so predictors sharing a checkpoint share them)."""
-        if not self._jit:
-            return
-        for name in ("mode", "trajectory"):
-            module = self.ckpt.modules[name]
-            key = "history" if name == "mode" else "full"
-            done = module._fast.get(key)
-            if done is None or done[0] != past:
-                with torch.inference_mode(False):
-                    module.trace(past)
+    def _fast(self):
+        """The checkpoint's compiled inference path (:class:`~mtp_sumo.model.fast.FastMTP`), built on first
+        use and kept on the checkpoint, so that predictors sharing a checkpoint share it; None for eager
+        PyTorch. A failure to build it is logged once and remembered: it is not retried."""
+        if not self._want_fast:
+            return None
+        cache = self.ckpt.inference
+        if "fast" not in cache:
+            try:
+                from mtp_sumo.model.fast import FastMTP
+
+                built = FastMTP(self.ckpt.modules["mode"], self.ckpt.modules["trajectory"])
+                built.warm_up()
+                cache["fast"] = built
+            except Exception as exc:  # noqa: BLE001 - any failure means eager PyTorch, said once
+                cache["fast"] = None
+                cache["fast_error"] = f"{type(exc).__name__}: {exc}"
+                log.warning("mtp_sumo: compiled inference unavailable for %s (%s); using eager PyTorch",
+                            self.ckpt.path or self.name, cache["fast_error"])
+        return cache["fast"]
 
     @torch.inference_mode()
     def reconstruct(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> Tensor:
         """The trajectory model on given modes: ``(M, n, P, 2)``, ``(M, E)``, ``(M, n)`` -> ``(M, n, F, 2)``."""
         if past_xy.shape[0] == 0:
             return past_xy.new_zeros((0, self.n_agents, self.config.future, 2))
+        fast = self._fast()
+        if fast is not None:
+            return torch.from_numpy(fast.reconstruct(past_xy.numpy(), edge_classes.numpy(), destinations.numpy()))
         model = self.ckpt.modules["trajectory"]
-        self._ensure_traced(past_xy.shape[2])
-        outs = [model(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk],
-                      fast=self._jit) for i in range(0, past_xy.shape[0], self.chunk)]
+        outs = [model(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk])
+                for i in range(0, past_xy.shape[0], self.chunk)]
         return torch.cat(outs)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import numpy as np
 import pytest
 import torch
@@ -118,12 +119,16 @@ def test_predictor_returns_distinct_valid_modes(n):
     assert all(md.destinations[0] == 2 for md in ego.modes)
 
 
-def test_predictor_jit_matches_eager_and_batch_matches_single():
-    ck = _random_checkpoint("mtp", 3)
+@pytest.mark.parametrize("kind", ["mtp", "mtp-fc"])
+def test_predictor_fast_path_matches_eager_and_batch_matches_single(kind):
+    ck = _random_checkpoint(kind, 3)
     h = history(3)
-    a = Predictor(ck, seed=4, jit=True).predict(h, [0, 1, 2])
-    b = Predictor(ck, seed=4, jit=False).predict(h, [0, 1, 2])
+    fast = Predictor(ck, seed=4, fast=True)
+    a = fast.predict(h, [0, 1, 2])
+    b = Predictor(ck, seed=4, fast=False).predict(h, [0, 1, 2])
+    assert fast.backend == "numba"
     assert [md for md in a.modes] == [md for md in b.modes]
+    np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-12)
     np.testing.assert_allclose(a.trajectories, b.trajectories, atol=1e-4)
     # the reconstruction of a mode does not depend on the other scenes in the batch
     p = Predictor(ck, seed=4)
@@ -133,6 +138,59 @@ def test_predictor_jit_matches_eager_and_batch_matches_single():
                            torch.from_numpy(batch.edge_classes[batch.window == 0]),
                            torch.from_numpy(batch.destinations[batch.window == 0]))
     np.testing.assert_allclose(first.trajectories, direct.numpy(), atol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["mtp", "mtp-fc"])
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_bundled_models_take_the_compiled_path_with_the_same_numbers(kind, n):
+    """The fast path is the one the bundled models take, and it computes the torch modules' function:
+    within 1e-5 m of the float64 torch model for the same modes (the float32 torch model itself is
+    about 2e-5 m from it: float32 rounding of positions of tens of metres)."""
+    ck = load_checkpoint(BUNDLED_DIR / f"{kind}-{n}agents.pt")
+    pred = Predictor(ck)
+    assert pred.backend == "numba" and "fast_error" not in ck.inference
+    g = torch.Generator().manual_seed(n)
+    m, e = 6, n * (n - 1)
+    # straight approaches 10-50 m out at up to about 10 m/s
+    xy = torch.randn(m, n, 1, 2, generator=g) * 30 + torch.linspace(0, 1.4, 15).view(1, 1, 15, 1) \
+        * torch.randn(m, n, 1, 2, generator=g) * 7
+    ec = torch.randint(0, 2, (m, e), generator=g)
+    dn = torch.randint(0, 4, (m, n), generator=g)
+    fast = pred.reconstruct(xy, ec, dn).numpy()
+    traj = copy.deepcopy(ck.modules["trajectory"]).double()
+    with torch.inference_mode():
+        exact = traj(xy.double(), ec, dn).numpy()
+    assert np.abs(fast - exact).max() <= 1e-5
+    mode = copy.deepcopy(ck.modules["mode"]).double()
+    with torch.inference_mode():
+        exact_params = mode.history_params(xy.double())
+    for (mu, lv), (mu_x, lv_x) in zip(ck.inference["fast"].history_params(xy.numpy()), exact_params):
+        assert np.abs(mu - mu_x.numpy()).max() <= 1e-5 and np.abs(lv - lv_x.numpy()).max() <= 1e-5
+
+
+def test_a_failing_fast_path_is_logged_once_and_not_retried(monkeypatch, caplog):
+    import mtp_sumo.model.fast as fast_module
+
+    calls = []
+
+    def broken(self, mode, trajectory):
+        calls.append(1)
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(fast_module.FastMTP, "__init__", broken)
+    ck = _random_checkpoint("mtp", 2)
+    h = history(2)
+    with caplog.at_level("WARNING", logger="mtp_sumo.predict"):
+        first = Predictor(ck, seed=3)
+        outs = [first.predict(h, [0, 1]) for _ in range(3)]
+        second = Predictor(ck, seed=3)  # shares the checkpoint: the failure is remembered
+        outs.append(second.predict(h, [0, 1]))
+    assert len(calls) == 1
+    warnings = [r for r in caplog.records if "compiled inference unavailable" in r.getMessage()]
+    assert len(warnings) == 1 and "no compiler here" in warnings[0].getMessage()
+    assert first.backend == second.backend == "torch"
+    eager = Predictor(ck, seed=3, fast=False).predict(h, [0, 1])
+    np.testing.assert_allclose(outs[0].trajectories, eager.trajectories, atol=1e-6)
 
 
 def test_predictor_uses_the_last_15_steps_and_checks_shapes():
@@ -229,3 +287,26 @@ def test_two_checkpoints_of_the_same_file_name_get_distinct_table_names(tmp_path
     shutil.copy(src, tmp_path / "new" / src.name)
     names = _names([load_checkpoint(src), load_checkpoint(tmp_path / "new" / src.name)])
     assert len(set(names)) == 2, names
+
+
+def test_compiled_activations_match_numpy():
+    """The compiled path's exp / sigmoid / tanh (polynomial, so that its loops vectorise) against numpy's,
+    over and beyond the clamped range."""
+    from numba import njit
+
+    from mtp_sumo.model import fast
+
+    @njit
+    def apply(x):
+        out = np.empty((3, x.shape[0]))
+        for i in range(x.shape[0]):
+            out[0, i] = fast._exp(min(max(x[i], -20.0), 20.0))
+            out[1, i] = fast._sigmoid(x[i])
+            out[2, i] = fast._tanh(x[i])
+        return out
+
+    x = np.linspace(-30.0, 30.0, 60001)
+    got = apply(x)
+    assert np.max(np.abs(got[0] / np.exp(np.clip(x, -20.0, 20.0)) - 1.0)) < 1e-10
+    assert np.max(np.abs(got[1] - 1.0 / (1.0 + np.exp(-x)))) < 1e-8
+    assert np.max(np.abs(got[2] - np.tanh(x))) < 1e-8

@@ -124,7 +124,6 @@ class GRUModePredictor(ModePredictor):
         self.gru = nn.GRU(h, cfg.recurrent, batch_first=True)
         self.gauss = nn.Linear(cfg.recurrent, 2 * cfg.latent)
         self.cn = mlp(cfg.latent, h, self.n_edges * N_WIND + n * N_DEST)
-        self._fast: dict = {}
 
     def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
         out, _ = self.gru(self.embed(_flat_nodes(xy, self.cfg)))

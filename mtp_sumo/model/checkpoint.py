@@ -44,6 +44,8 @@ class Checkpoint:
     modules: dict[str, nn.Module]
     meta: dict = field(default_factory=dict)
     path: Path | None = None
+    #: inference state built from the weights on first use (the compiled path, or why it failed)
+    inference: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def kind(self) -> str:

@@ -130,27 +130,10 @@ class ModeEmbedding(nn.Module):
         return self.wind(edge_classes), self.dest(destinations)
 
 
-def _trace(module: nn.Module, example: tuple[Tensor, ...]):
-    """``torch.jit.trace`` (then freeze + ``optimize_for_inference``) of a one-step module for inference:
-    the same numbers up to float rounding, less overhead per op. None if tracing fails."""
-    import warnings
-
-    try:
-        with warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")
-            traced = torch.jit.trace(module.eval(), example, check_trace=False)
-            try:  # frozen weights, fused linear layers: about 25% less time per step again
-                return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-            except Exception:  # noqa: BLE001
-                return traced
-    except Exception:  # noqa: BLE001 - eager mode is the fallback
-        return None
-
-
 class MTPStep(nn.Module):
     """One step of the reconstruction: G_en -> G_re (or a stateless GraphNet block) -> G_de.
 
-    Tensors in and out so that it can be traced: node ``(B, N, 4)`` and edge ``(B, E, 2)`` attributes,
+    Tensors in and out: node ``(B, N, 4)`` and edge ``(B, E, 2)`` attributes,
     the hidden graph (``(B, N, R)``, ``(B, E, R)``, ``(B, R)``; size 0 without recurrence), the
     embedded mode ``(B, E, C)``, ``(B, N, C)``. Returns the change of the normalised per-step
     displacement ``(B, N, 2)`` and the new hidden graph.
@@ -224,7 +207,7 @@ def encode_sequence(encoder: GraphEncoder, nodes: Tensor, edges: Tensor, ce: Ten
 class _RolloutStep(nn.Module):
     """One future step: the graph of the current positions (m) and normalised displacements ->
     :class:`MTPStep` -> next displacement (current + change) and position. Built on the fly around
-    the model's step (shares its parameters); traced as a whole for inference."""
+    the model's step (shares its parameters)."""
 
     def __init__(self, step: MTPStep, graph: CompleteGraph, pos_scale: float, disp_scale: float):
         super().__init__()
@@ -240,17 +223,6 @@ class _RolloutStep(nn.Module):
         return pos + disp * self.disp_scale, disp, h_nodes, h_edges, h_globals
 
 
-class _Reconstruct(nn.Module):
-    """``model(past_xy, edge_classes, destinations)`` in eager mode, as one module to trace."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> Tensor:
-        return self.model(past_xy, edge_classes, destinations)
-
-
 class MTPTrajectory(nn.Module):
     """Mode-conditioned trajectory reconstruction (MTP; MTP-fc with ``recurrent=False``)."""
 
@@ -261,33 +233,15 @@ class MTPTrajectory(nn.Module):
         self.graph = CompleteGraph(cfg.n_agents)
         self.cond = ModeEmbedding(cfg.cond_embed)
         self.step = MTPStep(cfg, recurrent)
-        self._fast: dict = {}  # traced graphs for inference (not submodules: no state-dict entries)
-
-    def trace(self, past: int | None = None) -> bool:
-        """Trace the whole reconstruction (``past`` history steps, ``cfg.future`` future steps, any batch
-        size) for inference: ``torch.jit.trace`` + freeze + ``optimize_for_inference``, about 2x less time
-        per call than eager mode. ``forward(..., fast=True)`` then uses it for histories of that length.
-        False if tracing failed (eager mode then)."""
-        cfg = self.cfg
-        past = past or cfg.past
-        n, e = cfg.n_agents, self.graph.n_edges
-        example = (torch.randn(2, n, past, 2) * cfg.pos_scale, torch.zeros(2, e, dtype=torch.long),
-                   torch.zeros(2, n, dtype=torch.long))
-        traced = _trace(_Reconstruct(self), example)
-        if traced is not None:
-            self._fast["full"] = (past, traced)
-        return traced is not None
 
     def _rollout_step(self) -> "_RolloutStep":
         return _RolloutStep(self.step, self.graph, self.cfg.pos_scale, self.cfg.disp_scale)
 
     def forward(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor,
-                future: int | None = None, fast: bool = False) -> Tensor:
+                future: int | None = None) -> Tensor:
         """``past_xy (B, N, P, 2)`` m, mode ``(B, E)``, ``(B, N)`` -> future positions ``(B, N, F, 2)`` m."""
         cfg = self.cfg
         future = future or cfg.future
-        if fast and "full" in self._fast and self._fast["full"][0] == past_xy.shape[2] and future == cfg.future:
-            return self._fast["full"][1](past_xy, edge_classes, destinations)
         roll = self._rollout_step()
         ce, cv = self.cond(edge_classes, destinations)
         nodes, edges = graph_sequence(past_xy, self.graph, cfg.pos_scale, cfg.disp_scale)
@@ -336,16 +290,6 @@ class ModePredictor(nn.Module):
         """Positions ``(B, N, T, 2)`` -> per latent tensor ``(mu, logvar)`` of shape ``(B, T - first, ..., Z)``."""
         raise NotImplementedError
 
-    def trace(self, past: int | None = None) -> bool:
-        """Trace :meth:`history_params` for histories of ``past`` steps (any batch size) for inference;
-        :meth:`history_params` with ``fast=True`` then uses it. False if tracing failed."""
-        past = past or self.cfg.past
-        example = (torch.randn(2, self.cfg.n_agents, past, 2) * self.cfg.pos_scale,)
-        traced = _trace(_HistoryParams(self), example)
-        if traced is not None:
-            self._fast["history"] = (past, traced)
-        return traced is not None
-
     def decode(self, zs: list[Tensor]) -> tuple[Tensor, Tensor]:
         """Latent samples (any leading dims L) -> edge logits ``(L, E, 2)`` and node logits ``(L, N, 4)``."""
         raise NotImplementedError
@@ -373,12 +317,8 @@ class ModePredictor(nn.Module):
         return loss, {"ce_edges": ce_e.item(), "ce_nodes": ce_v.item(), "kl": kl.item(),
                       "acc_edges_hp": float(acc_e), "acc_nodes_hp": float(acc_v)}
 
-    def history_params(self, past_xy: Tensor, fast: bool = False) -> list[tuple[Tensor, Tensor]]:
+    def history_params(self, past_xy: Tensor) -> list[tuple[Tensor, Tensor]]:
         """The Gaussian at the last history step: per latent tensor ``(mu, logvar)`` ``(B, ..., Z)``."""
-        traced = self._fast.get("history") if fast else None
-        if traced is not None and traced[0] == past_xy.shape[2]:
-            flat = traced[1](past_xy)
-            return [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
         return [(mu[:, -1], lv[:, -1]) for mu, lv in self.latent_steps(past_xy, past_xy.shape[2] - 1)]
 
     def sample_logits(self, past_xy: Tensor, samples: int, generator: torch.Generator | None = None
@@ -394,17 +334,6 @@ class ModePredictor(nn.Module):
     def mean_logits(self, past_xy: Tensor) -> tuple[Tensor, Tensor]:
         """Logits at the latent means: ``(B, E, 2)`` and ``(B, N, 4)``."""
         return self.decode([mu for mu, _ in self.history_params(past_xy)])
-
-
-class _HistoryParams(nn.Module):
-    """``mode.history_params(past_xy)`` flattened to a tuple (mu, logvar, mu, logvar, ...), to trace."""
-
-    def __init__(self, mode: "ModePredictor"):
-        super().__init__()
-        self.mode = mode
-
-    def forward(self, past_xy: Tensor) -> tuple[Tensor, ...]:
-        return tuple(t for pair in self.mode.history_params(past_xy) for t in pair)
 
 
 class MTPModePredictor(ModePredictor):
@@ -427,7 +356,6 @@ class MTPModePredictor(ModePredictor):
         self.edge_gauss = nn.Linear(d, 2 * z)
         self.node_cn = mlp(z, h, N_DEST)  # F_cn for destinations
         self.edge_cn = mlp(z, h, N_WIND)  # F_cn for winding signs
-        self._fast: dict = {}
 
     def latent_steps(self, xy: Tensor, first: int) -> list[tuple[Tensor, Tensor]]:
         cfg = self.cfg
