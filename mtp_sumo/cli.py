@@ -155,6 +155,25 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_network_junctions(args: argparse.Namespace) -> int:
+    from mtp_sumo.network.build import default_net_file
+    from mtp_sumo.network.junctions import format_table, survey_junctions
+
+    net_file = Path(args.net) if args.net else default_net_file()
+    found = survey_junctions(net_file)
+    shown = [j for j in found if (args.all or j.usable) and j.min_approach_m >= args.min_approach_m]
+    usable = sum(j.usable for j in found)
+    print(f"{net_file}: {len(found)} junction(s) with three or more road edges, {usable} usable "
+          f"(four two-way arms){'' if args.all else '; --all lists the others too'}; arms N+M: N two-way "
+          "arms and M one-way road edges; lanes and approach lengths per arm, counterclockwise from south")
+    limit = len(shown) if args.limit <= 0 else args.limit
+    for line in format_table(shown[:limit]):
+        print(line)
+    if len(shown) > limit:
+        print(f"... and {len(shown) - limit} more (--limit 0 shows all)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mtp-sumo", description="SUMO harness for unsignalised intersections; MTP and MTPnav (CoRL 2020).")
@@ -227,6 +246,14 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("net", nargs="?", help="a .net.xml (default: the bundled one)")
     info.add_argument("--junction", default="C")
     info.set_defaults(func=_cmd_network_info)
+    junctions = net_sub.add_parser(
+        "junctions", help="list the junctions of a net a scenario can use (arms, lanes, approach lengths)")
+    junctions.add_argument("net", nargs="?", help="a .net.xml (default: the bundled one)")
+    junctions.add_argument("--all", action="store_true", help="also list junctions a scenario cannot use, and why")
+    junctions.add_argument("--min-approach-m", type=float, default=0.0,
+                           help="only junctions whose every approach edge is at least this long (m)")
+    junctions.add_argument("--limit", type=int, default=50, help="at most this many lines (0: all; default 50)")
+    junctions.set_defaults(func=_cmd_network_junctions)
     return parser
 
 

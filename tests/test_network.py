@@ -411,6 +411,41 @@ def test_three_arm_junction_is_rejected(grid_net):
     assert "'A1'" in str(err.value)
 
 
+def test_junction_survey_of_a_grid_lists_the_four_arm_centre_as_usable(grid_net):
+    from mtp_sumo.network.junctions import survey_junctions
+
+    found = {j.junction_id: j for j in survey_junctions(grid_net)}
+    # the corners have two arms (a bend in the road): left out; the four edge nodes are T junctions
+    assert set(found) == {"B1", "A1", "B0", "B2", "C1"}
+    centre = found["B1"]
+    assert centre.usable and centre.type == "traffic_light" and centre.one_way == 0
+    assert [(a.in_edge, a.out_edge) for a in centre.arms] == [("B0B1", "B1B0"), ("C1B1", "B1C1"),
+                                                              ("B2B1", "B1B2"), ("A1B1", "B1A1")]
+    assert all((a.lanes_in, a.lanes_out) == (2, 2) for a in centre.arms)
+    assert all(120.0 < a.approach_m < 150.0 for a in centre.arms)  # 150 m apart, less the junctions
+    for t in ("A1", "B0", "B2", "C1"):
+        assert not found[t].usable and found[t].problem == "3 arms" and len(found[t].arms) == 3
+    # usable first, and the geometry agrees: B1 loads, A1 is refused
+    assert survey_junctions(grid_net)[0].junction_id == "B1"
+    assert resolve_intersection(grid_net, "B1").junction_id == "B1"
+
+
+def test_network_junctions_cli_lists_usable_filters_and_reports_bad_input(grid_net, tmp_path, run_cli):
+    out = run_cli("network", "junctions", str(grid_net))
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines()[2:]]
+    assert [r[-1] for r in rows] == ["B1"] and rows[0][-2] == "usable"
+    out = run_cli("network", "junctions", str(grid_net), "--all")
+    assert out.returncode == 0 and len(out.stdout.splitlines()) == 2 + 5
+    out = run_cli("network", "junctions", str(grid_net), "--min-approach-m", "500")
+    assert out.returncode == 0 and len(out.stdout.splitlines()) == 2  # header lines only
+    (tmp_path / "broken.net.xml").write_text("<net")
+    for bad in ("broken.net.xml", "missing.net.xml"):
+        out = run_cli("network", "junctions", bad)
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert out.stderr.startswith("mtp-sumo: error:")
+
+
 def test_missing_net_file_is_reported(tmp_path):
     with pytest.raises(NetworkError, match="not found"):
         derive_unsignalised(tmp_path / "missing.net.xml", "J")

@@ -1,0 +1,139 @@
+"""Survey a SUMO network for junctions a scenario can use (``mtp-sumo network junctions NET``).
+
+A user with a city map (``netconvert --osm``, osmWebWizard) needs to find the junction ids worth
+putting in ``network.junction``. For every junction this reads, with sumolib and without starting
+SUMO:
+
+* its type (``priority``, ``traffic_light``, ``right_before_left``, ...);
+* its road arms, found as :mod:`mtp_sumo.network.geometry` finds them: roads only (normal edges that
+  allow ``passenger``; footpaths, crossings and walking areas are ignored), an incoming and an
+  outgoing edge within 45 degrees of each other form a two-way arm, any other road edge is one-way;
+* per two-way arm, counterclockwise from the one closest to due south: lanes in / out, the length of
+  the incoming edge (the approach the harness uses today: only the edge that touches the junction
+  counts) and the lowest lane speed limit on it;
+* why a scenario cannot use it, or nothing: today the harness needs four two-way arms.
+
+The structural check is the same as the geometry's; a junction listed as usable may still fail the
+finer checks that ``network info`` runs (internal lanes, each turn's connections), and a scenario's
+start distances must fit within the approach lengths.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mtp_sumo.network.build import NetworkError
+from mtp_sumo.network.geometry import _ARM_PROBE_M, _angle_of, _is_road, _point_along
+
+#: an incoming and an outgoing road edge at most this far apart in direction form one two-way arm
+PAIR_TOLERANCE_RAD = math.radians(45)
+#: junction types that are not intersections
+SKIPPED_TYPES = frozenset({"internal", "dead_end"})
+
+
+@dataclass(frozen=True)
+class ArmSummary:
+    angle_deg: float  #: direction from the centre out along the arm (counterclockwise from east)
+    in_edge: str
+    out_edge: str
+    lanes_in: int
+    lanes_out: int
+    approach_m: float  #: length of the incoming edge
+    speed_limit_mps: float  #: lowest lane speed limit of the incoming edge
+
+
+@dataclass(frozen=True)
+class JunctionSummary:
+    junction_id: str
+    type: str
+    arms: tuple[ArmSummary, ...]  #: two-way road arms, counterclockwise from the one closest to south
+    one_way: int  #: road edges at the junction with no partner in the opposite direction
+    problem: str | None  #: why a scenario cannot use it today; None if it can
+
+    @property
+    def usable(self) -> bool:
+        return self.problem is None
+
+    @property
+    def min_approach_m(self) -> float:
+        return min((a.approach_m for a in self.arms), default=0.0)
+
+
+def _arms_of(node, centre: np.ndarray) -> tuple[list[ArmSummary], int]:
+    incoming = [e for e in node.getIncoming() if _is_road(e)]
+    outgoing = [e for e in node.getOutgoing() if _is_road(e)]
+    in_angles = {e.getID(): _angle_of(_point_along(e.getShape()[::-1], _ARM_PROBE_M), centre) for e in incoming}
+    out_angles = {e.getID(): _angle_of(_point_along(e.getShape(), _ARM_PROBE_M), centre) for e in outgoing}
+    by_id = {e.getID(): e for e in incoming + outgoing}
+    arms, used_out = [], set()
+    for in_id, a_in in sorted(in_angles.items()):
+        free = [o for o in sorted(out_angles) if o not in used_out]
+        if not free:
+            continue
+        best = min(free, key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
+        if abs((out_angles[best] - a_in + math.pi) % (2 * math.pi) - math.pi) > PAIR_TOLERANCE_RAD:
+            continue
+        used_out.add(best)
+        mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
+        e_in, e_out = by_id[in_id], by_id[best]
+        arms.append(ArmSummary(math.degrees(mean), in_id, best, e_in.getLaneNumber(), e_out.getLaneNumber(),
+                               float(e_in.getLength()), float(min(lane.getSpeed() for lane in e_in.getLanes()))))
+    one_way = len(incoming) + len(outgoing) - 2 * len(arms)
+    arms.sort(key=lambda a: (math.radians(a.angle_deg) + math.pi / 2) % (2 * math.pi))  # from south, ccw
+    return arms, one_way
+
+
+def _problem(arms: list[ArmSummary], one_way: int) -> str | None:
+    if one_way:
+        return "one-way roads"  # every arm needs an incoming and an outgoing edge
+    if len(arms) != 4:
+        return f"{len(arms)} arms"  # four two-way arms are needed
+    return None
+
+
+def survey_junctions(net_file: Path | str) -> list[JunctionSummary]:
+    """Every junction of ``net_file`` with at least three road edges (dead ends and plain road
+    continuations are left out), usable ones first, then by id."""
+    import sumolib  # sumolib never starts SUMO
+
+    path = Path(net_file)
+    if not path.is_file():
+        raise NetworkError(f"network file not found: {net_file}")
+    try:
+        net = sumolib.net.readNet(str(path), withInternal=False)
+    except Exception as exc:  # sumolib raises assorted XML errors
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise NetworkError(f"cannot read network {path}: {first}") from exc
+    out = []
+    for node in net.getNodes():
+        if node.getType() in SKIPPED_TYPES:
+            continue
+        roads = [e for e in node.getIncoming() + node.getOutgoing() if _is_road(e)]
+        if len(roads) < 3 or len({e.getID() for e in roads}) < 3:
+            continue
+        arms, one_way = _arms_of(node, np.asarray(node.getCoord()[:2], dtype=float))
+        if len(arms) + one_way < 3:
+            continue  # a road that merely continues through the node
+        out.append(JunctionSummary(node.getID(), node.getType(), tuple(arms), one_way, _problem(arms, one_way)))
+    out.sort(key=lambda j: (not j.usable, j.junction_id))
+    return out
+
+
+def format_table(junctions: list[JunctionSummary]) -> list[str]:
+    """One line per junction: type, two-way arms (+ one-way road edges), lanes in/out and approach length
+    per arm, the lowest speed limit on an approach, the verdict and, last (OSM cluster ids are long),
+    the id."""
+    lines = [f"{'type':<18} {'arms':>5}  {'lanes in/out':<16} {'approach m':<20} {'limit km/h':>10}  "
+             f"{'verdict':<14} junction"]
+    for j in junctions:
+        lanes = " ".join(f"{a.lanes_in}/{a.lanes_out}" for a in j.arms) or "-"
+        approach = " ".join(f"{a.approach_m:.0f}" for a in j.arms) or "-"
+        limit = f"{min(a.speed_limit_mps for a in j.arms) * 3.6:.0f}" if j.arms else "-"
+        arms = f"{len(j.arms)}" + (f"+{j.one_way}" if j.one_way else "")
+        lines.append(f"{j.type:<18} {arms:>5}  {lanes:<16} {approach:<20} {limit:>10}  "
+                     f"{'usable' if j.usable else j.problem:<14} {j.junction_id}")
+    return lines
