@@ -446,6 +446,46 @@ def test_network_junctions_cli_lists_usable_filters_and_reports_bad_input(grid_n
         assert out.stderr.startswith("mtp-sumo: error:")
 
 
+def test_junction_with_pedestrian_crossings_is_derived_without_them(tmp_path):
+    """OSM-style nets have sidewalks, crossings and walking areas at the junction: the connection patch
+    names road connections only (netconvert refuses crossing edges), and the crossings are discarded (a
+    turning car yields to a crossing whatever its connection says)."""
+    net_file = write_cross(tmp_path / "peds", node_type="priority",
+                           extra=["--sidewalks.guess", "true", "--crossings.guess", "true"])
+    original = sumolib.net.readNet(str(net_file), withInternal=True)
+    assert any(e.getFunction() == "crossing" for e in original.getEdges(withInternal=True))
+    inter = resolve_intersection(net_file, "X")
+    net = sumolib.net.readNet(str(inter.net_file), withInternal=True)
+    assert not any(e.getFunction() == "crossing" for e in net.getEdges(withInternal=True))
+    assert {c.getState() for c in junction_connections(net, "X")} == {"M"}
+    assert len(inter.movements) == 12  # the sidewalk lanes are not taken for the cars' paths
+    assert all(not m.lanes[0].endswith("_0") for m in inter.movements.values())  # lane 0 is the sidewalk
+    assert junction_collisions(inter, (0, 2), (3, 1))
+
+
+def test_netconvert_failures_name_their_first_error_line():
+    from mtp_sumo.network.build import first_error_line
+
+    output = ("Warning: something harmless\n"
+              "Error: The connection-source edge ':J_c0' is not known.\n"
+              "Error: The connection-source edge ':J_w1' is not known.\n"
+              "Quitting (on error).\n")
+    assert first_error_line(output) == "The connection-source edge ':J_c0' is not known. (and 1 more errors)"
+    assert first_error_line("Quitting (on error).\n") == "Quitting (on error)."
+    assert first_error_line("") is None
+
+
+def test_netconvert_error_reaches_the_user_as_its_first_line(tmp_path):
+    (tmp_path / "bad.nod.xml").write_text('<nodes><node id="a" x="0" y="0"/></nodes>\n')
+    (tmp_path / "bad.edg.xml").write_text('<edges><edge id="e" from="a" to="nowhere"/></edges>\n')
+    from mtp_sumo.network.build import _run_netconvert
+
+    with pytest.raises(NetworkError) as err:
+        _run_netconvert(["-n", "bad.nod.xml", "-e", "bad.edg.xml", "-o", "bad.net.xml"], cwd=tmp_path)
+    message = str(err.value)
+    assert message.startswith("netconvert failed: ") and "Quitting" not in message and "nowhere" in message
+
+
 def test_missing_net_file_is_reported(tmp_path):
     with pytest.raises(NetworkError, match="not found"):
         derive_unsignalised(tmp_path / "missing.net.xml", "J")

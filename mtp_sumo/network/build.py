@@ -53,11 +53,22 @@ def _normalise_header(net_xml: Path, output_name: str) -> None:
     net_xml.write_text(text)
 
 
+def first_error_line(output: str) -> str | None:
+    """The first ``Error:`` line of a SUMO tool's output (netconvert ends with "Quitting (on error).", which
+    says nothing), with the number of further errors; else the last non-empty line; None if empty."""
+    lines = [ln.strip() for ln in output.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("Error:")]
+    if errors:
+        more = f" (and {len(errors) - 1} more errors)" if len(errors) > 1 else ""
+        return errors[0].removeprefix("Error:").strip() + more
+    return lines[-1] if lines else None
+
+
 def _run_netconvert(args: list[str], cwd: Path) -> None:
     proc = subprocess.run([netconvert_binary(), *args], cwd=cwd, capture_output=True, text=True)
     if proc.returncode != 0:
-        lines = [ln for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
-        raise NetworkError(f"netconvert failed: {lines[-1] if lines else 'exit ' + str(proc.returncode)}")
+        line = first_error_line((proc.stderr or "") + "\n" + (proc.stdout or ""))
+        raise NetworkError(f"netconvert failed: {line or 'exit ' + str(proc.returncode)}")
 
 
 def build_network(sources_dir: Path = NETWORKS_DIR, name: str = DEFAULT_SOURCES, out: Path | None = None) -> Path:
@@ -144,12 +155,17 @@ def derive_unsignalised(net_file: Path, junction_id: str, cache_dir: Path | None
     if not net.hasNode(junction_id):
         raise JunctionNotFoundError(f"junction {junction_id!r} not found in {net_file.name}")
     node = net.getNode(junction_id)
-    connections = [c for edge in node.getIncoming() if edge.getFunction() != "internal"
-                   for conns in edge.getOutgoing().values() for c in conns]
+    # road connections only: pedestrian crossings and walking areas have connections of their own,
+    # which a connection patch cannot name (netconvert: "The connection-source edge ... is not known")
+    connections = [c for edge in node.getIncoming() if _is_normal(edge)
+                   for conns in edge.getOutgoing().values() for c in conns if _is_normal(c.getTo())]
+    crossings = [[x.getID() for x in e.getCrossingEdges()] for e in net.getEdges(withInternal=True)
+                 if e.getFunction() == "crossing" and e.getFromNode() is not None
+                 and e.getFromNode().getID() == junction_id]
     arm_edges = sorted({e.getID(): e for e in [*node.getIncoming(), *node.getOutgoing()]
                         if e.getFunction() in ("", "normal")}.items())
     already = (node.getType() in ("right_before_left", "priority") and all(_conn_passes(c) for c in connections)
-               and all(e.getLaneNumber() == 1 for _, e in arm_edges))
+               and all(e.getLaneNumber() == 1 for _, e in arm_edges) and not crossings)
     if already:
         return net_file
 
@@ -170,6 +186,11 @@ def derive_unsignalised(net_file: Path, junction_id: str, cache_dir: Path | None
                 f'    <connection from={quoteattr(c.getFrom().getID())} to={quoteattr(c.getTo().getID())} '
                 f'fromLane="{c.getFromLane().getIndex()}" toLane="{c.getToLane().getIndex()}" pass="true" '
                 f'{_NO_LANE_CHANGE}/>')
+        # pedestrian crossings go: a turning car yields to a crossing whatever its connection says (its link
+        # stays "=" or "m"), and the harness has no pedestrians
+        for crossed in crossings:
+            lines.append(f'    <crossing node={quoteattr(junction_id)} edges={quoteattr(" ".join(crossed))} '
+                         'discard="true"/>')
         lines.append("</connections>")
         (tmp / "patch.con.xml").write_text("\n".join(lines) + "\n")
         lines = ["<edges>"]
@@ -202,13 +223,18 @@ def _check_derived(net_xml: Path, junction_id: str, source_name: str) -> None:
     if any(link[0].getEdge().getToNode().getID() == junction_id
            for tls in net.getTrafficLights() for link in tls.getConnections()):
         problems.append("a traffic light still controls it")
-    waiting = [c for e in node.getIncoming() if e.getFunction() != "internal"
-               for conns in e.getOutgoing().values() for c in conns if not _conn_passes(c)]
+    waiting = [c for e in node.getIncoming() if _is_normal(e)
+               for conns in e.getOutgoing().values() for c in conns if _is_normal(c.getTo()) and not _conn_passes(c)]
     if waiting:
         problems.append(f"{len(waiting)} connections still wait")
     if problems:
         raise NetworkError(f"could not derive an unsignalised copy of junction {junction_id!r} in {source_name}: "
                            + ", ".join(problems))
+
+
+def _is_normal(edge) -> bool:
+    """A normal edge (not internal, a crossing or a walking area)."""
+    return edge.getFunction() in ("", "normal")
 
 
 def _conn_passes(conn) -> bool:
