@@ -60,7 +60,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet,
                            screenshot_dir=Path(args.screenshot) if args.screenshot else None)
     print(summarise(results).line(controller_names(controller)))
-    print(f"wrote {out / 'results.csv'}, trajectories.parquet, collisions.csv, timing.csv")
+    print(f"wrote {out / 'results.csv'}, trajectories.parquet, collisions.csv, vehicles.csv, timing.csv")
     return 0
 
 

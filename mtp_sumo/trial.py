@@ -7,7 +7,7 @@ controllers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -62,6 +62,9 @@ class DriverParams:
     creep_distance_m: float = 0.0
     creep_after_s: float = 0.0
     creep_speed_mps: float = 1.0
+    #: the target speed the profile drew, where it was above the movement's lane speed limit and
+    #: ``target_speed_mps`` was capped at that limit; None where it was not capped
+    drawn_target_speed_mps: float | None = None
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,14 @@ def draw_params(rng: np.random.Generator, name: str, profile: DriverProfile,
     )
 
 
+def cap_at_speed_limit(params: DriverParams, limit_mps: float) -> DriverParams:
+    """Drivers respect the lanes' speed limit: a target speed above it becomes the limit, and the drawn
+    value is kept in ``drawn_target_speed_mps`` (SUMO also refuses a departure faster than the lane)."""
+    if params.target_speed_mps <= limit_mps:
+        return params
+    return replace(params, target_speed_mps=float(limit_mps), drawn_target_speed_mps=params.target_speed_mps)
+
+
 def _pick_profile(rng: np.random.Generator, profile: str | tuple[str, ...]) -> str:
     if isinstance(profile, str):
         rng.integers(0, 1)  # keep the number of draws independent of the form
@@ -149,6 +160,7 @@ def sample_trial(scenario: Scenario, intersection: Intersection, trial: int, run
         offset = _uniform(rng, offset_range or (0.0, 0.0))
         depart = _uniform(rng, depart_range)
         movement = intersection.movement(arm, dest)
+        params = cap_at_speed_limit(params, movement.speed_limit_mps)
         if is_ego:  # free-flow time for the ego's front bumper to reach the centre
             ego_arrival_s = start_distance / params.target_speed_mps
         elif offset_range is not None:

@@ -101,7 +101,7 @@ def junction_collisions(intersection, a: tuple[int, int], b: tuple[int, int], sp
 
 
 def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_type: str = "priority",
-                arm_m: float = 100.0, centre=(0.0, 0.0), extra: list[str] = ()) -> Path:
+                arm_m: float = 100.0, centre=(0.0, 0.0), extra: list[str] = (), speed_mps: float = 13.89) -> Path:
     """A four-way junction "X" with arms A, B, C, D at -90, 0, 90, 180 deg (+ rotation); returns the net."""
     folder.mkdir(parents=True, exist_ok=True)
     nodes = [f'<node id="X" x="{centre[0]}" y="{centre[1]}" type="{node_type}"/>']
@@ -110,8 +110,8 @@ def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_ty
         ang = math.radians(base + rotation_deg)
         nodes.append(f'<node id="{name}" x="{centre[0] + arm_m * math.cos(ang):.2f}" '
                      f'y="{centre[1] + arm_m * math.sin(ang):.2f}" type="dead_end"/>')
-        edges.append(f'<edge id="{name}2X" from="{name}" to="X" numLanes="{lanes}" speed="13.89"/>')
-        edges.append(f'<edge id="X2{name}" from="X" to="{name}" numLanes="{lanes}" speed="13.89"/>')
+        edges.append(f'<edge id="{name}2X" from="{name}" to="X" numLanes="{lanes}" speed="{speed_mps}"/>')
+        edges.append(f'<edge id="X2{name}" from="X" to="{name}" numLanes="{lanes}" speed="{speed_mps}"/>')
     (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
     subprocess.run([sumo_binary("netconvert"), "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml",
@@ -484,6 +484,33 @@ def test_netconvert_error_reaches_the_user_as_its_first_line(tmp_path):
         _run_netconvert(["-n", "bad.nod.xml", "-e", "bad.edg.xml", "-o", "bad.net.xml"], cwd=tmp_path)
     message = str(err.value)
     assert message.startswith("netconvert failed: ") and "Quitting" not in message and "nowhere" in message
+
+
+def test_target_speeds_above_the_lane_speed_limit_are_capped_and_recorded(tmp_path, run_cli):
+    """A residential net's 30 km/h limit is below many drawn target speeds; SUMO refuses a departure
+    faster than the lane, so without the cap every such trial would end in a SUMO error."""
+    import pandas as pd
+
+    net_file = write_cross(tmp_path / "slow", arm_m=120.0, speed_mps=8.33)
+    inter = resolve_intersection(net_file, "X")
+    assert all(abs(m.speed_limit_mps - 8.33) < 1e-6 for m in inter.movements.values())
+    text = (REPO / "scenarios" / "three_agent_hard.yaml").read_text()
+    text = text.replace("net_file: null", f"net_file: {net_file}").replace("junction: C", "junction: X")
+    scenario_file = tmp_path / "slow.yaml"
+    scenario_file.write_text(text)
+    out = run_cli("run", str(scenario_file), "--trials", "3", "--controller", "autopilot", "--quiet",
+                  "--out", str(tmp_path / "out"))
+    assert out.returncode == 0, out.stderr
+    results = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert results["error"].isna().all()
+    vehicles = pd.read_csv(tmp_path / "out" / "vehicles.csv")
+    assert len(vehicles) == 3 * 3 and (vehicles["target_speed_mps"] <= 8.33 + 1e-9).all()
+    capped = vehicles[vehicles["drawn_target_speed_mps"].notna()]
+    assert len(capped) > 0 and (capped["drawn_target_speed_mps"] > 8.33).all()
+    assert (capped["target_speed_mps"] - 8.33).abs().max() < 1e-4
+    assert "target speeds capped at the lanes' speed limit" in out.stdout
+    speeds = pd.read_parquet(tmp_path / "out" / "trajectories.parquet")["speed_mps"]
+    assert speeds.max() <= 8.33 * 1.01  # SUMO's own speed factor is 1 for the harness's vTypes
 
 
 def test_missing_net_file_is_reported(tmp_path):

@@ -7,6 +7,8 @@ Outputs in ``out_dir``:
   min_distance_m, ...), floats at fixed precision so the same seed gives identical bytes;
 * ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
 * ``collisions.csv``: every collision event with its time, pair and source (sumo / geometric);
+* ``vehicles.csv``: every trial's vehicles as drawn (profile, movement, start, target speed, and the
+  drawn speed where the lane speed limit capped it);
 * ``timing.csv``: planning latency per trial (wall clock, so not reproducible byte for byte);
 * ``planning_runtimes.parquet``: the wall-clock runtime of every planning call (trial, runtime_ms);
 * ``planning.parquet``: the planner's decisions per control step, for planners that log them.
@@ -54,6 +56,20 @@ class RunSummary:
                 f"time to destination {self.time_mean_s:.2f} ± {self.time_std_s:.2f} s, "
                 f"background collisions in {self.background_collision_trials} trials"
                 + f", SUMO errors in {self.errors} trials" + (" (left out of the rates)" if self.errors else ""))
+
+
+VEHICLE_COLUMNS = ["trial", "vehicle_id", "profile", "origin", "destination", "start_distance_m", "depart_time_s",
+                   "target_speed_mps", "drawn_target_speed_mps", "accel_mps2", "decel_mps2", "ignores_conflicts"]
+
+
+def _vehicle_row(trial: int, v) -> dict:
+    """One vehicle of a trial as drawn (``vehicles.csv``); ``drawn_target_speed_mps`` is set where the
+    profile's draw was above the lane speed limit and ``target_speed_mps`` is the limit."""
+    p = v.params
+    return {"trial": trial, "vehicle_id": v.vehicle_id, "profile": p.profile, "origin": v.movement[0],
+            "destination": v.movement[1], "start_distance_m": v.start_distance_m, "depart_time_s": v.depart_time_s,
+            "target_speed_mps": p.target_speed_mps, "drawn_target_speed_mps": p.drawn_target_speed_mps,
+            "accel_mps2": p.accel_mps2, "decel_mps2": p.decel_mps2, "ignores_conflicts": int(p.ignores_conflicts)}
 
 
 def _timing_row(r: TrialResult) -> dict:
@@ -118,11 +134,13 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     session = SumoSession(intersection, scenario.simulation.step_s, gui=gui, gui_delay_ms=50 if gui else 0)
     rows, timing_rows, traj_frames, collision_rows, planning_rows, runtime_rows = [], [], [], [], [], []
+    vehicle_rows = []
     bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",
                disable=not progress or trials < 2, leave=False)
     try:
         for k in bar:
             spec = sample_trial(scenario, intersection, k, run_seed=seed)
+            vehicle_rows += [_vehicle_row(k, v) for v in spec.vehicles]
             try:
                 if trial_hook is not None:
                     trial_hook(session, k)
@@ -149,6 +167,11 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
         bar.close()
         session.close()
     results = pd.DataFrame(rows, columns=RESULT_COLUMNS)
+    vehicles = pd.DataFrame(vehicle_rows, columns=VEHICLE_COLUMNS)
+    capped = vehicles[vehicles["drawn_target_speed_mps"].notna()]
+    if len(capped):
+        echo(f"target speeds capped at the lanes' speed limit: {len(capped)} vehicles in "
+             f"{capped['trial'].nunique()} trials (drawn and capped speeds in vehicles.csv)")
     if out_dir is not None:
         out_dir = Path(out_dir)
         record = {"scenario": scenario.model_dump(mode="json"), "controller": controller, "trials": trials,
@@ -159,6 +182,8 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
         collisions = pd.DataFrame(collision_rows, columns=["trial", "time_s", "a", "b", "source", "involves_ego"])
         _atomic_write(out_dir / "collisions.csv",
                       lambda p: collisions.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
+        _atomic_write(out_dir / "vehicles.csv",
+                      lambda p: vehicles.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
         timing = pd.DataFrame(timing_rows, columns=TIMING_COLUMNS)
         _atomic_write(out_dir / "timing.csv",
                       lambda p: timing.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))

@@ -72,6 +72,8 @@ class Movement:
     exit_s: float  #: arc length where the exit lane begins
     centre_s: float  #: arc length of the point nearest the junction centre
     centre: tuple[float, float] = field(repr=False, default=(0.0, 0.0))
+    #: the lower of the approach and exit lanes' speed limits (m/s); a driver's target speed is capped at it
+    speed_limit_mps: float = math.inf
 
     @property
     def key(self) -> tuple[int, int]:
@@ -367,7 +369,8 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
                 origin=o.index, destination=d.index, turn=turn, edges=(o.in_edge, d.out_edge),
                 lanes=tuple(lanes), lane_offsets_m=offsets, xy=xy, s=s,
                 stop_line_s=float(offsets[lanes[1]]), exit_s=float(offsets[lanes[-1]]), centre_s=centre_s,
-                centre=(float(centre[0]), float(centre[1])))
+                centre=(float(centre[0]), float(centre[1])),
+                speed_limit_mps=float(min(net.getLane(lanes[0]).getSpeed(), net.getLane(lanes[-1]).getSpeed())))
     conflicts = {}
     for ka, ma in movements.items():
         for kb, mb in movements.items():
