@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, fiel
 
 from mtp_sumo.errors import UserError
 from mtp_sumo.network.geometry import ARM_NAMES
+from mtp_sumo.sumo_tools import SUMO_HOME_PREFIX, sumo_home
 
 
 class ConfigError(UserError, ValueError):
@@ -238,7 +239,9 @@ def _check_arm(value: str) -> str:
 
 
 class NetworkConfig(_Frozen):
-    net_file: Path | None = None  #: None: the bundled networks/cross.net.xml; relative to the scenario file
+    #: None: the bundled networks/cross.net.xml; relative to the scenario file, or ``$SUMO_HOME/...`` for a
+    #: net that ships with SUMO (eclipse-sumo's data folder unless SUMO_HOME is set)
+    net_file: Path | None = None
     junction: str = "C"
 
 
@@ -420,7 +423,14 @@ def validate_mapping(model: type[M], data: Any, what: str, base_dir: Path | None
     except ValidationError as err:
         raise _format_validation_error(err) from None
     net = config.network.net_file
-    if net is not None and not net.is_absolute() and base_dir is not None:
+    if net is not None and net.parts and net.parts[0] == SUMO_HOME_PREFIX:  # a net that ships with SUMO
+        try:
+            home = Path(sumo_home())
+        except FileNotFoundError as exc:
+            raise ConfigError("network.net_file", str(exc)) from None
+        config = config.model_copy(update={"network": config.network.model_copy(
+            update={"net_file": home.joinpath(*net.parts[1:])})})
+    elif net is not None and not net.is_absolute() and base_dir is not None:
         config = config.model_copy(update={"network": config.network.model_copy(
             update={"net_file": (base_dir / net).resolve()})})
     return config

@@ -24,3 +24,20 @@ def sumo_binary(name: str) -> str:
     if not found:
         raise FileNotFoundError(f"{name} not found on PATH or in eclipse-sumo (pip install eclipse-sumo)")
     return os.path.abspath(found)
+
+
+SUMO_HOME_PREFIX = "$SUMO_HOME"
+
+
+@lru_cache(maxsize=None)
+def sumo_home() -> str:
+    """SUMO's data folder: ``$SUMO_HOME`` if set, else eclipse-sumo's (its ``tools/`` holds example nets,
+    several derived from OpenStreetMap)."""
+    if os.environ.get("SUMO_HOME"):
+        return os.environ["SUMO_HOME"]
+    try:
+        import sumo  # eclipse-sumo
+
+        return sumo.SUMO_HOME
+    except ImportError:
+        raise FileNotFoundError("SUMO_HOME is not set and eclipse-sumo is not installed") from None

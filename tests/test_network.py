@@ -513,6 +513,29 @@ def test_target_speeds_above_the_lane_speed_limit_are_capped_and_recorded(tmp_pa
     assert speeds.max() <= 8.33 * 1.01  # SUMO's own speed factor is 1 for the harness's vTypes
 
 
+def test_sumo_home_prefix_names_a_net_that_ships_with_sumo():
+    from mtp_sumo.config import load_scenario
+    from mtp_sumo.sumo_tools import sumo_home
+
+    scenario = load_scenario(REPO / "scenarios" / "real" / "drt_priority_a.yaml")
+    assert scenario.network.net_file == Path(sumo_home()) / "tools" / "game" / "DRT" / "osm.net.xml"
+    assert scenario.network.net_file.is_file()
+
+
+@pytest.mark.parametrize("name", ["drt_priority_a", "bs_residential"])
+def test_real_osm_junctions_run_the_stock_hard_scenario(name, tmp_path, run_cli):
+    """Two of the real junctions of scenarios/real/ (OSM-derived nets that ship with SUMO: one with
+    sidewalks and pedestrian crossings, two lanes each way; one residential 30 km/h junction): the
+    stock three-agent Hard scenario with only the net and junction changed runs without a trial error."""
+    import pandas as pd
+
+    out = run_cli("run", str(REPO / "scenarios" / "real" / f"{name}.yaml"), "--trials", "2", "--controller",
+                  "autopilot", "--quiet", "--out", str(tmp_path / "out"), timeout=600)
+    assert out.returncode == 0, out.stderr
+    results = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert len(results) == 2 and results["error"].isna().all()
+
+
 def test_missing_net_file_is_reported(tmp_path):
     with pytest.raises(NetworkError, match="not found"):
         derive_unsignalised(tmp_path / "missing.net.xml", "J")
