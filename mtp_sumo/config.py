@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, fiel
 
 from mtp_sumo.errors import UserError
 from mtp_sumo.network.geometry import ARM_NAMES
-from mtp_sumo.sumo_tools import SUMO_HOME_PREFIX, sumo_home
+from mtp_sumo.sumo_tools import SUMO_HOME_PREFIX, resolve_in_sumo_home
 
 
 class ConfigError(UserError, ValueError):
@@ -240,7 +240,7 @@ def _check_arm(value: str) -> str:
 
 class NetworkConfig(_Frozen):
     #: None: the bundled networks/cross.net.xml; relative to the scenario file, or ``$SUMO_HOME/...`` for a
-    #: net that ships with SUMO (eclipse-sumo's data folder unless SUMO_HOME is set)
+    #: net that ships with SUMO (looked up in eclipse-sumo's folder, then in the SUMO_HOME variable's)
     net_file: Path | None = None
     junction: str = "C"
 
@@ -425,11 +425,10 @@ def validate_mapping(model: type[M], data: Any, what: str, base_dir: Path | None
     net = config.network.net_file
     if net is not None and net.parts and net.parts[0] == SUMO_HOME_PREFIX:  # a net that ships with SUMO
         try:
-            home = Path(sumo_home())
+            found = Path(resolve_in_sumo_home(net.parts[1:]))
         except FileNotFoundError as exc:
             raise ConfigError("network.net_file", str(exc)) from None
-        config = config.model_copy(update={"network": config.network.model_copy(
-            update={"net_file": home.joinpath(*net.parts[1:])})})
+        config = config.model_copy(update={"network": config.network.model_copy(update={"net_file": found})})
     elif net is not None and not net.is_absolute() and base_dir is not None:
         config = config.model_copy(update={"network": config.network.model_copy(
             update={"net_file": (base_dir / net).resolve()})})

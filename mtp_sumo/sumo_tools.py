@@ -29,15 +29,32 @@ def sumo_binary(name: str) -> str:
 SUMO_HOME_PREFIX = "$SUMO_HOME"
 
 
-@lru_cache(maxsize=None)
-def sumo_home() -> str:
-    """SUMO's data folder: ``$SUMO_HOME`` if set, else eclipse-sumo's (its ``tools/`` holds example nets,
-    several derived from OpenStreetMap)."""
-    if os.environ.get("SUMO_HOME"):
-        return os.environ["SUMO_HOME"]
+def sumo_homes() -> list[str]:
+    """SUMO's data folders, in the order a ``$SUMO_HOME/...`` net is looked up: eclipse-sumo's own (its
+    ``tools/`` holds example nets, several derived from OpenStreetMap), then the ``SUMO_HOME``
+    environment variable (a system install; importing libsumo may also point it at the ``sumo_data``
+    package, which has no ``tools/``)."""
+    homes = []
     try:
         import sumo  # eclipse-sumo
 
-        return sumo.SUMO_HOME
+        homes.append(sumo.SUMO_HOME)
     except ImportError:
-        raise FileNotFoundError("SUMO_HOME is not set and eclipse-sumo is not installed") from None
+        pass
+    if os.environ.get("SUMO_HOME") and os.environ["SUMO_HOME"] not in homes:
+        homes.append(os.environ["SUMO_HOME"])
+    return homes
+
+
+def resolve_in_sumo_home(parts: tuple[str, ...]) -> str:
+    """The path ``parts`` under the first of :func:`sumo_homes` that has it; FileNotFoundError naming
+    where it was looked for otherwise."""
+    homes = sumo_homes()
+    if not homes:
+        raise FileNotFoundError("SUMO_HOME is not set and eclipse-sumo is not installed")
+    for home in homes:
+        path = os.path.join(home, *parts)
+        if os.path.exists(path):
+            return path
+    raise FileNotFoundError(f"file not found: {os.path.join(SUMO_HOME_PREFIX, *parts)} "
+                            f"(looked in {', '.join(homes)})")

@@ -513,13 +513,22 @@ def test_target_speeds_above_the_lane_speed_limit_are_capped_and_recorded(tmp_pa
     assert speeds.max() <= 8.33 * 1.01  # SUMO's own speed factor is 1 for the harness's vTypes
 
 
-def test_sumo_home_prefix_names_a_net_that_ships_with_sumo():
-    from mtp_sumo.config import load_scenario
-    from mtp_sumo.sumo_tools import sumo_home
+def test_sumo_home_prefix_names_a_net_that_ships_with_sumo(monkeypatch, tmp_path):
+    import sumo
 
+    from mtp_sumo.config import ConfigError, load_scenario
+
+    # importing libsumo may point SUMO_HOME at the sumo_data package, which has no tools/: eclipse-sumo's
+    # own folder comes first
+    monkeypatch.setenv("SUMO_HOME", str(tmp_path))
     scenario = load_scenario(REPO / "scenarios" / "real" / "drt_priority_a.yaml")
-    assert scenario.network.net_file == Path(sumo_home()) / "tools" / "game" / "DRT" / "osm.net.xml"
+    assert scenario.network.net_file == Path(sumo.SUMO_HOME) / "tools" / "game" / "DRT" / "osm.net.xml"
     assert scenario.network.net_file.is_file()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text((REPO / "scenarios" / "real" / "drt_priority_a.yaml").read_text().replace(
+        "tools/game/DRT/osm.net.xml", "tools/game/nowhere.net.xml"))
+    with pytest.raises(ConfigError, match=r"network.net_file: file not found: \$SUMO_HOME/tools/game/nowhere"):
+        load_scenario(bad)
 
 
 @pytest.mark.parametrize("name", ["drt_priority_a", "bs_residential"])
