@@ -298,34 +298,53 @@ def _embed(classes, table):
 # ------------------------------------------------------------------------------- whole passes ---
 
 @njit(cache=True, error_model="numpy")
+def _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent, read_out, topo):
+    """One graph step: G_en, then G_re (and, with ``read_out``, g_l1 = g_l0 + Linear(g_h), which only the
+    steps whose output is used need) or, for MTP-fc, the stateless block. Returns the latent graph and
+    the hidden graph."""
+    v, ee, u = _encode(node_attr, edge_attr, ce, cv, enc, topo)
+    if recurrent:
+        hv, he, hu = _core(v, ee, u, hv, he, hu, ce, cv, core, topo)
+        if read_out:
+            v, ee, u = _modify(v, ee, u, hv, he, hu, core)
+    else:
+        v, ee, u = _block(v, ee, u, ce, cv, core_fc, topo)
+    return v, ee, u, hv, he, hu
+
+
+@njit(cache=True, error_model="numpy")
+def _history(past_xy, ce, cv, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo):
+    """The steps over the history ``past_xy (B, N, P, 2)`` from the zero hidden graph, read out at the last
+    one (MTP-fc has no state: only the last history graph matters). Returns the last latent graph, the
+    hidden graph and the last step's node attributes."""
+    n = topo[0]
+    e = topo[1].shape[0]
+    nb, _, p, _ = past_xy.shape
+    r = core.e_hh[0].shape[0] if recurrent else 0
+    hv = np.zeros((nb * n, r), DTYPE)
+    he = np.zeros((nb * e, r), DTYPE)
+    hu = np.zeros((nb, r), DTYPE)
+    for t in range(0 if recurrent else p - 1, p - 1):
+        node_attr, edge_attr = _graph_at(past_xy, t, pos_scale, disp_scale, topo)
+        _, _, _, hv, he, hu = _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent,
+                                    False, topo)
+    node_attr, edge_attr = _graph_at(past_xy, p - 1, pos_scale, disp_scale, topo)
+    v, ee, u, hv, he, hu = _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent, True, topo)
+    return v, ee, u, hv, he, hu, node_attr
+
+
+@njit(cache=True, error_model="numpy")
 def _reconstruct(past_xy, edge_classes, destinations, wind, dest, enc, core, core_fc, dec, recurrent,
                  future, pos_scale, disp_scale, topo):
     """``MTPTrajectory.forward``: ``past_xy (B, N, P, 2)`` m (float64) and a mode per scene -> ``(B, N, F, 2)``
     m."""
     n = topo[0]
-    e = topo[1].shape[0]
     nb, _, p, _ = past_xy.shape
     ce = _embed(edge_classes, wind)
     cv = _embed(destinations, dest)
-    r = core.e_hh[0].shape[0] if recurrent else 0
-    hv = np.zeros((nb * n, r), DTYPE)
-    he = np.zeros((nb * e, r), DTYPE)
-    hu = np.zeros((nb, r), DTYPE)
-    first = 0 if recurrent else p - 1  # MTP-fc has no state: only the last history graph matters
-    delta = np.zeros((nb * n, 2), DTYPE)
-    node_attr = np.zeros((nb * n, 4), DTYPE)
-    for t in range(first, p):
-        node_attr, edge_attr = _graph_at(past_xy, t, pos_scale, disp_scale, topo)
-        v, ee, u = _encode(node_attr, edge_attr, ce, cv, enc, topo)
-        if recurrent:
-            hv, he, hu = _core(v, ee, u, hv, he, hu, ce, cv, core, topo)
-            if t == p - 1:
-                v, ee, u = _modify(v, ee, u, hv, he, hu, core)
-        else:
-            v, ee, u = _block(v, ee, u, ce, cv, core_fc, topo)
-        if t == p - 1:
-            delta = _decode(v, ee, u, ce, cv, dec, topo)
-    disp = node_attr[:, 2:] + delta  # the normalised per-step displacement
+    v, ee, u, hv, he, hu, node_attr = _history(past_xy, ce, cv, enc, core, core_fc, recurrent, pos_scale,
+                                               disp_scale, topo)
+    disp = node_attr[:, 2:] + _decode(v, ee, u, ce, cv, dec, topo)  # the normalised per-step displacement
     pos = np.empty((nb * n, 2))
     for b in range(nb):
         for i in range(n):
@@ -334,12 +353,8 @@ def _reconstruct(past_xy, edge_classes, destinations, wind, dest, enc, core, cor
     for f in range(future):
         if f > 0:
             node_attr, edge_attr = _graph_of(pos, disp, pos_scale, topo)
-            v, ee, u = _encode(node_attr, edge_attr, ce, cv, enc, topo)
-            if recurrent:
-                hv, he, hu = _core(v, ee, u, hv, he, hu, ce, cv, core, topo)
-                v, ee, u = _modify(v, ee, u, hv, he, hu, core)
-            else:
-                v, ee, u = _block(v, ee, u, ce, cv, core_fc, topo)
+            v, ee, u, hv, he, hu = _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent,
+                                         True, topo)
             disp = disp + _decode(v, ee, u, ce, cv, dec, topo)
         pos = pos + disp * disp_scale
         for b in range(nb):
@@ -352,27 +367,11 @@ def _reconstruct(past_xy, edge_classes, destinations, wind, dest, enc, core, cor
 def _history_params(past_xy, enc, core, core_fc, gauss_e, gauss_v, recurrent, pos_scale, disp_scale, topo):
     """``MTPModePredictor.history_params``: the latent Gaussian at the last history step, as the outputs
     of the two Gaussian heads: edges ``(B * E, 2Z)`` and nodes ``(B * N, 2Z)`` (mu, then the log-variance)."""
-    n = topo[0]
-    e = topo[1].shape[0]
-    nb, _, p, _ = past_xy.shape
-    no_ce = np.zeros((nb * e, 0), DTYPE)
-    no_cv = np.zeros((nb * n, 0), DTYPE)
-    r = core.e_hh[0].shape[0] if recurrent else 0
-    hv = np.zeros((nb * n, r), DTYPE)
-    he = np.zeros((nb * e, r), DTYPE)
-    hu = np.zeros((nb, r), DTYPE)
-    first = 0 if recurrent else p - 1
-    v = np.zeros((nb * n, 1), DTYPE)
-    ee = np.zeros((nb * e, 1), DTYPE)
-    for t in range(first, p):
-        node_attr, edge_attr = _graph_at(past_xy, t, pos_scale, disp_scale, topo)
-        v, ee, u = _encode(node_attr, edge_attr, no_ce, no_cv, enc, topo)
-        if recurrent:
-            hv, he, hu = _core(v, ee, u, hv, he, hu, no_ce, no_cv, core, topo)
-            if t == p - 1:
-                v, ee, u = _modify(v, ee, u, hv, he, hu, core)
-        else:
-            v, ee, u = _block(v, ee, u, no_ce, no_cv, core_fc, topo)
+    nb = past_xy.shape[0]
+    no_ce = np.zeros((nb * topo[1].shape[0], 0), DTYPE)  # no mode input
+    no_cv = np.zeros((nb * topo[0], 0), DTYPE)
+    v, ee, _, _, _, _, _ = _history(past_xy, no_ce, no_cv, enc, core, core_fc, recurrent, pos_scale, disp_scale,
+                                    topo)
     return _linear(ee, gauss_e), _linear(v, gauss_v)
 
 
