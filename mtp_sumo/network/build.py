@@ -162,8 +162,7 @@ def derive_unsignalised(net_file: Path, junction_id: str, cache_dir: Path | None
     crossings = [[x.getID() for x in e.getCrossingEdges()] for e in net.getEdges(withInternal=True)
                  if e.getFunction() == "crossing" and e.getFromNode() is not None
                  and e.getFromNode().getID() == junction_id]
-    arm_edges = sorted({e.getID(): e for e in [*node.getIncoming(), *node.getOutgoing()]
-                        if e.getFunction() in ("", "normal")}.items())
+    arm_edges = sorted({e.getID(): e for e in [*node.getIncoming(), *node.getOutgoing()] if _is_normal(e)}.items())
     already = (node.getType() in ("right_before_left", "priority") and all(_conn_passes(c) for c in connections)
                and all(e.getLaneNumber() == 1 for _, e in arm_edges) and not crossings)
     if already:

@@ -302,6 +302,34 @@ def _conflict_zone(ma: Movement, mb: Movement) -> ConflictZone | None:
                         float(sb[ib[-1]]), kind)
 
 
+#: an incoming and an outgoing road edge at most this far apart in direction form one two-way arm
+ARM_PAIR_TOLERANCE_RAD = math.radians(45)
+
+
+def pair_arms(incoming: list, outgoing: list, centre: np.ndarray) -> tuple[list[tuple[float, str, str]], list[str]]:
+    """Two-way arms from a junction's incoming and outgoing road edges: each incoming edge (by id) takes the
+    free outgoing edge closest in direction, if within :data:`ARM_PAIR_TOLERANCE_RAD`. An arm's direction is
+    measured from the centre to a point _ARM_PROBE_M back along the edge from the junction (robust to edges
+    that curve further away). Returns ``(mean direction rad, in id, out id)`` per arm, in the incoming
+    edges' id order, and the ids of the incoming edges left without a partner."""
+    in_angles = {e.getID(): _angle_of(_point_along(e.getShape()[::-1], _ARM_PROBE_M), centre) for e in incoming}
+    out_angles = {e.getID(): _angle_of(_point_along(e.getShape(), _ARM_PROBE_M), centre) for e in outgoing}
+    arms, unpaired, used_out = [], [], set()
+    for in_id, a_in in sorted(in_angles.items()):
+        free = [o for o in sorted(out_angles) if o not in used_out]
+        if not free:
+            unpaired.append(in_id)
+            continue
+        best = min(free, key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
+        if abs((out_angles[best] - a_in + math.pi) % (2 * math.pi) - math.pi) > ARM_PAIR_TOLERANCE_RAD:
+            unpaired.append(in_id)
+            continue
+        used_out.add(best)
+        mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
+        arms.append((mean, in_id, best))
+    return arms, unpaired
+
+
 @lru_cache(maxsize=16)
 def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection:
     import sumolib
@@ -317,24 +345,11 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
         raise GeometryError(
             f"junction {junction_id!r} has {len(incoming)} incoming and {len(outgoing)} outgoing roads; "
             "need four arms, each with an incoming and an outgoing edge")
-    # An arm's direction: from the centre to a point _ARM_PROBE_M back along the edge from the
-    # junction (robust to edges that curve further away).
-    in_angles = {e.getID(): _angle_of(_point_along(e.getShape()[::-1], _ARM_PROBE_M), centre)
-                 for e in incoming}
-    out_angles = {e.getID(): _angle_of(_point_along(e.getShape(), _ARM_PROBE_M), centre) for e in outgoing}
-    arms_raw = []
-    used_out: set[str] = set()
-    for in_id, a_in in sorted(in_angles.items()):
-        best = min((o for o in sorted(out_angles) if o not in used_out),
-                   key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
-        gap = abs((out_angles[best] - a_in + math.pi) % (2 * math.pi) - math.pi)
-        if gap > math.radians(45):
-            raise GeometryError(
-                f"junction {junction_id!r}: incoming edge {in_id} has no outgoing edge along the same arm; "
-                "need four arms, each with an incoming and an outgoing edge")
-        used_out.add(best)
-        mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
-        arms_raw.append((mean, in_id, best))
+    arms_raw, unpaired = pair_arms(incoming, outgoing, centre)
+    if unpaired:
+        raise GeometryError(
+            f"junction {junction_id!r}: incoming edge {unpaired[0]} has no outgoing edge along the same arm; "
+            "need four arms, each with an incoming and an outgoing edge")
     # Counterclockwise from due south (-pi/2) ...
     arms_raw.sort(key=lambda t: (t[0] + math.pi / 2) % (2 * math.pi))
     # ... starting with the arm closest to due south; within 1e-6 rad of a tie the one

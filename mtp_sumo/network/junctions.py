@@ -27,10 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from mtp_sumo.network.build import NetworkError
-from mtp_sumo.network.geometry import _ARM_PROBE_M, _angle_of, _is_road, _point_along
-
-#: an incoming and an outgoing road edge at most this far apart in direction form one two-way arm
-PAIR_TOLERANCE_RAD = math.radians(45)
+from mtp_sumo.network.geometry import _is_road, pair_arms
 #: junction types that are not intersections
 SKIPPED_TYPES = frozenset({"internal", "dead_end"})
 
@@ -66,21 +63,11 @@ class JunctionSummary:
 def _arms_of(node, centre: np.ndarray) -> tuple[list[ArmSummary], int]:
     incoming = [e for e in node.getIncoming() if _is_road(e)]
     outgoing = [e for e in node.getOutgoing() if _is_road(e)]
-    in_angles = {e.getID(): _angle_of(_point_along(e.getShape()[::-1], _ARM_PROBE_M), centre) for e in incoming}
-    out_angles = {e.getID(): _angle_of(_point_along(e.getShape(), _ARM_PROBE_M), centre) for e in outgoing}
     by_id = {e.getID(): e for e in incoming + outgoing}
-    arms, used_out = [], set()
-    for in_id, a_in in sorted(in_angles.items()):
-        free = [o for o in sorted(out_angles) if o not in used_out]
-        if not free:
-            continue
-        best = min(free, key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
-        if abs((out_angles[best] - a_in + math.pi) % (2 * math.pi) - math.pi) > PAIR_TOLERANCE_RAD:
-            continue
-        used_out.add(best)
-        mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
-        e_in, e_out = by_id[in_id], by_id[best]
-        arms.append(ArmSummary(math.degrees(mean), in_id, best, e_in.getLaneNumber(), e_out.getLaneNumber(),
+    arms = []
+    for mean, in_id, out_id in pair_arms(incoming, outgoing, centre)[0]:
+        e_in, e_out = by_id[in_id], by_id[out_id]
+        arms.append(ArmSummary(math.degrees(mean), in_id, out_id, e_in.getLaneNumber(), e_out.getLaneNumber(),
                                float(e_in.getLength()), float(min(lane.getSpeed() for lane in e_in.getLanes()))))
     one_way = len(incoming) + len(outgoing) - 2 * len(arms)
     arms.sort(key=lambda a: (math.radians(a.angle_deg) + math.pi / 2) % (2 * math.pi))  # from south, ccw
