@@ -141,6 +141,8 @@ def _cmd_network_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_network_info(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from mtp_sumo.network import resolve_intersection
 
     intersection = resolve_intersection(Path(args.net) if args.net else None, args.junction)
@@ -149,8 +151,12 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
     for arm in intersection.arms:
         print(f"  arm {arm.index} {arm.name:5s}  in {arm.in_edge}  out {arm.out_edge}")
     for (o, d), m in intersection.movements.items():
+        centre = np.asarray(intersection.centre)
+        start_m, end_m = (float(np.linalg.norm(m.position(s) - centre)) for s in (0.0, m.length_m))
+        ends = "; ".join(e for e in (m.approach_end, m.exit_end) if e)
         print(f"  movement {intersection.arms[o].name}->{intersection.arms[d].name} ({m.turn}): "
-              f"{m.length_m:.1f} m, junction {m.stop_line_s:.1f}-{m.exit_s:.1f} m")
+              f"{m.length_m:.1f} m over {len(m.edges)} edges, from {start_m:.0f} m before the centre to "
+              f"{end_m:.0f} m after it, junction {m.stop_line_s:.1f}-{m.exit_s:.1f} m" + (f" ({ends})" if ends else ""))
     print(f"  conflict zones: {len(intersection.conflicts) // 2} unordered pairs of movements")
     return 0
 

@@ -131,9 +131,10 @@ class TrafficLoop:
         self.drivers = None
         self.lap = _no_lap  #: a StageTimes.lap when profiling
 
-    def start(self, vehicles, regime: str, seed: int, parking: dict[str, tuple[str, float]] | None = None) -> None:
+    def start(self, vehicles, regime: str, seed: int,
+              parking: dict[str, tuple[str, float, int]] | None = None) -> None:
         """Reload SUMO with ``seed``, insert ``vehicles`` (each parked for good at ``parking[id]`` =
-        (edge, position), if given) and make their drivers."""
+        (edge, position, lane index), if given) and make their drivers."""
         session = self.session
         session.reset(seed)
         for vehicle in vehicles:

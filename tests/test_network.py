@@ -120,6 +120,35 @@ def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_ty
     return folder / "x.net.xml"
 
 
+def write_split_cross(folder: Path, near_m: float = 15.0, far_m: float = 115.0, tls_arm: str | None = None,
+                      bend_deg: float = 10.0) -> Path:
+    """A four-way junction "X" whose every arm is two edges, as on an OSM map: X - (near_m) - node "Ai"
+    where a side road joins (a real junction, priority; traffic lights on ``tls_arm``'s) - the rest of
+    the road, bent by ``bend_deg`` at Ai, to a dead end "A" ``far_m`` from X. Arms A, B, C, D at -90, 0,
+    90, 180 deg."""
+    folder.mkdir(parents=True, exist_ok=True)
+    nodes = ['<node id="X" x="0" y="0" type="priority"/>']
+    edges = []
+    for name, base in zip("ABCD", (-90, 0, 90, 180)):
+        a = math.radians(base)
+        mid = (near_m * math.cos(a), near_m * math.sin(a))
+        b = a + math.radians(bend_deg)
+        end = (mid[0] + (far_m - near_m) * math.cos(b), mid[1] + (far_m - near_m) * math.sin(b))
+        side = (mid[0] + 60 * math.cos(a + math.pi / 2), mid[1] + 60 * math.sin(a + math.pi / 2))
+        kind = "traffic_light" if name == tls_arm else "priority"
+        nodes += [f'<node id="{name}i" x="{mid[0]:.2f}" y="{mid[1]:.2f}" type="{kind}"/>',
+                  f'<node id="{name}" x="{end[0]:.2f}" y="{end[1]:.2f}" type="dead_end"/>',
+                  f'<node id="{name}s" x="{side[0]:.2f}" y="{side[1]:.2f}" type="dead_end"/>']
+        for u, v in ((name, f"{name}i"), (f"{name}i", "X"), (f"{name}s", f"{name}i")):
+            edges.append(f'<edge id="{u}2{v}" from="{u}" to="{v}" numLanes="1" speed="13.89"/>')
+            edges.append(f'<edge id="{v}2{u}" from="{v}" to="{u}" numLanes="1" speed="13.89"/>')
+    (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
+    (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    subprocess.run([sumo_binary("netconvert"), "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml",
+                    *NETCONVERT_FLAGS], cwd=folder, check=True, capture_output=True)
+    return folder / "x.net.xml"
+
+
 @pytest.fixture
 def example_net(tmp_path) -> Path:
     """A private copy of networks/examples/tls_two_lane.net.xml (its derived copy lands in tmp_path)."""
@@ -511,6 +540,80 @@ def test_target_speeds_above_the_lane_speed_limit_are_capped_and_recorded(tmp_pa
     assert "target speeds capped at the lanes' speed limit" in out.stdout
     speeds = pd.read_parquet(tmp_path / "out" / "trajectories.parquet")["speed_mps"]
     assert speeds.max() <= 8.33 * 1.01  # SUMO's own speed factor is 1 for the harness's vTypes
+
+
+def test_roads_split_into_short_edges_are_followed_up_and_downstream(tmp_path):
+    """Only 30 m of each arm touches the junction (less its and the next node's internal lengths); the path
+    follows the road through the node where a side road joins (the straightest continuation, not the side
+    road) to 115 m, both ways."""
+    inter = resolve_intersection(write_split_cross(tmp_path / "split", near_m=30.0), "X")
+    sn = inter.movement("south", "north")
+    assert sn.edges == ("A2Ai", "Ai2X", "X2Ci", "Ci2C")
+    assert sn.route_lanes == ("A2Ai_0", "Ai2X_0", "X2Ci_0", "Ci2C_0")
+    assert sn.approach_lane == "Ai2X_0" and sn.exit_lane == "X2Ci_0"
+    assert all(lane.startswith(":X_") for lane in sn.junction_lanes) and sn.junction_lanes
+    assert sn.exit_lanes[0] == "X2Ci_0" and sn.exit_lanes[-1] == "Ci2C_0"
+    assert any(lane.startswith(":Ai_") for lane in sn.lanes)  # the node passed upstream is on the path
+    assert sn.stop_line_s > 100.0 and sn.length_m - sn.exit_s > 100.0
+    assert np.linalg.norm(sn.position(0.0)) > 110.0
+    # a start 60 m out lies on the far edge, on the route that begins there; 12 m out on the approach edge
+    start = sn.s_at_distance_before_centre(60.0)
+    assert sn.departure(start)[:2] == (0, "A2Ai_0") and sn.departure(start)[3] == pytest.approx(start)
+    k, lane, pos, s = sn.departure(sn.s_at_distance_before_centre(12.0))
+    assert (k, lane) == (1, "Ai2X_0") and s == pytest.approx(sn.s_at_distance_before_centre(12.0))
+    assert pos == pytest.approx(s - sn.lane_offsets_m["Ai2X_0"])
+    # 30 m out is inside node Ai, where SUMO cannot insert a car: it departs at the end of the edge before
+    inside = sn.s_at_distance_before_centre(30.0)
+    k, lane, pos, s = sn.departure(inside)
+    after = sn.lanes[sn.lanes.index("A2Ai_0") + 1]
+    assert after.startswith(":Ai_") and (k, lane) == (0, "A2Ai_0") and s == pytest.approx(sn.lane_offsets_m[after])
+    assert inside - 15.0 < s < inside
+    # every movement is continuous and all twelve exist
+    net = sumolib.net.readNet(str(inter.net_file), withInternal=True)
+    assert len(inter.movements) == 12
+    for m in inter.movements.values():
+        assert np.all(np.diff(m.s) > 0)
+        for a, b in zip(m.lanes, m.lanes[1:]):
+            assert math.dist(net.getLane(a).getShape()[-1][:2], net.getLane(b).getShape()[0][:2]) < 0.5, (a, b)
+
+
+def test_a_road_that_ends_short_is_an_error_naming_the_length_and_the_reason(tmp_path):
+    """Traffic lights at the node 15 m up the south arm: the cars would stop there, so the path ends."""
+    inter = resolve_intersection(write_split_cross(tmp_path / "tls", tls_arm="A"), "X")
+    sn = inter.movement("south", "north")
+    assert sn.edges[0] == "Ai2X" and "traffic lights at junction Ai" in sn.approach_end
+    with pytest.raises(GeometryError, match=r"exceeds the approach length \(\d+\.\d m from the centre; "
+                                            r"traffic lights at junction Ai\)"):
+        sn.s_at_distance_before_centre(45.0)
+    # the north arm's road runs on to its dead end 115 m out, past its own side road
+    ns = inter.movement("north", "south")
+    assert ns.edges == ("C2Ci", "Ci2X", "X2Ai") and "traffic lights at junction Ai" in ns.exit_end
+
+
+def test_stock_scenario_runs_on_roads_split_into_short_edges(tmp_path, run_cli):
+    """The stock three-agent Hard scenario (starts 30-60 m out, beyond the 15 m arm edges): no trial
+    errors, and each car's recorded position lies on its movement's path through the upstream node."""
+    import pandas as pd
+
+    net_file = write_split_cross(tmp_path / "split")
+    text = (REPO / "scenarios" / "three_agent_hard.yaml").read_text()
+    text = text.replace("net_file: null", f"net_file: {net_file}").replace("junction: C", "junction: X")
+    scenario_file = tmp_path / "split.yaml"
+    scenario_file.write_text(text)
+    for controller in ("autopilot", "mtpnav"):
+        out = run_cli("run", str(scenario_file), "--trials", "2", "--controller", controller, "--quiet",
+                      "--out", str(tmp_path / controller))
+        assert out.returncode == 0, out.stderr
+        results = pd.read_csv(tmp_path / controller / "results.csv")
+        assert len(results) == 2 and results["error"].isna().all(), results["error"].tolist()
+    inter = resolve_intersection(net_file, "X")
+    traj = pd.read_parquet(tmp_path / "autopilot" / "trajectories.parquet")
+    ego = traj[(traj["trial"] == 0) & (traj["vehicle_id"] == "ego")]
+    path = inter.movement("south", "north")
+    xy = ego[["x_m", "y_m"]].to_numpy()
+    off_path = np.linalg.norm(path.position(path.project(xy)) - xy, axis=1)
+    assert len(xy) > 20 and off_path.max() < 0.3
+    assert np.linalg.norm(xy[0]) > 40.0  # it started beyond the 15 m edge
 
 
 def test_sumo_home_prefix_names_a_net_that_ships_with_sumo(monkeypatch, tmp_path):

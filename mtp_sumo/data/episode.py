@@ -124,11 +124,12 @@ class EpisodeRunner:
         self.regime = config.drivers.regime.value
         session.use_profiles(config.all_profiles())
         self._end_s: dict[tuple[int, int], float] = {}
-        self._park: dict[tuple[int, int], tuple[str, float]] = {}
+        self._park: dict[tuple[int, int], tuple[str, float, int]] = {}
         for key, movement in self.intersection.movements.items():
             self._end_s[key] = movement.s_at_distance_after_centre(config.end_distance_m)
             exit_length = movement.length_m - movement.lane_offsets_m[movement.lanes[-1]]
-            self._park[key] = (movement.edges[1], max(0.0, exit_length - PARKING_MARGIN_M))
+            self._park[key] = (movement.edges[-1], max(0.0, exit_length - PARKING_MARGIN_M),
+                               int(movement.lanes[-1].rsplit("_", 1)[1]))
 
     def close(self) -> None:
         self.session.close()

@@ -17,6 +17,17 @@ straight movements the kerb lane (index 0), as SUMO's connections allow.
 All lengths are metres, angles radians (counterclockwise from +x) unless named
 ``*_deg``. A movement's path is the approach lane, the internal lane(s) and the
 exit lane joined into one polyline parameterised by arc length ``s``.
+
+Real maps split a road into many short edges (every OSM node where a side road joins, or where a
+tag changes, ends an edge). A movement's path therefore follows its road upstream of the approach
+edge and downstream of the exit edge, over as many edges as it takes to reach
+:data:`APPROACH_REACH_M` before the stop line and :data:`EXIT_REACH_M` after the junction
+(:func:`follow_road`): at each node it takes the road edge that continues straightest (within 45
+degrees; never a U-turn), and it stops at a dead end, at a node with traffic lights (they would stop
+the cars), or where no road continues. ``s = 0`` is then the start of the first followed edge, the
+route (``Movement.edges``) is the whole chain of edges, and a start distance beyond the chain is an
+error that names the length reached and why the road ends there. On the bundled cross and on nets
+whose arm edges are long enough, nothing is followed and the paths are the single edges'.
 """
 
 from __future__ import annotations
@@ -35,6 +46,13 @@ ARM_NAMES: tuple[str, ...] = ("south", "east", "north", "west")
 CONFLICT_DISTANCE_M = 2.6
 #: Sampling step (m) used to find conflict zones.
 _SAMPLE_M = 0.25
+#: A movement's path follows its road upstream until it starts at least this far before the stop line (m)...
+APPROACH_REACH_M = 120.0
+#: ... and downstream until it ends at least this far after the junction's exit (m), where it can.
+EXIT_REACH_M = 80.0
+#: At a node the road continues along the edge that turns least, if by less than this.
+ROAD_CONTINUES_RAD = math.radians(45)
+_TLS_TYPES = ("traffic_light", "traffic_light_unregulated", "traffic_light_right_on_red")
 
 
 class GeometryError(UserError, ValueError):
@@ -63,8 +81,13 @@ class Movement:
     origin: int
     destination: int
     turn: str  #: "right", "straight" or "left"
-    edges: tuple[str, str]  #: route: approach edge, exit edge
-    lanes: tuple[str, ...]  #: approach lane, internal lane(s), exit lane
+    #: route: the normal edges in driving order, the approach edge and the exit edge among them
+    #: (more than two where the road was followed up- or downstream, see the module docstring)
+    edges: tuple[str, ...]
+    #: every lane of the path in driving order: the followed lanes upstream, the approach lane, the
+    #: junction's internal lane(s), the exit lane, the followed lanes downstream (with the internal
+    #: lanes of the nodes passed on the way)
+    lanes: tuple[str, ...]
     lane_offsets_m: dict[str, float]  #: arc length at which each lane starts
     xy: np.ndarray  #: (P, 2) polyline vertices
     s: np.ndarray  #: (P,) arc length of each vertex, s[0] = 0
@@ -72,8 +95,57 @@ class Movement:
     exit_s: float  #: arc length where the exit lane begins
     centre_s: float  #: arc length of the point nearest the junction centre
     centre: tuple[float, float] = field(repr=False, default=(0.0, 0.0))
-    #: the lower of the approach and exit lanes' speed limits (m/s); a driver's target speed is capped at it
+    #: the lowest speed limit of the route's lanes (m/s); a driver's target speed is capped at it
     speed_limit_mps: float = math.inf
+    #: the lane that enters the junction and the lane that leaves it (default: the first and the last)
+    approach_lane: str = ""
+    exit_lane: str = ""
+    #: the normal lane used on each edge of ``edges``
+    route_lanes: tuple[str, ...] = ()
+    #: why the path begins / ends where it does, e.g. "a dead end at junction N" (for error messages)
+    approach_end: str = ""
+    exit_end: str = ""
+
+    def __post_init__(self):
+        if not self.approach_lane:
+            object.__setattr__(self, "approach_lane", self.lanes[0])
+        if not self.exit_lane:
+            object.__setattr__(self, "exit_lane", self.lanes[-1])
+        if not self.route_lanes:
+            object.__setattr__(self, "route_lanes", (self.lanes[0], self.lanes[-1]))
+
+    @property
+    def junction_lanes(self) -> tuple[str, ...]:
+        """The internal lanes through the junction itself (between the approach and the exit lane)."""
+        i, j = self.lanes.index(self.approach_lane), self.lanes.index(self.exit_lane)
+        return self.lanes[i + 1:j]
+
+    @property
+    def exit_lanes(self) -> tuple[str, ...]:
+        """The exit lane and every lane after it."""
+        return self.lanes[self.lanes.index(self.exit_lane):]
+
+    def departure(self, s_m: float) -> tuple[int, str, float, float]:
+        """Where a car whose front bumper is to be at arc length ``s_m`` on the approach departs: the index
+        in ``edges`` of its edge, that edge's lane, the position along that lane (m) and the arc length
+        that position is. SUMO inserts cars on normal lanes only: a point inside a node passed upstream
+        becomes the end of the lane before it (at most that node's internal length back)."""
+        k = 0
+        for i, lane in enumerate(self.route_lanes):
+            if self.lane_offsets_m[lane] <= s_m + 1e-9:
+                k = i
+            if lane == self.approach_lane:
+                break
+        lane = self.route_lanes[k]
+        start = self.lane_offsets_m[lane]
+        after = self.lanes[self.lanes.index(lane) + 1] if lane != self.lanes[-1] else None
+        end = self.lane_offsets_m[after] if after is not None else self.length_m
+        pos = min(max(s_m - start, 0.0), end - start)
+        return k, lane, pos, start + pos
+
+    def lane_position(self, lane_id: str, s_m: float) -> float:
+        """Arc length ``s_m`` of the path as a position along one of its lanes (m)."""
+        return s_m - self.lane_offsets_m[lane_id]
 
     @property
     def key(self) -> tuple[int, int]:
@@ -114,8 +186,10 @@ class Movement:
         ss = np.linspace(0.0, self.centre_s, 2000)
         d = np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
         if distance_m > d[0]:
+            end = f"; {self.approach_end}" if self.approach_end else ""
             raise GeometryError(
-                f"start distance {distance_m:.1f} m exceeds the approach length ({d[0]:.1f} m from the centre)")
+                f"start distance {distance_m:.1f} m exceeds the approach length ({d[0]:.1f} m from the centre"
+                f"{end})")
         return float(np.interp(-distance_m, -d, ss))  # d decreases along ss
 
     def s_at_distance_after_centre(self, distance_m: float) -> float:
@@ -123,8 +197,9 @@ class Movement:
         ss = np.linspace(self.centre_s, self.length_m, 2000)
         d = np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
         if distance_m > d[-1]:
+            end = f"; {self.exit_end}" if self.exit_end else ""
             raise GeometryError(
-                f"distance {distance_m:.1f} m exceeds the exit arm ({d[-1]:.1f} m from the centre)")
+                f"distance {distance_m:.1f} m exceeds the exit arm ({d[-1]:.1f} m from the centre{end})")
         return float(np.interp(distance_m, d, ss))
 
 
@@ -302,6 +377,101 @@ def _conflict_zone(ma: Movement, mb: Movement) -> ConflictZone | None:
                         float(sb[ib[-1]]), kind)
 
 
+def _direction(shape: list, at_end: bool) -> float:
+    """Heading (rad) of a polyline's last segment (or first)."""
+    a, b = (shape[-2], shape[-1]) if at_end else (shape[0], shape[1])
+    return math.atan2(b[1] - a[1], b[0] - a[0])
+
+
+def _turn_between(before, after) -> float:
+    """How much the road turns (rad, absolute) from edge ``before`` into edge ``after``."""
+    d = _direction(after.getShape(), False) - _direction(before.getShape(), True)
+    return abs((d + math.pi) % (2 * math.pi) - math.pi)
+
+
+def next_road_edge(edge, upstream: bool) -> tuple[object | None, str]:
+    """The road edge that continues ``edge`` through its start node (``upstream``) or its end node: the
+    road edge connected to it that turns least, within :data:`ROAD_CONTINUES_RAD` (never its reverse).
+    Returns ``(edge, "")`` or ``(None, why the road ends there)``."""
+    node = edge.getFromNode() if upstream else edge.getToNode()
+    if node.getType() in _TLS_TYPES:
+        return None, f"traffic lights at junction {node.getID()}"
+    links = edge.getIncoming() if upstream else edge.getOutgoing()
+    candidates = []
+    for other, conns in links.items():
+        reverse = (other.getFromNode().getID() == edge.getToNode().getID()
+                   and other.getToNode().getID() == edge.getFromNode().getID())
+        if not _is_road(other) or reverse:
+            continue  # not a road, or the same road the other way (a U-turn)
+        if all(c.getDirection() in ("t", "T") for c in conns):
+            continue
+        turn = _turn_between(other, edge) if upstream else _turn_between(edge, other)
+        if turn < ROAD_CONTINUES_RAD:
+            candidates.append((turn, other.getID(), other))
+    if not candidates:
+        kind = "a dead end" if not any(_is_road(o) for o in links) else "no road continuing straight"
+        return None, f"{kind} at junction {node.getID()}"
+    return min(candidates, key=lambda c: c[:2])[2], ""
+
+
+def follow_road(edge, upstream: bool, reach_m: float, length_m: float | None = None,
+                stop_node: str | None = None) -> tuple[list, float, str]:
+    """The edges that continue ``edge`` upstream (nearest first) or downstream until the road covers
+    ``reach_m`` (``length_m``: what ``edge`` itself counts, default its length; nodes' internal lengths
+    are not counted). Stops where :func:`next_road_edge` does, on coming back to an edge already taken
+    or to ``stop_node`` (the junction itself). Returns ``(edges, length covered, why it stopped)``, the
+    reason empty if the reach was met."""
+    covered = float(edge.getLength()) if length_m is None else float(length_m)
+    chain: list = []
+    seen = {edge.getID()}
+    current = edge
+    while covered < reach_m:
+        nxt, why = next_road_edge(current, upstream)
+        if nxt is None:
+            return chain, covered, why
+        node = nxt.getToNode() if upstream else nxt.getFromNode()
+        if nxt.getID() in seen or (stop_node is not None and (nxt.getFromNode() if upstream else
+                                                              nxt.getToNode()).getID() == stop_node):
+            return chain, covered, f"the road comes back to junction {stop_node or node.getID()}"
+        seen.add(nxt.getID())
+        chain.append(nxt)
+        covered += float(nxt.getLength())
+        current = nxt
+    return chain, covered, ""
+
+
+def _followed_lanes(net, lane, edges: list, upstream: bool) -> tuple[list[str], list[str], list[str], str]:
+    """Map a chain of followed edges (:func:`follow_road`) onto lanes from ``lane`` (a sumolib lane): per
+    edge the lane connected to the previous one (the lowest index), with the internal lanes of the node
+    between. Returns ``(lanes in driving order, excluding lane; the normal lanes among them; why the
+    chain was cut short, or "")``: it stops early where no lane of the next edge connects."""
+    path: list[str] = []
+    normal: list[str] = []
+    current = lane
+    for edge in edges:
+        if upstream:
+            conns = [c for c in edge.getOutgoing().get(current.getEdge(), [])
+                     if c.getToLane().getID() == current.getID() and c.getFromLane().allows("passenger")]
+        else:
+            conns = [c for c in current.getEdge().getOutgoing().get(edge, [])
+                     if c.getFromLane().getID() == current.getID() and c.getToLane().allows("passenger")]
+        if not conns:
+            return path, normal, f"no lane of edge {edge.getID()} connects to lane {current.getID()}"
+        if upstream:
+            conn = min(conns, key=lambda c: c.getFromLane().getIndex())
+            piece = _lane_chain(net, conn)[:-1]  # its lane and the node's internal lanes
+            path = piece + path
+            normal.insert(0, piece[0])
+            current = conn.getFromLane()
+        else:
+            conn = min(conns, key=lambda c: c.getToLane().getIndex())
+            piece = _lane_chain(net, conn)[1:]
+            path = path + piece
+            normal.append(piece[-1])
+            current = conn.getToLane()
+    return path, normal, ""
+
+
 #: an incoming and an outgoing road edge at most this far apart in direction form one two-way arm
 ARM_PAIR_TOLERANCE_RAD = math.radians(45)
 
@@ -328,6 +498,15 @@ def pair_arms(incoming: list, outgoing: list, centre: np.ndarray) -> tuple[list[
         mean = math.atan2(math.sin(a_in) + math.sin(out_angles[best]), math.cos(a_in) + math.cos(out_angles[best]))
         arms.append((mean, in_id, best))
     return arms, unpaired
+
+
+def _end_note(direction: str, followed: list, why: str) -> str:
+    """E.g. "followed 2 more edges upstream to a dead end at junction N" (empty if nothing to say)."""
+    if not why:
+        return ""
+    more = f"followed {len(followed)} more edge{'s' if len(followed) != 1 else ''} {direction} to " if followed \
+        else ""
+    return more + why
 
 
 @lru_cache(maxsize=16)
@@ -376,16 +555,37 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
                 raise GeometryError(
                     f"junction {junction_id!r} has no internal lanes (net built with no-internal-links?); "
                     "SUMO detects junction collisions only on internal lanes")
+            core = lanes
+            # real maps split roads into short edges: follow the road up- and downstream
+            first, last = net.getLane(lanes[0]), net.getLane(lanes[-1])
+            up_edges, _, approach_end = follow_road(first.getEdge(), True, APPROACH_REACH_M,
+                                                    length_m=first.getLength(), stop_node=junction_id)
+            up_lanes, up_normal, cut = _followed_lanes(net, first, up_edges, upstream=True)
+            approach_end = cut or approach_end
+            down_edges, _, exit_end = follow_road(last.getEdge(), False, EXIT_REACH_M,
+                                                  length_m=last.getLength(), stop_node=junction_id)
+            down_lanes, down_normal, cut = _followed_lanes(net, last, down_edges, upstream=False)
+            exit_end = cut or exit_end
+            lanes = [*up_lanes, *core, *down_lanes]
+            route_lanes = [*up_normal, core[0], core[-1], *down_normal]
+            edges = tuple(lane.rsplit("_", 1)[0] for lane in route_lanes)
+            if len(set(lanes)) != len(lanes):
+                raise GeometryError(f"junction {junction_id!r}: the road followed from arm {o.name} to arm "
+                                    f"{d.name} passes the same lane twice")
             xy, s, offsets = _build_path(net, lanes)
             ss = np.linspace(0, s[-1], 4000)
             pts = np.stack([np.interp(ss, s, xy[:, 0]), np.interp(ss, s, xy[:, 1])], axis=1)
-            centre_s = float(ss[np.argmin(np.linalg.norm(pts - centre, axis=1))])
+            near = (ss >= offsets[core[0]]) & (ss <= offsets[core[-1]] + net.getLane(core[-1]).getLength())
+            centre_s = float(ss[near][np.argmin(np.linalg.norm(pts[near] - centre, axis=1))])
             movements[(o.index, d.index)] = Movement(
-                origin=o.index, destination=d.index, turn=turn, edges=(o.in_edge, d.out_edge),
+                origin=o.index, destination=d.index, turn=turn, edges=edges,
                 lanes=tuple(lanes), lane_offsets_m=offsets, xy=xy, s=s,
-                stop_line_s=float(offsets[lanes[1]]), exit_s=float(offsets[lanes[-1]]), centre_s=centre_s,
+                stop_line_s=float(offsets[core[1]]), exit_s=float(offsets[core[-1]]), centre_s=centre_s,
                 centre=(float(centre[0]), float(centre[1])),
-                speed_limit_mps=float(min(net.getLane(lanes[0]).getSpeed(), net.getLane(lanes[-1]).getSpeed())))
+                speed_limit_mps=float(min(net.getLane(lane).getSpeed() for lane in route_lanes)),
+                approach_lane=core[0], exit_lane=core[-1], route_lanes=tuple(route_lanes),
+                approach_end=_end_note("upstream", up_edges, approach_end),
+                exit_end=_end_note("downstream", down_edges, exit_end))
     conflicts = {}
     for ka, ma in movements.items():
         for kb, mb in movements.items():

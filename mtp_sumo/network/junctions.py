@@ -8,9 +8,10 @@ SUMO:
 * its road arms, found as :mod:`mtp_sumo.network.geometry` finds them: roads only (normal edges that
   allow ``passenger``; footpaths, crossings and walking areas are ignored), an incoming and an
   outgoing edge within 45 degrees of each other form a two-way arm, any other road edge is one-way;
-* per two-way arm, counterclockwise from the one closest to due south: lanes in / out, the length of
-  the incoming edge (the approach the harness uses today: only the edge that touches the junction
-  counts) and the lowest lane speed limit on it;
+* per two-way arm, counterclockwise from the one closest to due south: lanes in / out, the approach
+  length (the incoming edge and the road followed upstream of it, as the geometry follows it, up to
+  :data:`~mtp_sumo.network.geometry.APPROACH_REACH_M`: a value that reaches it means "long enough")
+  and the lowest lane speed limit on the incoming edge;
 * why a scenario cannot use it, or nothing: today the harness needs four two-way arms.
 
 The structural check is the same as the geometry's; a junction listed as usable may still fail the
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mtp_sumo.network.build import NetworkError
-from mtp_sumo.network.geometry import _is_road, pair_arms
+from mtp_sumo.network.geometry import APPROACH_REACH_M, _is_road, follow_road, pair_arms
 #: junction types that are not intersections
 SKIPPED_TYPES = frozenset({"internal", "dead_end"})
 
@@ -39,7 +40,7 @@ class ArmSummary:
     out_edge: str
     lanes_in: int
     lanes_out: int
-    approach_m: float  #: length of the incoming edge
+    approach_m: float  #: length of the incoming edge and the road followed upstream of it (m)
     speed_limit_mps: float  #: lowest lane speed limit of the incoming edge
 
 
@@ -67,8 +68,9 @@ def _arms_of(node, centre: np.ndarray) -> tuple[list[ArmSummary], int]:
     arms = []
     for mean, in_id, out_id in pair_arms(incoming, outgoing, centre)[0]:
         e_in, e_out = by_id[in_id], by_id[out_id]
+        approach_m = follow_road(e_in, True, APPROACH_REACH_M, stop_node=node.getID())[1]
         arms.append(ArmSummary(math.degrees(mean), in_id, out_id, e_in.getLaneNumber(), e_out.getLaneNumber(),
-                               float(e_in.getLength()), float(min(lane.getSpeed() for lane in e_in.getLanes()))))
+                               approach_m, float(min(lane.getSpeed() for lane in e_in.getLanes()))))
     one_way = len(incoming) + len(outgoing) - 2 * len(arms)
     arms.sort(key=lambda a: (math.radians(a.angle_deg) + math.pi / 2) % (2 * math.pi))  # from south, ccw
     return arms, one_way

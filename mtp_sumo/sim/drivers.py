@@ -305,9 +305,9 @@ class DecentralizedDrivers(_YieldingLayer):
         self.by_origin: dict[int, list[tuple[int, int]]] = {}
         for key in intersection.movements:
             self.by_origin.setdefault(key[0], []).append(key)
-        self.exit_lanes = {m.lanes[-1] for m in intersection.movements.values()}
+        self.exit_lanes = {lane for m in intersection.movements.values() for lane in m.exit_lanes}
         self.internal_lane_movement = {lane: key for key, m in intersection.movements.items()
-                                       for lane in m.lanes[1:-1]}
+                                       for lane in m.junction_lanes}
 
     # ------------------------------------------------------------------ memory
     def _near_line_m(self, vehicle_id: str) -> float:

@@ -73,6 +73,12 @@ def _vtype_xml(profiles: Mapping[str, "DriverProfile"]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _route_id(movement: tuple[int, int], first_edge: int = 0) -> str:
+    """The route of a movement from its ``first_edge``-th edge on (0: the whole route)."""
+    base = f"r_{movement[0]}_{movement[1]}"
+    return base if first_edge == 0 else f"{base}_from{first_edge}"
+
+
 @dataclass(frozen=True)
 class SumoCollision:
     collider: str
@@ -157,7 +163,10 @@ class SumoSession:
                 self.sumo.start([sumo_binary("sumo"), *args])
             self._running = True
             for (o, d), movement in self.intersection.movements.items():
-                self.sumo.route.add(f"r_{o}_{d}", list(movement.edges))
+                # one route per edge a car may depart from (more than one where the road was followed upstream)
+                first_exit = movement.route_lanes.index(movement.exit_lane)
+                for k in range(first_exit):
+                    self.sumo.route.add(_route_id(movement.key, k), list(movement.edges[k:]))
             self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
         except self._errors() as exc:
             self._running = False
@@ -236,14 +245,17 @@ class SumoSession:
         v.setTau(vtype, p.headway_s)
         v.setMinGap(vtype, p.min_gap_m)
         v.setImperfection(vtype, p.imperfection)
-        lane_index = self._approach_lane(spec.movement)[1]
+        movement = self.intersection.movements[spec.movement]
+        k, lane, pos_m, start_s = movement.departure(spec.start_s)
         depart = "now" if spec.depart_time_s <= self.time_s + 1e-9 else f"{spec.depart_time_s:.3f}"
+        # the departure position is written with 3 decimals: on a one-edge approach it is the spec's start_s
+        # exactly as before; upstream it may move back to the end of the edge before a node
         self.sumo.vehicle.add(
-            spec.vehicle_id, f"r_{spec.movement[0]}_{spec.movement[1]}", typeID=vtype, depart=depart,
-            departLane=str(lane_index), departPos=f"{spec.start_s:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
+            spec.vehicle_id, _route_id(spec.movement, k), typeID=vtype, depart=depart,
+            departLane=lane.rsplit("_", 1)[1], departPos=f"{pos_m:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
-        self._fixed[spec.vehicle_id] = (spec.start_s, 0.5 * CAR_LENGTH_M, spec.movement)
+        self._fixed[spec.vehicle_id] = (start_s, 0.5 * CAR_LENGTH_M, spec.movement)
         self._controlled_by[spec.vehicle_id] = "driver"
 
     def step(self) -> None:
@@ -301,13 +313,15 @@ class SumoSession:
         if old.stop_s != constraint.stop_s:
             spec = self._specs[vehicle_id]
             edge, lane = self._approach_lane(spec.movement)
+            movement = self.intersection.movements[spec.movement]
             if old.stop_s is not None:
-                self.sumo.vehicle.setStop(vehicle_id, edge, pos=old.stop_s, laneIndex=lane,
-                                          duration=0)
+                self.sumo.vehicle.setStop(vehicle_id, edge, pos=movement.lane_position(movement.approach_lane,
+                                                                                       old.stop_s),
+                                          laneIndex=lane, duration=0)
             if constraint.stop_s is not None:
                 try:
-                    self.sumo.vehicle.setStop(vehicle_id, edge, pos=constraint.stop_s, laneIndex=lane,
-                                              duration=1e6)
+                    self.sumo.vehicle.setStop(vehicle_id, edge, laneIndex=lane, duration=1e6,
+                                              pos=movement.lane_position(movement.approach_lane, constraint.stop_s))
                 except self.errors:
                     constraint = dataclasses.replace(constraint, stop_s=None)
         if old.max_speed_mps != constraint.max_speed_mps:
@@ -319,7 +333,7 @@ class SumoSession:
         self._constraint[vehicle_id] = constraint
 
     def _approach_lane(self, movement: tuple[int, int]) -> tuple[str, int]:
-        lane = self.intersection.movements[movement].lanes[0]
+        lane = self.intersection.movements[movement].approach_lane
         edge, index = lane.rsplit("_", 1)
         return edge, int(index)
 
