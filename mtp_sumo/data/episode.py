@@ -16,9 +16,15 @@ while a slow agent is still crossing. As a fallback, so that no agent ever leave
 (SUMO removes a vehicle at the end of its route, which would leave a hole in the recording),
 every agent has a stop placed 1 m before the end of its exit lane, where it would brake and wait.
 
+Speed limits: an agent's grid target speed above the lowest lane speed limit on its path is capped at
+that limit (SUMO refuses a departure faster than the lane); the episode's record (``target_speed_mps``)
+holds the capped value. The bundled cross's 50 km/h is above every shipped grid speed.
+
 Recording: one sample per agent per step, the state after each SUMO step (the first at
-``t = step_s``), positions the footprint centre (m), heading counterclockwise from +x (rad),
-speed (m/s). Label: the winding number of every unordered pair over the whole recorded
+``t = step_s``), positions the footprint centre (m) in the intersection frame (the junction centre at
+the origin, arm 0 along -y: :meth:`~mtp_sumo.network.geometry.Intersection.to_frame`; on the bundled
+cross that is the net's own coordinates, on a user's net it is what the models are trained and asked
+in), heading counterclockwise from the frame's +x (rad), speed (m/s). Label: the winding number of every unordered pair over the whole recorded
 episode (:func:`mtp_sumo.topology.pairwise_winding_numbers`, clockwise positive) and the mode
 ``(S, D, W)`` (:func:`mtp_sumo.topology.episode_mode`).
 
@@ -33,6 +39,7 @@ reaction 1 s, which the session maps to SUMO's ``tau`` = 1 s, the bundled vType'
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,7 +50,7 @@ from mtp_sumo.network import Intersection
 from mtp_sumo.rollout import TrafficLoop
 from mtp_sumo.sim.session import SnapshotSession, SumoError, SumoSession  # noqa: F401 (SnapshotSession: re-exported)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
-from mtp_sumo.trial import DriverParams, VehicleSpec, draw_params
+from mtp_sumo.trial import DriverParams, VehicleSpec, cap_at_speed_limit, draw_params
 
 #: neutral values of the parameters the coordinated drivers do not use
 NEUTRAL_GAP_ACCEPTANCE_S = 0.0
@@ -104,9 +111,12 @@ def draw_drivers(config: DatasetConfig, spec: EpisodeSpec) -> list[DriverParams]
 
 
 def vehicle_specs(spec: EpisodeSpec, intersection: Intersection, config: DatasetConfig) -> list[VehicleSpec]:
+    """The episode's agents; a grid target speed above the lane speed limit on an agent's path is capped
+    at the limit (:func:`mtp_sumo.trial.cap_at_speed_limit`; on the bundled cross, 50 km/h, it never is)."""
     out = []
     for i, params in enumerate(draw_drivers(config, spec)):
         movement = intersection.movements[(spec.origins[i], spec.destinations[i])]
+        params = cap_at_speed_limit(params, movement.speed_limit_mps)
         out.append(VehicleSpec(
             vehicle_id=agent_id(i), is_ego=False, movement=movement.key, params=params,
             start_s=movement.s_at_distance_before_centre(spec.start_distances_m[i]),
@@ -139,6 +149,9 @@ class EpisodeRunner:
         step_s = config.step_s
         n = spec.n_agents
         vehicles = vehicle_specs(spec, self.intersection, config)
+        speeds = tuple(v.params.target_speed_mps for v in vehicles)
+        if speeds != spec.target_speeds_mps:  # capped at a lane speed limit: the record says what was driven
+            spec = dataclasses.replace(spec, target_speeds_mps=speeds)
         ids = [v.vehicle_id for v in vehicles]
         end_s = [self._end_s[v.movement] for v in vehicles]
         # past this arc length (front bumper) an agent is inside or beyond the junction: the drivers
@@ -183,6 +196,9 @@ class EpisodeRunner:
                 return EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
             if done:
                 traj = np.asarray(samples, dtype=float).reshape(len(samples), n, 4).transpose(1, 0, 2)
+                if not self.intersection.frame_is_identity:  # a user's net: record in the intersection frame
+                    traj = traj.copy()
+                    traj[..., :2], traj[..., 2] = self.intersection.to_frame(traj[..., :2], traj[..., 2])
                 return self._label(spec, traj, np.asarray(times))
             if all_free:
                 continue

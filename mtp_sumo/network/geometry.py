@@ -241,6 +241,46 @@ class Intersection:
     def conflict(self, a: tuple[int, int], b: tuple[int, int]) -> ConflictZone | None:
         return self.conflicts.get((a, b))
 
+    # ------------------------------------------------------------ the intersection frame
+    @property
+    def frame_rotation_rad(self) -> float:
+        """The turn (rad, counterclockwise) from the net's axes to the intersection frame, in which arm 0
+        (south) points exactly along -y: 0 on the bundled cross (and below 1e-9 rad counts as 0)."""
+        rot = (-math.pi / 2 - self.arms[0].angle_rad + math.pi) % (2 * math.pi) - math.pi
+        return 0.0 if abs(rot) < 1e-9 else rot
+
+    @property
+    def frame_is_identity(self) -> bool:
+        """The net's coordinates already are the intersection frame (the bundled cross)."""
+        return self.centre == (0.0, 0.0) and self.frame_rotation_rad == 0.0
+
+    def to_frame(self, xy: np.ndarray, heading_rad: np.ndarray | None = None):
+        """Net coordinates (..., 2) -> the intersection frame: the junction centre at the origin, arm 0
+        along -y (what the models see; datasets are recorded in it). With ``heading_rad`` (...) returns
+        ``(xy, heading)``. The identity, returning its inputs unchanged, where the net already is that
+        frame."""
+        xy = np.asarray(xy, dtype=float)
+        if self.frame_is_identity:
+            return xy if heading_rad is None else (xy, np.asarray(heading_rad, dtype=float))
+        rot = self.frame_rotation_rad
+        c, s = math.cos(rot), math.sin(rot)
+        d = xy - np.asarray(self.centre)
+        out = np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], axis=-1)
+        if heading_rad is None:
+            return out
+        h = (np.asarray(heading_rad, dtype=float) + rot + math.pi) % (2 * math.pi) - math.pi
+        return out, h
+
+    def from_frame(self, xy: np.ndarray) -> np.ndarray:
+        """The intersection frame (..., 2) -> net coordinates (the inverse of :meth:`to_frame`)."""
+        xy = np.asarray(xy, dtype=float)
+        if self.frame_is_identity:
+            return xy
+        rot = self.frame_rotation_rad
+        c, s = math.cos(rot), math.sin(rot)
+        out = np.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+        return out + np.asarray(self.centre)
+
     def arm_of_edge(self, edge_id: str) -> int | None:
         for arm in self.arms:
             if edge_id in (arm.in_edge, arm.out_edge):

@@ -13,6 +13,8 @@ profile along the ego's path for the tracker.
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Protocol, Sequence
 
 import numpy as np
@@ -148,7 +150,7 @@ class MTPnav(Planner):
 
     def compute_trajectory(self, obs: Observation) -> PlannedTrajectory:
         history, origins, _ids = self._scene(obs)
-        pred = self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
+        pred = self._predict(obs, history, origins)
         mode_keys = ([mode_to_key(m) for m in pred.modes] if pred.modes is not None
                      else [f"future{k}" for k in range(len(pred.probabilities))])
         probabilities = np.asarray(pred.probabilities, dtype=float)
@@ -192,6 +194,18 @@ class MTPnav(Planner):
         times = obs.step_s * np.arange(1, len(speeds) + 1)
         heading = headings_from_positions(plan_xy[None], history[0, -1, 2])[0]
         return PlannedTrajectory(times_s=times, s_m=s_front, speed_mps=speeds, xy_m=plan_xy, heading_rad=heading)
+
+    def _predict(self, obs: Observation, history: np.ndarray, origins: list[int]):
+        """The predictor's answer for the scene, asked in the intersection frame (the junction centre at
+        the origin, arm 0 along -y: the frame the models were trained in, whatever the net's coordinates)
+        and turned back into net coordinates."""
+        inter = obs.intersection
+        if inter.frame_is_identity:
+            return self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
+        local = history.copy()
+        local[..., :2], local[..., 2] = inter.to_frame(history[..., :2], history[..., 2])
+        pred = self.predictor.predict(local, origins, ego_destination=obs.ego_movement.destination)
+        return dataclasses.replace(pred, trajectories=inter.from_frame(pred.trajectories))
 
     def _non_yielding(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
                       ) -> tuple[np.ndarray, np.ndarray]:
