@@ -7,6 +7,7 @@ so that the derived copies' cache (``.mtp_sumo_cache/`` beside the net) stays ou
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import subprocess
@@ -121,17 +122,18 @@ def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_ty
 
 
 def write_split_cross(folder: Path, near_m: float = 15.0, far_m: float = 115.0, tls_arm: str | None = None,
-                      bend_deg: float = 10.0) -> Path:
+                      bend_deg: float = 10.0, centre=(0.0, 0.0), rotation_deg: float = 0.0,
+                      speed_mps: float = 13.89) -> Path:
     """A four-way junction "X" whose every arm is two edges, as on an OSM map: X - (near_m) - node "Ai"
     where a side road joins (a real junction, priority; traffic lights on ``tls_arm``'s) - the rest of
     the road, bent by ``bend_deg`` at Ai, to a dead end "A" ``far_m`` from X. Arms A, B, C, D at -90, 0,
-    90, 180 deg."""
+    90, 180 deg (+ rotation) around ``centre``."""
     folder.mkdir(parents=True, exist_ok=True)
-    nodes = ['<node id="X" x="0" y="0" type="priority"/>']
+    nodes = [f'<node id="X" x="{centre[0]}" y="{centre[1]}" type="priority"/>']
     edges = []
     for name, base in zip("ABCD", (-90, 0, 90, 180)):
-        a = math.radians(base)
-        mid = (near_m * math.cos(a), near_m * math.sin(a))
+        a = math.radians(base + rotation_deg)
+        mid = (centre[0] + near_m * math.cos(a), centre[1] + near_m * math.sin(a))
         b = a + math.radians(bend_deg)
         end = (mid[0] + (far_m - near_m) * math.cos(b), mid[1] + (far_m - near_m) * math.sin(b))
         side = (mid[0] + 60 * math.cos(a + math.pi / 2), mid[1] + 60 * math.sin(a + math.pi / 2))
@@ -140,8 +142,8 @@ def write_split_cross(folder: Path, near_m: float = 15.0, far_m: float = 115.0, 
                   f'<node id="{name}" x="{end[0]:.2f}" y="{end[1]:.2f}" type="dead_end"/>',
                   f'<node id="{name}s" x="{side[0]:.2f}" y="{side[1]:.2f}" type="dead_end"/>']
         for u, v in ((name, f"{name}i"), (f"{name}i", "X"), (f"{name}s", f"{name}i")):
-            edges.append(f'<edge id="{u}2{v}" from="{u}" to="{v}" numLanes="1" speed="13.89"/>')
-            edges.append(f'<edge id="{v}2{u}" from="{v}" to="{u}" numLanes="1" speed="13.89"/>')
+            edges.append(f'<edge id="{u}2{v}" from="{u}" to="{v}" numLanes="1" speed="{speed_mps}"/>')
+            edges.append(f'<edge id="{v}2{u}" from="{v}" to="{u}" numLanes="1" speed="{speed_mps}"/>')
     (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
     (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
     subprocess.run([sumo_binary("netconvert"), "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml",
@@ -614,6 +616,52 @@ def test_stock_scenario_runs_on_roads_split_into_short_edges(tmp_path, run_cli):
     off_path = np.linalg.norm(path.position(path.project(xy)) - xy, axis=1)
     assert len(xy) > 20 and off_path.max() < 0.3
     assert np.linalg.norm(xy[0]) > 40.0  # it started beyond the 15 m edge
+
+
+def test_fit_to_my_junction_generate_train_and_run_with_the_checkpoint(tmp_path, run_cli):
+    """The README's path from a user's net to a checkpoint trained on it, on a small net unlike the bundled
+    cross (off-centre, turned 20 degrees, roads split into short edges, 30 km/h): generate a dataset on the
+    junction, train MTP on it, run MTPnav with ``ego.mtpnav.checkpoint``. Grid speeds above the limit are
+    capped as driven, and the data is recorded in the intersection frame (centre at the origin, the south
+    arm along -y), the frame MTPnav then asks the model in."""
+    import pandas as pd
+    import yaml
+
+    from mtp_sumo.data.store import open_dataset
+
+    net_file = write_split_cross(tmp_path / "mine", near_m=30.0, centre=(500.0, 300.0), rotation_deg=20.0,
+                                 speed_mps=8.33, bend_deg=0.0)
+    dataset = {
+        "name": "mine", "network": {"net_file": str(net_file), "junction": "X"}, "n_agents": 2, "seed": 5,
+        "target_speeds_mps": [5.6, 11.2], "accels_mps2": [1.0, 4.0], "start_distance_m": [35, 65],
+        "end_distance_m": 30, "time_limit_s": 60, "shard_size": 20, "drivers": {"regime": "decentralized"}}
+    (tmp_path / "mine.yaml").write_text(yaml.safe_dump(dataset, sort_keys=False))
+    out = run_cli("generate", "mine.yaml", "--out", "data", "--workers", "1", "--limit", "40", "--quiet",
+                  timeout=600)
+    assert out.returncode == 0, out.stderr
+    manifest = json.loads((tmp_path / "data" / "manifest.json").read_text())
+    assert manifest["failed"]["count"] == 0, manifest["failed"]
+    assert manifest["episodes"] > 30
+    rows = open_dataset(tmp_path / "data").read()
+    assert rows["target_speed_mps"].max() <= 8.33 + 1e-4 and rows["speed_mps"].max() <= 8.33 * 1.01
+    assert (rows["target_speed_mps"] < 6.0).any()  # the 5.6 m/s speed is kept as it is
+    first = rows[(rows["step"] == 0) & (rows["origin"] == 0)]
+    # on the south arm, turned to point along -y: x is the lane's offset from the road's centreline
+    assert len(first) and first["x_m"].abs().max() < 2.5 and (first["y_m"] < -30.0).all()
+
+    out = run_cli("train", "--data", "data", "--model", "mtp", "--out", "mine.pt", "--steps", "4",
+                  "--batch-size", "8", "--eval-every", "2", "--val-windows", "16", "--quiet", timeout=600)
+    assert out.returncode == 0, out.stderr
+    text = (REPO / "scenarios" / "two_agent_hard.yaml").read_text()
+    text = text.replace("net_file: null", f"net_file: {net_file}").replace("junction: C", "junction: X")
+    text = text.replace("  arrival_distance_m: 40\n", f"  arrival_distance_m: 40\n  mtpnav:\n"
+                                                       f"    checkpoint: {tmp_path / 'mine.pt'}\n")
+    (tmp_path / "mine_run.yaml").write_text(text)
+    out = run_cli("run", "mine_run.yaml", "--trials", "2", "--controller", "mtpnav", "--quiet", "--out", "run",
+                  timeout=600)
+    assert out.returncode == 0, out.stderr
+    results = pd.read_csv(tmp_path / "run" / "results.csv")
+    assert len(results) == 2 and results["error"].isna().all()
 
 
 def test_sumo_home_prefix_names_a_net_that_ships_with_sumo(monkeypatch, tmp_path):
