@@ -154,7 +154,7 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
         centre = np.asarray(intersection.centre)
         start_m, end_m = (float(np.linalg.norm(m.position(s) - centre)) for s in (0.0, m.length_m))
         ends = "; ".join(e for e in (m.approach_end, m.exit_end) if e)
-        print(f"  movement {intersection.arms[o].name}->{intersection.arms[d].name} ({m.turn}): "
+        print(f"  movement {intersection.arm(o).name}->{intersection.arm(d).name} ({m.turn}): "
               f"{m.length_m:.1f} m over {len(m.edges)} edges, from {start_m:.0f} m before the centre to "
               f"{end_m:.0f} m after it, junction {m.stop_line_s:.1f}-{m.exit_s:.1f} m" + (f" ({ends})" if ends else ""))
     print(f"  conflict zones: {len(intersection.conflicts) // 2} unordered pairs of movements")
@@ -170,7 +170,7 @@ def _cmd_network_junctions(args: argparse.Namespace) -> int:
     shown = [j for j in found if (args.all or j.usable) and j.min_approach_m >= args.min_approach_m]
     usable = sum(j.usable for j in found)
     print(f"{net_file}: {len(found)} junction(s) with three or more road edges, {usable} usable "
-          f"(four two-way arms){'' if args.all else '; --all lists the others too'}; arms N+M: N two-way "
+          f"(three or four two-way arms){'' if args.all else '; --all lists the others too'}; arms N+M: N two-way "
           "arms and M one-way road edges; lanes and approach lengths per arm, counterclockwise from south")
     limit = len(shown) if args.limit <= 0 else args.limit
     for line in format_table(shown[:limit]):

@@ -472,9 +472,17 @@ def check_network(scenario: Scenario) -> None:
                 movement.s_at_distance_before_centre(start[1])
         except GeometryError as exc:
             field = f"{where}.destination" if "no movement" in str(exc) else f"{where}.start_distance_m"
+            if "arm (its arms:" in str(exc):  # a T junction lacks the arm named
+                field = f"{where}.arm" if f" no {_arm_name(arm)} arm " in str(exc) else f"{where}.destination"
             raise ConfigError(field, str(exc)) from None
     try:
         ego_move = intersection.movement(scenario.ego.arm, scenario.ego.destination)
         ego_move.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
     except GeometryError as exc:
         raise ConfigError("ego.arrival_distance_m", str(exc)) from None
+
+
+def _arm_name(arm: int | str) -> str:
+    from mtp_sumo.network.geometry import ARM_NAMES, arm_index
+
+    return ARM_NAMES[arm_index(arm)]

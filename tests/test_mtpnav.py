@@ -221,3 +221,17 @@ def test_non_yielding_top_speed_comes_from_the_scenario_profiles():
     assert fastest_target_speed_mps(scenario(["aggressive", "normal"])) == pytest.approx(45 / 3.6)
     assert fastest_target_speed_mps(scenario("normal")) == pytest.approx(40 / 3.6)
     assert fastest_target_speed_mps(scenario("racer", {"racer": {"target_speed_kmh": [50, 72]}})) == pytest.approx(20.0)
+
+
+def test_modes_toward_a_missing_arm_are_dropped_on_a_t_junction():
+    from mtp_sumo.plan.mtpnav import _without_missing_arms
+    from mtp_sumo.predict import Prediction
+    from mtp_sumo.topology import Mode
+
+    modes = [Mode((0, 1), (2, 3), (1,)), Mode((0, 1), (3, 3), (1,)), Mode((0, 1), (3, 0), (-1,))]
+    pred = Prediction(modes=modes, probabilities=np.array([0.5, 0.3, 0.2]),
+                      trajectories=np.arange(3 * 2 * 25 * 2, dtype=float).reshape(3, 2, 25, 2), samples_kept=100)
+    out = _without_missing_arms(pred, {0, 1, 3})  # no north arm (slot 2)
+    assert out.modes == modes[1:] and np.allclose(out.probabilities, [0.6, 0.4])
+    assert np.array_equal(out.trajectories, pred.trajectories[1:])
+    assert _without_missing_arms(pred, {0, 1, 2, 3}) is pred  # a four-arm junction: untouched

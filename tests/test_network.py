@@ -436,13 +436,62 @@ def test_unknown_junction_is_a_geometry_error_naming_it(example_net):
         load_intersection(example_net, "NOPE")
 
 
-def test_three_arm_junction_is_rejected(grid_net):
-    with pytest.raises(GeometryError, match="four arms") as err:
-        resolve_intersection(grid_net, "A1")  # west edge of the grid: a T junction
-    assert "'A1'" in str(err.value)
+def test_t_junctions_take_the_slots_nearest_their_arms_and_other_arm_counts_are_rejected(grid_net):
+    """The grid's edge nodes are T junctions, each missing the slot its missing road would take; a corner
+    (two arms, a bend) is an error naming the junction."""
+    expected = {"A1": ("south", "east", "north"), "B0": ("east", "north", "west"),
+                "B2": ("south", "east", "west"), "C1": ("south", "north", "west")}
+    for junction, names in expected.items():
+        inter = resolve_intersection(grid_net, junction)
+        assert tuple(a.name for a in inter.arms) == names, junction
+        assert len(inter.movements) == 6 and inter.frame_rotation_rad == 0.0
+        for arm in inter.arms:
+            assert abs(math.degrees(arm.angle_rad) - (-90 + 90 * arm.index) + 180) % 360 - 180 == pytest.approx(
+                0.0, abs=1.0)
+    inter = resolve_intersection(grid_net, "B2")  # no north arm
+    with pytest.raises(GeometryError, match=r"junction B2 has no north arm \(its arms: south, east, west\)"):
+        inter.movement("south", "north")
+    assert inter.movement("south", "west").turn == "left" and inter.movement("east", "west").turn == "straight"
+    with pytest.raises(GeometryError, match="need three or four arms") as err:
+        resolve_intersection(grid_net, "A0")  # a corner: two arms
+    assert "'A0'" in str(err.value)
 
 
-def test_junction_survey_of_a_grid_lists_the_four_arm_centre_as_usable(grid_net):
+def test_stock_scenario_on_a_t_junction_names_the_missing_arm_and_a_t_scenario_runs(tmp_path, run_cli):
+    """A T (no north arm): the stock two-agent scenario (the ego bound north, the other car from the north)
+    is one line on ego.destination, then on agents.0.arm, exit 2; turned into a T scenario (ego south -> west, the other east -> west) it
+    runs with autopilot and MTPnav, whose modes toward the missing arm are dropped."""
+    import pandas as pd
+
+    folder = tmp_path / "t"
+    folder.mkdir()
+    nodes = ['<node id="X" x="0" y="0" type="priority"/>', '<node id="A" x="0" y="-100" type="dead_end"/>',
+             '<node id="B" x="100" y="0" type="dead_end"/>', '<node id="D" x="-100" y="0" type="dead_end"/>']
+    edges = [f'<edge id="{u}2{v}" from="{u}" to="{v}" numLanes="1" speed="13.89"/>'
+             for a in "ABD" for u, v in ((a, "X"), ("X", a))]
+    (folder / "t.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
+    (folder / "t.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    subprocess.run([sumo_binary("netconvert"), "-n", "t.nod.xml", "-e", "t.edg.xml", "-o", "t.net.xml",
+                    *NETCONVERT_FLAGS], cwd=folder, check=True, capture_output=True)
+    text = (REPO / "scenarios" / "two_agent_hard.yaml").read_text()
+    text = text.replace("net_file: null", f"net_file: {folder / 't.net.xml'}").replace("junction: C", "junction: X")
+    text_ego_west = text.replace("  destination: north\n", "  destination: west\n", 1)
+    for name, body, field in (("stock", text, "ego.destination"), ("ego_west", text_ego_west, "agents.0.arm")):
+        (tmp_path / f"{name}.yaml").write_text(body)
+        out = run_cli("run", f"{name}.yaml", "--trials", "1", "--quiet", "--out", name)
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert f"error: {field}: junction X has no north arm (its arms: south, east, west)" in out.stderr
+    text = text_ego_west
+    text = text.replace("  - arm: north ", "  - arm: east ").replace("    destination: east\n", "    destination: west\n")
+    (tmp_path / "t.yaml").write_text(text)
+    for controller in ("autopilot", "mtpnav"):
+        out = run_cli("run", "t.yaml", "--trials", "2", "--controller", controller, "--quiet", "--out", controller)
+        assert out.returncode == 0, out.stderr
+        results = pd.read_csv(tmp_path / controller / "results.csv")
+        assert len(results) == 2 and results["error"].isna().all(), results["error"].tolist()
+
+
+def test_junction_survey_of_a_grid_lists_the_centre_and_the_t_junctions_as_usable(grid_net):
     from mtp_sumo.network.junctions import survey_junctions
 
     found = {j.junction_id: j for j in survey_junctions(grid_net)}
@@ -454,10 +503,8 @@ def test_junction_survey_of_a_grid_lists_the_four_arm_centre_as_usable(grid_net)
                                                               ("B2B1", "B1B2"), ("A1B1", "B1A1")]
     assert all((a.lanes_in, a.lanes_out) == (2, 2) for a in centre.arms)
     assert all(120.0 < a.approach_m < 150.0 for a in centre.arms)  # 150 m apart, less the junctions
-    for t in ("A1", "B0", "B2", "C1"):
-        assert not found[t].usable and found[t].problem == "3 arms" and len(found[t].arms) == 3
-    # usable first, and the geometry agrees: B1 loads, A1 is refused
-    assert survey_junctions(grid_net)[0].junction_id == "B1"
+    for t in ("A1", "B0", "B2", "C1"):  # T junctions: usable too
+        assert found[t].usable and found[t].problem is None and len(found[t].arms) == 3
     assert resolve_intersection(grid_net, "B1").junction_id == "B1"
 
 
@@ -465,7 +512,7 @@ def test_network_junctions_cli_lists_usable_filters_and_reports_bad_input(grid_n
     out = run_cli("network", "junctions", str(grid_net))
     assert out.returncode == 0, out.stderr
     rows = [line.split() for line in out.stdout.splitlines()[2:]]
-    assert [r[-1] for r in rows] == ["B1"] and rows[0][-2] == "usable"
+    assert [r[-1] for r in rows] == ["A1", "B0", "B1", "B2", "C1"] and all(r[-2] == "usable" for r in rows)
     out = run_cli("network", "junctions", str(grid_net), "--all")
     assert out.returncode == 0 and len(out.stdout.splitlines()) == 2 + 5
     out = run_cli("network", "junctions", str(grid_net), "--min-approach-m", "500")

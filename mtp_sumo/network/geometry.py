@@ -7,7 +7,11 @@ one counterclockwise of south). On the bundled net that is ``0 south, 1 east,
 2 north, 3 west``; on a user's net the names are those of the same slots, whatever
 the compass says (an arm pointing south-west at -130 deg is "south" if it is the
 closest to -90 deg). An arm's direction is measured from the centre to the point
-15 m back along its edges from the junction.
+15 m back along its edges from the junction. A three-arm (T) junction takes three of the
+four slots, in the same circular order, those closest to its arms' compass directions
+(:func:`_t_junction_slots`); ``Intersection.arms`` then has three arms, the movements
+between them only, and a scenario that names the missing arm is a one-line error. Other
+arm counts are errors.
 
 Only roads count as arms: normal edges that allow ``passenger`` (footpaths, rail,
 crossings and walking areas are ignored). On an arm with several lanes a movement
@@ -232,8 +236,19 @@ class Intersection:
     movements: dict[tuple[int, int], Movement]
     conflicts: dict[tuple[tuple[int, int], tuple[int, int]], ConflictZone]
 
+    def arm(self, slot: int | str) -> Arm:
+        """The arm in a slot (0 south, 1 east, 2 north, 3 west); a T junction lacks one of them."""
+        k = arm_index(slot)
+        for arm in self.arms:
+            if arm.index == k:
+                return arm
+        raise GeometryError(f"junction {self.junction_id} has no {ARM_NAMES[k]} arm "
+                            f"(its arms: {', '.join(a.name for a in self.arms)})")
+
     def movement(self, origin: int | str, destination: int | str) -> Movement:
         key = (arm_index(origin), arm_index(destination))
+        for k in key:
+            self.arm(k)  # a missing arm (T junction) says so
         if key not in self.movements:
             raise GeometryError(f"no movement from arm {key[0]} to arm {key[1]} at junction {self.junction_id}")
         return self.movements[key]
@@ -245,8 +260,10 @@ class Intersection:
     @property
     def frame_rotation_rad(self) -> float:
         """The turn (rad, counterclockwise) from the net's axes to the intersection frame, in which arm 0
-        (south) points exactly along -y: 0 on the bundled cross (and below 1e-9 rad counts as 0)."""
-        rot = (-math.pi / 2 - self.arms[0].angle_rad + math.pi) % (2 * math.pi) - math.pi
+        (south) points exactly along -y (on a T junction without a south arm: the east arm along +x): 0 on
+        the bundled cross (and below 1e-9 rad counts as 0)."""
+        first = self.arms[0]  # the lowest slot present: south, or on a T without one, east
+        rot = (-math.pi / 2 + first.index * math.pi / 2 - first.angle_rad + math.pi) % (2 * math.pi) - math.pi
         return 0.0 if abs(rot) < 1e-9 else rot
 
     @property
@@ -549,6 +566,23 @@ def _end_note(direction: str, followed: list, why: str) -> str:
     return more + why
 
 
+def _t_junction_slots(angles: list[float]) -> list[int]:
+    """The slots (0 south, 1 east, 2 north, 3 west) of a three-arm junction's arms, given counterclockwise
+    from south: the assignment, in the same circular order, with the least squared angle between each
+    arm and its slot's compass direction (a T with its stem to the south and a road east-west is south,
+    east and west; the missing slot is the fourth)."""
+    best = None
+    for missing in range(4):
+        free = [k for k in range(4) if k != missing]
+        for shift in range(3):
+            slots = free[shift:] + free[:shift]
+            cost = sum(((a - (-math.pi / 2 + k * math.pi / 2) + math.pi) % (2 * math.pi) - math.pi) ** 2
+                       for a, k in zip(angles, slots))
+            if best is None or round(cost, 9) < round(best[0], 9):
+                best = (cost, slots)
+    return best[1]
+
+
 @lru_cache(maxsize=16)
 def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection:
     import sumolib
@@ -560,23 +594,28 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
     centre = np.asarray(node.getCoord()[:2], dtype=float)
     incoming = [e for e in node.getIncoming() if _is_road(e)]
     outgoing = [e for e in node.getOutgoing() if _is_road(e)]
-    if len(incoming) != 4 or len(outgoing) != 4:
+    if len(incoming) != len(outgoing) or len(incoming) not in (3, 4):
         raise GeometryError(
             f"junction {junction_id!r} has {len(incoming)} incoming and {len(outgoing)} outgoing roads; "
-            "need four arms, each with an incoming and an outgoing edge")
+            "need three or four arms, each with an incoming and an outgoing edge")
     arms_raw, unpaired = pair_arms(incoming, outgoing, centre)
     if unpaired:
         raise GeometryError(
             f"junction {junction_id!r}: incoming edge {unpaired[0]} has no outgoing edge along the same arm; "
-            "need four arms, each with an incoming and an outgoing edge")
+            "need three or four arms, each with an incoming and an outgoing edge")
     # Counterclockwise from due south (-pi/2) ...
     arms_raw.sort(key=lambda t: (t[0] + math.pi / 2) % (2 * math.pi))
-    # ... starting with the arm closest to due south; within 1e-6 rad of a tie the one
-    # counterclockwise of south wins (an arm pointing due south sorts first despite rounding).
-    offsets = [((t[0] + math.pi / 2 + math.pi) % (2 * math.pi)) - math.pi for t in arms_raw]
-    first = min(range(4), key=lambda i: (round(abs(offsets[i]), 6), -offsets[i]))
-    arms_raw = arms_raw[first:] + arms_raw[:first]
-    arms = tuple(Arm(i, ARM_NAMES[i], a, in_id, out_id) for i, (a, in_id, out_id) in enumerate(arms_raw))
+    if len(arms_raw) == 4:
+        # ... starting with the arm closest to due south; within 1e-6 rad of a tie the one
+        # counterclockwise of south wins (an arm pointing due south sorts first despite rounding).
+        offsets = [((t[0] + math.pi / 2 + math.pi) % (2 * math.pi)) - math.pi for t in arms_raw]
+        first = min(range(4), key=lambda i: (round(abs(offsets[i]), 6), -offsets[i]))
+        arms_raw = arms_raw[first:] + arms_raw[:first]
+        slots = [0, 1, 2, 3]
+    else:
+        slots = _t_junction_slots([t[0] for t in arms_raw])
+    arms = tuple(sorted((Arm(k, ARM_NAMES[k], a, in_id, out_id) for k, (a, in_id, out_id) in zip(slots, arms_raw)),
+                        key=lambda arm: arm.index))
 
     movements: dict[tuple[int, int], Movement] = {}
     for o in arms:

@@ -12,7 +12,7 @@ SUMO:
   length (the incoming edge and the road followed upstream of it, as the geometry follows it, up to
   :data:`~mtp_sumo.network.geometry.APPROACH_REACH_M`: a value that reaches it means "long enough")
   and the lowest lane speed limit on the incoming edge;
-* why a scenario cannot use it, or nothing: today the harness needs four two-way arms.
+* why a scenario cannot use it, or nothing: the harness needs three or four two-way arms.
 
 The structural check is the same as the geometry's; a junction listed as usable may still fail the
 finer checks that ``network info`` runs (internal lanes, each turn's connections), and a scenario's
@@ -79,8 +79,8 @@ def _arms_of(node, centre: np.ndarray) -> tuple[list[ArmSummary], int]:
 def _problem(arms: list[ArmSummary], one_way: int) -> str | None:
     if one_way:
         return "one-way roads"  # every arm needs an incoming and an outgoing edge
-    if len(arms) != 4:
-        return f"{len(arms)} arms"  # four two-way arms are needed
+    if len(arms) not in (3, 4):
+        return f"{len(arms)} arms"  # three or four two-way arms are needed
     return None
 
 

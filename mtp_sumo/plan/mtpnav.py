@@ -44,6 +44,19 @@ def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarra
     return s_centre + 0.5 * CAR_LENGTH_M, speeds
 
 
+def _without_missing_arms(pred, arms: set[int]):
+    """On a T junction: the predicted modes whose destinations all exist (probabilities renormalised);
+    the prediction as it is if it has no modes (MFP) or none would be left."""
+    if pred.modes is None or len(arms) == 4:
+        return pred
+    keep = [k for k, mode in enumerate(pred.modes) if all(d in arms for d in mode.destinations)]
+    if not keep or len(keep) == len(pred.modes):
+        return pred
+    p = np.asarray(pred.probabilities, dtype=float)[keep]
+    return dataclasses.replace(pred, modes=[pred.modes[k] for k in keep], probabilities=p / p.sum(),
+                               trajectories=np.asarray(pred.trajectories)[keep])
+
+
 def commit_s(obs: Observation, margin_m: float = 1.0) -> float:
     """Arc length (m) along the ego's path that its front must not pass if it is to stop out of every other
     agent's way: the first conflict zone of its path with any movement from the others' origin arms
@@ -201,11 +214,13 @@ class MTPnav(Planner):
         and turned back into net coordinates."""
         inter = obs.intersection
         if inter.frame_is_identity:
-            return self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
-        local = history.copy()
-        local[..., :2], local[..., 2] = inter.to_frame(history[..., :2], history[..., 2])
-        pred = self.predictor.predict(local, origins, ego_destination=obs.ego_movement.destination)
-        return dataclasses.replace(pred, trajectories=inter.from_frame(pred.trajectories))
+            pred = self.predictor.predict(history, origins, ego_destination=obs.ego_movement.destination)
+        else:
+            local = history.copy()
+            local[..., :2], local[..., 2] = inter.to_frame(history[..., :2], history[..., 2])
+            pred = self.predictor.predict(local, origins, ego_destination=obs.ego_movement.destination)
+            pred = dataclasses.replace(pred, trajectories=inter.from_frame(pred.trajectories))
+        return _without_missing_arms(pred, {arm.index for arm in inter.arms})
 
     def _non_yielding(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
                       ) -> tuple[np.ndarray, np.ndarray]:
