@@ -24,7 +24,7 @@ from mtp_sumo.config import Scenario
 from mtp_sumo.network import Intersection
 from mtp_sumo.plan import Controller, EgoCommand, Observation, controller_names, make_controller
 from mtp_sumo.sim.drivers import make_drivers
-from mtp_sumo.sim.session import SumoSession
+from mtp_sumo.sim.session import SumoError, SumoSession
 from mtp_sumo.state import VehicleState
 from mtp_sumo.trial import EGO_ID, TrialSpec
 
@@ -129,6 +129,7 @@ class TrafficLoop:
     def __init__(self, session: SumoSession, intersection: Intersection, step_s: float):
         self.session, self.intersection, self.step_s = session, intersection, step_s
         self.drivers = None
+        self.pending: dict[str, float] = {}
         self.lap = _no_lap  #: a StageTimes.lap when profiling
 
     def start(self, vehicles, regime: str, seed: int,
@@ -137,6 +138,8 @@ class TrafficLoop:
         (edge, position, lane index), if given) and make their drivers."""
         session = self.session
         session.reset(seed)
+        #: vehicles not seen in the network yet, with their departure times (s)
+        self.pending = {v.vehicle_id: v.depart_time_s for v in vehicles}
         for vehicle in vehicles:
             session.add_vehicle(vehicle)
             if parking is not None:
@@ -150,7 +153,19 @@ class TrafficLoop:
         self.lap("sumo_step")
         states = self.session.states()
         self.lap("states")
+        if self.pending:
+            self._check_departures(states)
         return self.session.time_s, states
+
+    def _check_departures(self, states: dict[str, VehicleState]) -> None:
+        """A vehicle that SUMO has not inserted a step after its departure time never will be (SUMO refused
+        it: for example, its departure speed too high for a slow lane just ahead): a SumoError naming it."""
+        t = self.session.time_s
+        for vid, depart_s in list(self.pending.items()):
+            if vid in states:
+                del self.pending[vid]
+            elif t > depart_s + self.step_s + 1e-6:
+                raise SumoError(f"SUMO did not insert vehicle {vid} at its departure time {depart_s:g} s")
 
     def sumo_collisions(self):
         """SUMO's collisions this step (:class:`mtp_sumo.sim.session.SumoCollision`)."""

@@ -109,6 +109,8 @@ class Movement:
     #: why the path begins / ends where it does, e.g. "a dead end at junction N" (for error messages)
     approach_end: str = ""
     exit_end: str = ""
+    #: every lane's speed limit (m/s), internal lanes' (SUMO's turning speeds) included
+    lane_speeds_mps: dict[str, float] = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
         if not self.approach_lane:
@@ -146,6 +148,18 @@ class Movement:
         end = self.lane_offsets_m[after] if after is not None else self.length_m
         pos = min(max(s_m - start, 0.0), end - start)
         return k, lane, pos, start + pos
+
+    def departure_speed_mps(self, s_m: float, speed_mps: float, decel_mps2: float) -> float:
+        """The highest speed up to ``speed_mps`` at which a car starting at arc length ``s_m`` can brake, at
+        ``decel_mps2`` with a 20% margin, to the speed limit of every lane ahead by the time it reaches it
+        (SUMO refuses an insertion that cannot: "slow lane ahead"). Real maps put a sharp bend's slow
+        internal lane a few metres after a start; on the bundled cross this is always ``speed_mps``."""
+        v = float(speed_mps)
+        for lane, start in self.lane_offsets_m.items():
+            limit = self.lane_speeds_mps.get(lane, math.inf)
+            if start > s_m and limit < v:
+                v = min(v, math.sqrt(limit * limit + 2.0 * 0.8 * decel_mps2 * (start - s_m)))
+        return v
 
     def lane_position(self, lane_id: str, s_m: float) -> float:
         """Arc length ``s_m`` of the path as a position along one of its lanes (m)."""
@@ -663,6 +677,7 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
                 centre=(float(centre[0]), float(centre[1])),
                 speed_limit_mps=float(min(net.getLane(lane).getSpeed() for lane in route_lanes)),
                 approach_lane=core[0], exit_lane=core[-1], route_lanes=tuple(route_lanes),
+                lane_speeds_mps={lane: float(net.getLane(lane).getSpeed()) for lane in lanes},
                 approach_end=_end_note("upstream", up_edges, approach_end),
                 exit_end=_end_note("downstream", down_edges, exit_end))
     conflicts = {}

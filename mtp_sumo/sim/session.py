@@ -250,9 +250,11 @@ class SumoSession:
         depart = "now" if spec.depart_time_s <= self.time_s + 1e-9 else f"{spec.depart_time_s:.3f}"
         # the departure position is written with 3 decimals: on a one-edge approach it is the spec's start_s
         # exactly as before; upstream it may move back to the end of the edge before a node
+        # the target speed, unless a slow lane just ahead (a sharp bend upstream on a real map) forbids it
+        depart_speed = movement.departure_speed_mps(start_s, p.target_speed_mps, p.decel_mps2)
         self.sumo.vehicle.add(
             spec.vehicle_id, _route_id(spec.movement, k), typeID=vtype, depart=depart,
-            departLane=lane.rsplit("_", 1)[1], departPos=f"{pos_m:.3f}", departSpeed=f"{p.target_speed_mps:.3f}")
+            departLane=lane.rsplit("_", 1)[1], departPos=f"{pos_m:.3f}", departSpeed=f"{depart_speed:.3f}")
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
         self._fixed[spec.vehicle_id] = (start_s, 0.5 * CAR_LENGTH_M, spec.movement)
