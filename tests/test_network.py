@@ -611,12 +611,12 @@ def test_roads_split_into_short_edges_are_followed_up_and_downstream(tmp_path):
     k, lane, pos, s = sn.departure(sn.s_at_distance_before_centre(12.0))
     assert (k, lane) == (1, "Ai2X_0") and s == pytest.approx(sn.s_at_distance_before_centre(12.0))
     assert pos == pytest.approx(s - sn.lane_offsets_m["Ai2X_0"])
-    # 30 m out is inside node Ai, where SUMO cannot insert a car: it departs at the end of the edge before
+    # 30 m out is inside node Ai, where SUMO cannot insert a car: it departs at the start of the edge after
     inside = sn.s_at_distance_before_centre(30.0)
     k, lane, pos, s = sn.departure(inside)
-    after = sn.lanes[sn.lanes.index("A2Ai_0") + 1]
-    assert after.startswith(":Ai_") and (k, lane) == (0, "A2Ai_0") and s == pytest.approx(sn.lane_offsets_m[after])
-    assert inside - 15.0 < s < inside
+    before = sn.lanes[sn.lanes.index("Ai2X_0") - 1]
+    assert before.startswith(":Ai_") and (k, lane, pos) == (1, "Ai2X_0", 0.0)
+    assert s == sn.lane_offsets_m["Ai2X_0"] and inside < s < inside + 15.0
     # every movement is continuous and all twelve exist
     net = sumolib.net.readNet(str(inter.net_file), withInternal=True)
     assert len(inter.movements) == 12

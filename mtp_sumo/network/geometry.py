@@ -135,7 +135,8 @@ class Movement:
         """Where a car whose front bumper is to be at arc length ``s_m`` on the approach departs: the index
         in ``edges`` of its edge, that edge's lane, the position along that lane (m) and the arc length
         that position is. SUMO inserts cars on normal lanes only: a point inside a node passed upstream
-        becomes the end of the lane before it (at most that node's internal length back)."""
+        becomes the start of the lane after it (at most that node's internal length on; at the very end of
+        the lane before it, SUMO refuses insertions at speed: "slow lane ahead")."""
         k = 0
         for i, lane in enumerate(self.route_lanes):
             if self.lane_offsets_m[lane] <= s_m + 1e-9:
@@ -146,6 +147,11 @@ class Movement:
         start = self.lane_offsets_m[lane]
         after = self.lanes[self.lanes.index(lane) + 1] if lane != self.lanes[-1] else None
         end = self.lane_offsets_m[after] if after is not None else self.length_m
+        if s_m > end - 0.1 and lane != self.approach_lane:  # inside the node after this lane: the next edge
+            k += 1
+            lane = self.route_lanes[k]
+            start = self.lane_offsets_m[lane]
+            return k, lane, 0.0, start
         pos = min(max(s_m - start, 0.0), end - start)
         return k, lane, pos, start + pos
 
