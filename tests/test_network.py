@@ -7,6 +7,7 @@ so that the derived copies' cache (``.mtp_sumo_cache/`` beside the net) stays ou
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -617,6 +618,12 @@ def test_roads_split_into_short_edges_are_followed_up_and_downstream(tmp_path):
     before = sn.lanes[sn.lanes.index("Ai2X_0") - 1]
     assert before.startswith(":Ai_") and (k, lane, pos) == (1, "Ai2X_0", 0.0)
     assert s == sn.lane_offsets_m["Ai2X_0"] and inside < s < inside + 15.0
+    # the departure speed: the target, unless a slow lane ahead is too close to brake for (20% margin)
+    node_lane = before
+    slow = dataclasses.replace(sn, lane_speeds_mps={**sn.lane_speeds_mps, node_lane: 5.0})
+    at = sn.lane_offsets_m[node_lane] - 10.0
+    assert slow.departure_speed_mps(at, 12.0, 4.5) == pytest.approx(math.sqrt(25.0 + 2 * 0.8 * 4.5 * 10.0))
+    assert slow.departure_speed_mps(at - 60.0, 12.0, 4.5) == 12.0 and sn.departure_speed_mps(at, 12.0, 4.5) == 12.0
     # every movement is continuous and all twelve exist
     net = sumolib.net.readNet(str(inter.net_file), withInternal=True)
     assert len(inter.movements) == 12
