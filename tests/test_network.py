@@ -458,6 +458,12 @@ def test_t_junctions_take_the_slots_nearest_their_arms_and_other_arm_counts_are_
     assert "'A0'" in str(err.value)
 
 
+def test_a_junction_with_two_arms_is_one_line_exit_2(grid_net, run_cli):
+    out = run_cli("network", "info", str(grid_net), "--junction", "A0")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "need three or four arms" in out.stderr
+
+
 def test_stock_scenario_on_a_t_junction_names_the_missing_arm_and_a_t_scenario_runs(tmp_path, run_cli):
     """A T (no north arm): the stock two-agent scenario (the ego bound north, the other car from the north)
     is one line on ego.destination, then on agents.0.arm, exit 2; turned into a T scenario (ego south -> west, the other east -> west) it
@@ -633,9 +639,17 @@ def test_roads_split_into_short_edges_are_followed_up_and_downstream(tmp_path):
             assert math.dist(net.getLane(a).getShape()[-1][:2], net.getLane(b).getShape()[0][:2]) < 0.5, (a, b)
 
 
-def test_a_road_that_ends_short_is_an_error_naming_the_length_and_the_reason(tmp_path):
-    """Traffic lights at the node 15 m up the south arm: the cars would stop there, so the path ends."""
-    inter = resolve_intersection(write_split_cross(tmp_path / "tls", tls_arm="A"), "X")
+def test_a_road_that_ends_short_is_an_error_naming_the_length_and_the_reason(tmp_path, run_cli):
+    """Traffic lights at the node 15 m up the south arm: the cars would stop there, so the path ends. The
+    stock scenario on it is one line on ego.start_distance_m, exit 2."""
+    net_file = write_split_cross(tmp_path / "tls", tls_arm="A")
+    text = (REPO / "scenarios" / "three_agent_hard.yaml").read_text()
+    (tmp_path / "short.yaml").write_text(text.replace("net_file: null", f"net_file: {net_file}")
+                                         .replace("junction: C", "junction: X"))
+    out = run_cli("run", "short.yaml", "--trials", "1", "--quiet", "--out", "out")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "ego.start_distance_m" in out.stderr and "traffic lights at junction Ai" in out.stderr
+    inter = resolve_intersection(net_file, "X")
     sn = inter.movement("south", "north")
     assert sn.edges[0] == "Ai2X" and "traffic lights at junction Ai" in sn.approach_end
     with pytest.raises(GeometryError, match=r"exceeds the approach length \(\d+\.\d m from the centre; "
