@@ -175,7 +175,8 @@ class MTPnav(Planner):
         decels = self._braking_decels(obs)
         brakes = braking_candidates(obs.ego_movement, obs.ego.s_m, obs.ego.speed_mps, decels, obs.step_s,
                                     pred.trajectories.shape[2])
-        candidates = np.concatenate([pred.trajectories[:, 0], brakes]) if len(decels) else pred.trajectories[:, 0]
+        mode_plans = self._within_target_speed(obs, pred.trajectories[:, 0])
+        candidates = np.concatenate([mode_plans, brakes]) if len(decels) else mode_plans
         candidate_mode = np.concatenate([np.arange(len(probabilities)),
                                          np.full(len(decels), int(np.argmax(probabilities)))])
         candidate_keys = mode_keys + [f"brake {a:.1f} m/s2" for a in decels]
@@ -249,6 +250,25 @@ class MTPnav(Planner):
         if not xys:
             return np.zeros((0, steps, 2)), np.zeros(0)
         return np.stack(xys), np.asarray(weights)
+
+    @staticmethod
+    def _within_target_speed(obs: Observation, plans_xy: np.ndarray) -> np.ndarray:
+        """Each mode's predicted ego trajectory (M, T, 2), retimed along the ego's path where it is faster
+        than the ego's target speed (the speed of the driver it replaces, at most the lane speed limit),
+        so that MTPnav never plans faster than the autopilot and MPC may drive: the model's ego
+        futures come from drivers up to 12.5 m/s and ran at up to twice the target (and the limit)."""
+        v_max = float(obs.ego_params.target_speed_mps)
+        out = np.asarray(plans_xy, dtype=float)
+        copied = False
+        for k in range(len(out)):
+            _s, v = _speed_profile_along(obs.ego_movement, out[k], obs.step_s)
+            if v.max() <= v_max + 1e-6:
+                continue
+            if not copied:
+                out, copied = out.copy(), True
+            s = obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(np.clip(v, 0.0, v_max)) * obs.step_s
+            out[k] = obs.ego_movement.position(s)
+        return out
 
     def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
         """The chosen mode's ego trajectory retimed along the path so that it is never slower than the ego
