@@ -714,8 +714,9 @@ def test_fit_to_my_junction_generate_train_and_run_with_the_checkpoint(tmp_path,
     assert rows["target_speed_mps"].max() <= 8.33 + 1e-4 and rows["speed_mps"].max() <= 8.33 * 1.01
     assert (rows["target_speed_mps"] < 6.0).any()  # the 5.6 m/s speed is kept as it is
     first = rows[(rows["step"] == 0) & (rows["origin"] == 0)]
-    # on the south arm, turned to point along -y: x is the lane's offset from the road's centreline
-    assert len(first) and first["x_m"].abs().max() < 2.5 and (first["y_m"] < -30.0).all()
+    # on the south arm, turned to point along -y: x is the lane's offset from the road's centreline (starts
+    # 35-65 m out; one inside node Ai, 30 m out, departs where the edge after it begins, about 22 m out)
+    assert len(first) and first["x_m"].abs().max() < 2.5 and (first["y_m"] < -20.0).all()
 
     out = run_cli("train", "--data", "data", "--model", "mtp", "--out", "mine.pt", "--steps", "4",
                   "--batch-size", "8", "--eval-every", "2", "--val-windows", "16", "--quiet", timeout=600)
