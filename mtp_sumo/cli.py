@@ -150,8 +150,8 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
           f"({intersection.centre[0]:.2f}, {intersection.centre[1]:.2f})")
     for arm in intersection.arms:
         print(f"  arm {arm.index} {arm.name:5s}  in {arm.in_edge}  out {arm.out_edge}")
+    centre = np.asarray(intersection.centre)
     for (o, d), m in intersection.movements.items():
-        centre = np.asarray(intersection.centre)
         start_m, end_m = (float(np.linalg.norm(m.position(s) - centre)) for s in (0.0, m.length_m))
         ends = "; ".join(e for e in (m.approach_end, m.exit_end) if e)
         print(f"  movement {intersection.arm(o).name}->{intersection.arm(d).name} ({m.turn}): "

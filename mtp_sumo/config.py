@@ -450,7 +450,7 @@ def load_scenario(path: Path | str) -> Scenario:
 
 def check_network(scenario: Scenario) -> None:
     """Raise ConfigError if the scenario's network file or junction does not exist or lacks a movement."""
-    from mtp_sumo.network.geometry import GeometryError
+    from mtp_sumo.network.geometry import GeometryError, MissingArmError, arm_index
     from mtp_sumo.network import resolve_intersection
 
     net = scenario.network.net_file
@@ -470,19 +470,14 @@ def check_network(scenario: Scenario) -> None:
             movement = intersection.movement(arm, dest)
             if start is not None:
                 movement.s_at_distance_before_centre(start[1])
+        except MissingArmError as exc:  # a T junction lacks the arm named
+            field = f"{where}.arm" if exc.slot == arm_index(arm) else f"{where}.destination"
+            raise ConfigError(field, str(exc)) from None
         except GeometryError as exc:
             field = f"{where}.destination" if "no movement" in str(exc) else f"{where}.start_distance_m"
-            if "arm (its arms:" in str(exc):  # a T junction lacks the arm named
-                field = f"{where}.arm" if f" no {_arm_name(arm)} arm " in str(exc) else f"{where}.destination"
             raise ConfigError(field, str(exc)) from None
     try:
         ego_move = intersection.movement(scenario.ego.arm, scenario.ego.destination)
         ego_move.s_at_distance_after_centre(scenario.ego.arrival_distance_m)
     except GeometryError as exc:
         raise ConfigError("ego.arrival_distance_m", str(exc)) from None
-
-
-def _arm_name(arm: int | str) -> str:
-    from mtp_sumo.network.geometry import ARM_NAMES, arm_index
-
-    return ARM_NAMES[arm_index(arm)]

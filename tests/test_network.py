@@ -102,10 +102,21 @@ def junction_collisions(intersection, a: tuple[int, int], b: tuple[int, int], sp
         libsumo.close()
 
 
+def netconvert_nodes_edges(folder: Path, nodes: list[str], edges: list[str], name: str = "x",
+                           extra: list[str] = ()) -> Path:
+    """Write ``nodes`` and ``edges`` (XML elements) as ``name.nod.xml`` / ``name.edg.xml`` in ``folder``
+    and build ``name.net.xml`` from them with netconvert; returns the net."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{name}.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
+    (folder / f"{name}.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
+    subprocess.run([sumo_binary("netconvert"), "-n", f"{name}.nod.xml", "-e", f"{name}.edg.xml",
+                    "-o", f"{name}.net.xml", *NETCONVERT_FLAGS, *extra], cwd=folder, check=True, capture_output=True)
+    return folder / f"{name}.net.xml"
+
+
 def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_type: str = "priority",
                 arm_m: float = 100.0, centre=(0.0, 0.0), extra: list[str] = (), speed_mps: float = 13.89) -> Path:
     """A four-way junction "X" with arms A, B, C, D at -90, 0, 90, 180 deg (+ rotation); returns the net."""
-    folder.mkdir(parents=True, exist_ok=True)
     nodes = [f'<node id="X" x="{centre[0]}" y="{centre[1]}" type="{node_type}"/>']
     edges = []
     for name, base in zip("ABCD", (-90, 0, 90, 180)):
@@ -114,12 +125,7 @@ def write_cross(folder: Path, rotation_deg: float = 0.0, lanes: int = 1, node_ty
                      f'y="{centre[1] + arm_m * math.sin(ang):.2f}" type="dead_end"/>')
         edges.append(f'<edge id="{name}2X" from="{name}" to="X" numLanes="{lanes}" speed="{speed_mps}"/>')
         edges.append(f'<edge id="X2{name}" from="X" to="{name}" numLanes="{lanes}" speed="{speed_mps}"/>')
-    (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
-    (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
-    subprocess.run([sumo_binary("netconvert"), "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml",
-                    *NETCONVERT_FLAGS,
-                    *extra], cwd=folder, check=True, capture_output=True)
-    return folder / "x.net.xml"
+    return netconvert_nodes_edges(folder, nodes, edges, extra=extra)
 
 
 def write_split_cross(folder: Path, near_m: float = 15.0, far_m: float = 115.0, tls_arm: str | None = None,
@@ -129,7 +135,6 @@ def write_split_cross(folder: Path, near_m: float = 15.0, far_m: float = 115.0, 
     where a side road joins (a real junction, priority; traffic lights on ``tls_arm``'s) - the rest of
     the road, bent by ``bend_deg`` at Ai, to a dead end "A" ``far_m`` from X. Arms A, B, C, D at -90, 0,
     90, 180 deg (+ rotation) around ``centre``."""
-    folder.mkdir(parents=True, exist_ok=True)
     nodes = [f'<node id="X" x="{centre[0]}" y="{centre[1]}" type="priority"/>']
     edges = []
     for name, base in zip("ABCD", (-90, 0, 90, 180)):
@@ -145,11 +150,7 @@ def write_split_cross(folder: Path, near_m: float = 15.0, far_m: float = 115.0, 
         for u, v in ((name, f"{name}i"), (f"{name}i", "X"), (f"{name}s", f"{name}i")):
             edges.append(f'<edge id="{u}2{v}" from="{u}" to="{v}" numLanes="1" speed="{speed_mps}"/>')
             edges.append(f'<edge id="{v}2{u}" from="{v}" to="{u}" numLanes="1" speed="{speed_mps}"/>')
-    (folder / "x.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
-    (folder / "x.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
-    subprocess.run([sumo_binary("netconvert"), "-n", "x.nod.xml", "-e", "x.edg.xml", "-o", "x.net.xml",
-                    *NETCONVERT_FLAGS], cwd=folder, check=True, capture_output=True)
-    return folder / "x.net.xml"
+    return netconvert_nodes_edges(folder, nodes, edges)
 
 
 @pytest.fixture
@@ -471,17 +472,13 @@ def test_stock_scenario_on_a_t_junction_names_the_missing_arm_and_a_t_scenario_r
     import pandas as pd
 
     folder = tmp_path / "t"
-    folder.mkdir()
     nodes = ['<node id="X" x="0" y="0" type="priority"/>', '<node id="A" x="0" y="-100" type="dead_end"/>',
              '<node id="B" x="100" y="0" type="dead_end"/>', '<node id="D" x="-100" y="0" type="dead_end"/>']
     edges = [f'<edge id="{u}2{v}" from="{u}" to="{v}" numLanes="1" speed="13.89"/>'
              for a in "ABD" for u, v in ((a, "X"), ("X", a))]
-    (folder / "t.nod.xml").write_text("<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n")
-    (folder / "t.edg.xml").write_text("<edges>\n" + "\n".join(edges) + "\n</edges>\n")
-    subprocess.run([sumo_binary("netconvert"), "-n", "t.nod.xml", "-e", "t.edg.xml", "-o", "t.net.xml",
-                    *NETCONVERT_FLAGS], cwd=folder, check=True, capture_output=True)
+    net_file = netconvert_nodes_edges(folder, nodes, edges, name="t")
     text = (REPO / "scenarios" / "two_agent_hard.yaml").read_text()
-    text = text.replace("net_file: null", f"net_file: {folder / 't.net.xml'}").replace("junction: C", "junction: X")
+    text = text.replace("net_file: null", f"net_file: {net_file}").replace("junction: C", "junction: X")
     text_ego_west = text.replace("  destination: north\n", "  destination: west\n", 1)
     for name, body, field in (("stock", text, "ego.destination"), ("ego_west", text_ego_west, "agents.0.arm")):
         (tmp_path / f"{name}.yaml").write_text(body)

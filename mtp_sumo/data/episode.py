@@ -47,6 +47,7 @@ import numpy as np
 from mtp_sumo.data.config import DatasetConfig
 from mtp_sumo.data.grid import EpisodeSpec
 from mtp_sumo.network import Intersection
+from mtp_sumo.network.geometry import split_lane_id
 from mtp_sumo.rollout import TrafficLoop
 from mtp_sumo.sim.session import SnapshotSession, SumoError, SumoSession  # noqa: F401 (SnapshotSession: re-exported)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
@@ -139,7 +140,7 @@ class EpisodeRunner:
             self._end_s[key] = movement.s_at_distance_after_centre(config.end_distance_m)
             exit_length = movement.length_m - movement.lane_offsets_m[movement.lanes[-1]]
             self._park[key] = (movement.edges[-1], max(0.0, exit_length - PARKING_MARGIN_M),
-                               int(movement.lanes[-1].rsplit("_", 1)[1]))
+                               split_lane_id(movement.lanes[-1])[1])
 
     def close(self) -> None:
         self.session.close()

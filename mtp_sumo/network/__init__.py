@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from mtp_sumo.network.build import NetworkError, default_net_file, derive_unsignalised
-from mtp_sumo.network.geometry import ARM_NAMES, GeometryError, Intersection, Movement, load_intersection
+from mtp_sumo.network.geometry import (ARM_NAMES, GeometryError, Intersection, MissingArmError, Movement,
+                                       load_intersection)
 
 
 def resolve_intersection(net_file: Path | str | None, junction_id: str) -> Intersection:
@@ -16,5 +17,5 @@ def resolve_intersection(net_file: Path | str | None, junction_id: str) -> Inter
     return load_intersection(derive_unsignalised(Path(net_file), junction_id), junction_id)
 
 
-__all__ = ["ARM_NAMES", "GeometryError", "Intersection", "Movement", "NetworkError", "default_net_file",
-           "derive_unsignalised", "load_intersection", "resolve_intersection"]
+__all__ = ["ARM_NAMES", "GeometryError", "Intersection", "MissingArmError", "Movement", "NetworkError",
+           "default_net_file", "derive_unsignalised", "load_intersection", "resolve_intersection"]

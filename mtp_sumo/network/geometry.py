@@ -63,6 +63,25 @@ class GeometryError(UserError, ValueError):
     """The junction does not have the shape the harness needs; the message is one line."""
 
 
+class MissingArmError(GeometryError):
+    """A T junction has no arm in the slot asked for (``slot``: 0 south, 1 east, 2 north, 3 west)."""
+
+    def __init__(self, message: str, slot: int):
+        super().__init__(message)
+        self.slot = slot
+
+
+def split_lane_id(lane_id: str) -> tuple[str, int]:
+    """A SUMO lane id ``EDGE_INDEX`` -> ``(EDGE, INDEX)``."""
+    edge, index = lane_id.rsplit("_", 1)
+    return edge, int(index)
+
+
+def _wrap_rad(angle):
+    """An angle (rad; a number or an array) wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
 def arm_index(name_or_index: str | int) -> int:
     if isinstance(name_or_index, int):
         return name_or_index
@@ -262,8 +281,8 @@ class Intersection:
         for arm in self.arms:
             if arm.index == k:
                 return arm
-        raise GeometryError(f"junction {self.junction_id} has no {ARM_NAMES[k]} arm "
-                            f"(its arms: {', '.join(a.name for a in self.arms)})")
+        raise MissingArmError(f"junction {self.junction_id} has no {ARM_NAMES[k]} arm "
+                              f"(its arms: {', '.join(a.name for a in self.arms)})", k)
 
     def movement(self, origin: int | str, destination: int | str) -> Movement:
         key = (arm_index(origin), arm_index(destination))
@@ -283,7 +302,7 @@ class Intersection:
         (south) points exactly along -y (on a T junction without a south arm: the east arm along +x): 0 on
         the bundled cross (and below 1e-9 rad counts as 0)."""
         first = self.arms[0]  # the lowest slot present: south, or on a T without one, east
-        rot = (-math.pi / 2 + first.index * math.pi / 2 - first.angle_rad + math.pi) % (2 * math.pi) - math.pi
+        rot = _wrap_rad(-math.pi / 2 + first.index * math.pi / 2 - first.angle_rad)
         return 0.0 if abs(rot) < 1e-9 else rot
 
     @property
@@ -305,7 +324,7 @@ class Intersection:
         out = np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], axis=-1)
         if heading_rad is None:
             return out
-        h = (np.asarray(heading_rad, dtype=float) + rot + math.pi) % (2 * math.pi) - math.pi
+        h = _wrap_rad(np.asarray(heading_rad, dtype=float) + rot)
         return out, h
 
     def from_frame(self, xy: np.ndarray) -> np.ndarray:
@@ -333,7 +352,7 @@ def _angle_of(points: np.ndarray, centre: np.ndarray) -> float:
 def _turn_name(origin_angle: float, destination_angle: float) -> str:
     # Heading in = opposite of origin arm direction; heading out = destination arm direction.
     heading_in = origin_angle + math.pi
-    delta = (destination_angle - heading_in + math.pi) % (2 * math.pi) - math.pi
+    delta = _wrap_rad(destination_angle - heading_in)
     if abs(delta) < math.radians(45):
         return "straight"
     return "left" if delta > 0 else "right"
@@ -463,7 +482,7 @@ def _direction(shape: list, at_end: bool) -> float:
 def _turn_between(before, after) -> float:
     """How much the road turns (rad, absolute) from edge ``before`` into edge ``after``."""
     d = _direction(after.getShape(), False) - _direction(before.getShape(), True)
-    return abs((d + math.pi) % (2 * math.pi) - math.pi)
+    return abs(_wrap_rad(d))
 
 
 def next_road_edge(edge, upstream: bool) -> tuple[object | None, str]:
@@ -517,7 +536,7 @@ def follow_road(edge, upstream: bool, reach_m: float, length_m: float | None = N
     return chain, covered, ""
 
 
-def _followed_lanes(net, lane, edges: list, upstream: bool) -> tuple[list[str], list[str], list[str], str]:
+def _followed_lanes(net, lane, edges: list, upstream: bool) -> tuple[list[str], list[str], str]:
     """Map a chain of followed edges (:func:`follow_road`) onto lanes from ``lane`` (a sumolib lane): per
     edge the lane connected to the previous one (the lowest index), with the internal lanes of the node
     between. Returns ``(lanes in driving order, excluding lane; the normal lanes among them; why the
@@ -537,15 +556,13 @@ def _followed_lanes(net, lane, edges: list, upstream: bool) -> tuple[list[str], 
         if upstream:
             conn = min(conns, key=lambda c: c.getFromLane().getIndex())
             piece = _lane_chain(net, conn)[:-1]  # its lane and the node's internal lanes
-            path = piece + path
+            path, current = piece + path, conn.getFromLane()
             normal.insert(0, piece[0])
-            current = conn.getFromLane()
         else:
             conn = min(conns, key=lambda c: c.getToLane().getIndex())
-            piece = _lane_chain(net, conn)[1:]
-            path = path + piece
+            piece = _lane_chain(net, conn)[1:]  # the node's internal lanes and its lane
+            path, current = path + piece, conn.getToLane()
             normal.append(piece[-1])
-            current = conn.getToLane()
     return path, normal, ""
 
 
@@ -567,8 +584,8 @@ def pair_arms(incoming: list, outgoing: list, centre: np.ndarray) -> tuple[list[
         if not free:
             unpaired.append(in_id)
             continue
-        best = min(free, key=lambda o: abs((out_angles[o] - a_in + math.pi) % (2 * math.pi) - math.pi))
-        if abs((out_angles[best] - a_in + math.pi) % (2 * math.pi) - math.pi) > ARM_PAIR_TOLERANCE_RAD:
+        best = min(free, key=lambda o: abs(_wrap_rad(out_angles[o] - a_in)))
+        if abs(_wrap_rad(out_angles[best] - a_in)) > ARM_PAIR_TOLERANCE_RAD:
             unpaired.append(in_id)
             continue
         used_out.add(best)
@@ -596,8 +613,7 @@ def _t_junction_slots(angles: list[float]) -> list[int]:
         free = [k for k in range(4) if k != missing]
         for shift in range(3):
             slots = free[shift:] + free[:shift]
-            cost = sum(((a - (-math.pi / 2 + k * math.pi / 2) + math.pi) % (2 * math.pi) - math.pi) ** 2
-                       for a, k in zip(angles, slots))
+            cost = sum(_wrap_rad(a - (-math.pi / 2 + k * math.pi / 2)) ** 2 for a, k in zip(angles, slots))
             if best is None or round(cost, 9) < round(best[0], 9):
                 best = (cost, slots)
     return best[1]
@@ -667,7 +683,7 @@ def _load_cached(net_file: str, mtime_ns: int, junction_id: str) -> Intersection
             exit_end = cut or exit_end
             lanes = [*up_lanes, *core, *down_lanes]
             route_lanes = [*up_normal, core[0], core[-1], *down_normal]
-            edges = tuple(lane.rsplit("_", 1)[0] for lane in route_lanes)
+            edges = tuple(split_lane_id(lane)[0] for lane in route_lanes)
             if len(set(lanes)) != len(lanes):
                 raise GeometryError(f"junction {junction_id!r}: the road followed from arm {o.name} to arm "
                                     f"{d.name} passes the same lane twice")

@@ -57,6 +57,11 @@ def _without_missing_arms(pred, arms: set[int]):
                                trajectories=np.asarray(pred.trajectories)[keep])
 
 
+def _driven_along_path(obs: Observation, speeds_mps: np.ndarray) -> np.ndarray:
+    """Centre positions (T, 2) of the ego driving its path from now at ``speeds_mps`` (T,), one per step."""
+    return obs.ego_movement.position(obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(speeds_mps) * obs.step_s)
+
+
 def commit_s(obs: Observation, margin_m: float = 1.0) -> float:
     """Arc length (m) along the ego's path that its front must not pass if it is to stop out of every other
     agent's way: the first conflict zone of its path with any movement from the others' origin arms
@@ -258,16 +263,11 @@ class MTPnav(Planner):
         so that MTPnav never plans faster than the autopilot and MPC may drive: the model's ego
         futures come from drivers up to 12.5 m/s and ran at up to twice the target (and the limit)."""
         v_max = float(obs.ego_params.target_speed_mps)
-        out = np.asarray(plans_xy, dtype=float)
-        copied = False
+        out = np.array(plans_xy, dtype=float)
         for k in range(len(out)):
             _s, v = _speed_profile_along(obs.ego_movement, out[k], obs.step_s)
-            if v.max() <= v_max + 1e-6:
-                continue
-            if not copied:
-                out, copied = out.copy(), True
-            s = obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(np.clip(v, 0.0, v_max)) * obs.step_s
-            out[k] = obs.ego_movement.position(s)
+            if v.max() > v_max + 1e-6:
+                out[k] = _driven_along_path(obs, np.clip(v, 0.0, v_max))
         return out
 
     def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
@@ -280,7 +280,7 @@ class MTPnav(Planner):
         if np.all(v_free <= v_mode + 0.05):
             return None
         v = np.maximum(v_mode, v_free)
-        return obs.ego_movement.position(obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(v) * obs.step_s)
+        return _driven_along_path(obs, v)
 
     def overlay(self) -> list[OverlayLine]:
         """A polyline per agent per predicted mode, shaded by the mode's probability; the chosen plan

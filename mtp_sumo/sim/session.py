@@ -22,6 +22,7 @@ import traci.constants as tc
 
 from mtp_sumo.errors import UserError
 from mtp_sumo.network import Intersection
+from mtp_sumo.network.geometry import split_lane_id
 from mtp_sumo.sumo_tools import sumo_binary
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_sumo_angle
 from mtp_sumo.trial import VehicleSpec
@@ -254,7 +255,7 @@ class SumoSession:
         depart_speed = movement.departure_speed_mps(start_s, p.target_speed_mps, p.decel_mps2)
         self.sumo.vehicle.add(
             spec.vehicle_id, _route_id(spec.movement, k), typeID=vtype, depart=depart,
-            departLane=lane.rsplit("_", 1)[1], departPos=f"{pos_m:.3f}", departSpeed=f"{depart_speed:.3f}")
+            departLane=str(split_lane_id(lane)[1]), departPos=f"{pos_m:.3f}", departSpeed=f"{depart_speed:.3f}")
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
         self._fixed[spec.vehicle_id] = (start_s, 0.5 * CAR_LENGTH_M, spec.movement)
@@ -335,9 +336,7 @@ class SumoSession:
         self._constraint[vehicle_id] = constraint
 
     def _approach_lane(self, movement: tuple[int, int]) -> tuple[str, int]:
-        lane = self.intersection.movements[movement].approach_lane
-        edge, index = lane.rsplit("_", 1)
-        return edge, int(index)
+        return split_lane_id(self.intersection.movements[movement].approach_lane)
 
     def take_over(self, vehicle_id: str, controller: str) -> None:
         """Every SUMO check off: the controller's setSpeed is exact from now on (the driver's
