@@ -1,13 +1,15 @@
 """Dataset generation speed: the full generator against bare SUMO stepping of the same episodes.
 
     python benchmarks/generation.py [--dataset scenarios/datasets/three_agent.yaml] [--episodes 1000]
-                                    [--rounds 2]
+                                    [--rounds 2] [--copies 8]
 
 The episodes: the first ``--episodes`` ids of the dataset's ``--limit`` selection (the same ids
 ``mtp-sumo generate --limit N`` runs). Measured, ``--rounds`` times each, in alternating order:
 
 * ``generator_1w`` / ``generator_2w``: :func:`mtp_sumo.data.generate.generate` into a fresh folder
-  with 1 and 2 local workers: drivers, recording, collision checks, labelling, Parquet writing,
+  with 1 and 2 local workers, each running ``--copies`` episodes side by side (the default of
+  ``mtp-sumo generate``); ``generator_1w_1copy``: 1 worker, one episode per SUMO instance (what
+  ``--copies 1`` does, and every version before the copies did): drivers, recording, collision checks, labelling, Parquet writing,
   checksums and the manifest. Timed from the workers being ready (SUMO started in each; process
   start-up, about 1-2 s, is reported apart as ``startup_s``) to the manifest being written.
 * ``bare``: in this process, for each of the same episodes, ``SumoSession.reset(seed)`` (a libsumo
@@ -17,6 +19,7 @@ The episodes: the first ``--episodes`` ids of the dataset's ``--limit`` selectio
 * ``bare_2p``: the same split over two processes (what the machine itself scales to).
 
 Rates are episodes/s; "per worker" divides by the workers. ``ratio`` = generator (1 worker) / bare;
+``copies_gain`` = generator (1 worker, ``--copies``) / generator (1 worker, one copy);
 ``scaling`` = generator 2 workers / 1 worker. CPU-time figures (``_cpu``: the workers' process time
 against this process's thread time for bare) are printed too: on a shared machine they are the
 robust ones. The best round of each variant is reported (the least disturbed by other load).
@@ -46,6 +49,7 @@ from mtp_sumo.data.episode import vehicle_specs  # noqa: E402
 from mtp_sumo.data.generate import generate  # noqa: E402
 from mtp_sumo.data.grid import episode_spec, select_ids  # noqa: E402
 from mtp_sumo.data.store import open_dataset  # noqa: E402
+from mtp_sumo.network.copies import DEFAULT_COPIES  # noqa: E402
 
 
 def _bare(config, items) -> tuple[float, float]:
@@ -85,11 +89,11 @@ def _bare_2p(path: Path, items) -> float:
         return time.perf_counter() - t0
 
 
-def _generator(config, limit: int, workers: int) -> dict:
+def _generator(config, limit: int, workers: int, copies: int) -> dict:
     out = Path(tempfile.mkdtemp(prefix="mtp_gen_bench_"))
     try:
         before = resource.getrusage(resource.RUSAGE_SELF)
-        summary = generate(config, out / "ds", workers=workers, limit=limit, progress=False)
+        summary = generate(config, out / "ds", workers=workers, limit=limit, progress=False, copies=copies)
         after = resource.getrusage(resource.RUSAGE_SELF)
         lengths = {}
         if workers == 1:
@@ -110,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", default=str(ROOT / "scenarios" / "datasets" / "three_agent.yaml"))
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--copies", type=int, default=DEFAULT_COPIES,
+                        help="episodes side by side per worker (default: mtp-sumo generate's, %(default)s)")
     args = parser.parse_args(argv)
 
     config = load_dataset_config(args.dataset)
@@ -118,10 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     ids = [int(i) for i in select_ids(config, args.episodes)]
     load_start = os.getloadavg()[0]
 
-    runs: dict[str, list] = {"generator_1w": [], "generator_2w": [], "bare": [], "bare_2p": []}
+    runs: dict[str, list] = {"generator_1w": [], "generator_2w": [], "generator_1w_1copy": [], "bare": [],
+                             "bare_2p": []}
     lengths: dict[int, int] = {}
     for r in range(args.rounds):
-        order = ["generator_1w", "bare", "generator_2w", "bare_2p"]
+        order = ["generator_1w", "bare", "generator_2w", "generator_1w_1copy", "bare_2p"]
         if r % 2:
             order = order[::-1]
         if not lengths:  # bare needs the generator's episode lengths
@@ -129,11 +136,14 @@ def main(argv: list[str] | None = None) -> int:
             order.insert(0, "generator_1w")
         for variant in order:
             if variant == "generator_1w":
-                res = _generator(config, args.episodes, 1)
+                res = _generator(config, args.episodes, 1, args.copies)
                 lengths = lengths or res.pop("lengths")
                 res.pop("lengths", None)
             elif variant == "generator_2w":
-                res = _generator(config, args.episodes, 2)
+                res = _generator(config, args.episodes, 2, args.copies)
+                res.pop("lengths", None)
+            elif variant == "generator_1w_1copy":
+                res = _generator(config, args.episodes, 1, 1)
                 res.pop("lengths", None)
             elif variant == "bare":
                 items = [(eid, lengths.get(eid, 0)) for eid in ids]
@@ -143,12 +153,13 @@ def main(argv: list[str] | None = None) -> int:
                 items = [(eid, lengths.get(eid, 0)) for eid in ids]
                 res = {"wall": _bare_2p(Path(args.dataset), items)}
             runs[variant].append(res)
-            print(f"round {r} {variant:13s} {res['wall']:7.2f} s  {args.episodes / res['wall']:7.1f} episodes/s",
+            print(f"round {r} {variant:18s} {res['wall']:7.2f} s  {args.episodes / res['wall']:7.1f} episodes/s",
                   flush=True)
 
     n = args.episodes
     best = {k: min(v, key=lambda x: x["wall"]) for k, v in runs.items()}
     g1, g2, bare, bare2 = best["generator_1w"], best["generator_2w"], best["bare"], best["bare_2p"]
+    g1_1copy = best["generator_1w_1copy"]
     steps = sum(lengths.get(e, 0) for e in ids)
     figures = {
         "dataset": Path(args.dataset).name, "n_agents": config.n_agents, "episodes": n,
@@ -162,7 +173,11 @@ def main(argv: list[str] | None = None) -> int:
         "generator_1w_ms_per_episode": 1e3 * g1["wall"] / n,
         "generator_2w_eps_per_s": n / g2["wall"],
         "generator_2w_eps_per_s_per_worker": n / g2["wall"] / 2,
+        "copies": args.copies,
+        "generator_1w_1copy_eps_per_s": n / g1_1copy["wall"],
+        "copies_gain": g1_1copy["wall"] / g1["wall"],
         "ratio_generator_vs_bare": bare["wall"] / g1["wall"],
+        "ratio_generator_1copy_vs_bare": bare["wall"] / g1_1copy["wall"],
         "scaling_1_to_2_workers": g1["wall"] / g2["wall"],
         "startup_s": g1["startup"],
         "bare_cpu_ms_per_episode": 1e3 * bare["cpu"] / n,
@@ -182,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
           f"({figures['generator_1w_ms_per_episode']:.2f} ms; worker CPU "
           f"{figures['generator_worker_cpu_ms_per_episode']:.2f} ms, parent CPU "
           f"{figures['parent_cpu_ms_per_episode']:.2f} ms)")
+    print(f"  generator, 1 wkr, 1 copy {figures['generator_1w_1copy_eps_per_s']:7.1f} episodes/s  "
+          f"({args.copies} copies: x{figures['copies_gain']:.2f})")
     print(f"  generator, 2 wkr   {figures['generator_2w_eps_per_s']:7.1f} episodes/s  "
           f"({figures['generator_2w_eps_per_s_per_worker']:.1f} per worker)")
     print(f"  generator / bare   {figures['ratio_generator_vs_bare']:.2f} (CPU {figures['ratio_generator_vs_bare_cpu']:.2f}); "

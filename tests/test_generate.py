@@ -506,3 +506,13 @@ def test_coordinated_regime_episode_runs_and_nobody_collides(runner):
     finally:
         r.close()
     assert statuses.count(STATUS_OK) == len(statuses), statuses
+
+
+def test_episodes_side_by_side_give_identical_content(clean_run, tmp_path):
+    """The default runs 8 episodes side by side per SUMO instance; 1 (the network itself) and 3 copies
+    with 2 workers give the same bytes."""
+    out, _ = clean_run
+    for copies, workers in ((1, 1), (3, 2)):
+        other = tmp_path / f"copies{copies}"
+        generate(_config(), other, workers=workers, limit=200, progress=False, copies=copies)
+        assert _content(other) == _content(out), f"copies={copies}"

@@ -1,5 +1,5 @@
 """The ``generate`` verb: ``mtp-sumo generate DATASET.yaml --out DIR [--workers N] [--executor local|ray]
-[--ray-address ADDR] [--limit N] [--quiet]``.
+[--ray-address ADDR] [--limit N] [--copies K] [--quiet]``.
 
 ``add_parsers(subparsers)`` registers the verb on ``mtp_sumo.cli``'s parser, which turns a user
 error into one line on stderr and exit status 2, and Ctrl-C into exit status 130 (rerun the same
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from mtp_sumo.network.copies import DEFAULT_COPIES
 
 
 def _positive(text: str) -> int:
@@ -32,7 +34,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         raise _usage("--ray-address needs --executor ray")
     try:
         summary = generate(config, Path(args.out), workers=args.workers, executor=args.executor,
-                           ray_address=args.ray_address, limit=args.limit, progress=not args.quiet)
+                           ray_address=args.ray_address, limit=args.limit, progress=not args.quiet,
+                           copies=args.copies)
     except StoreError as exc:
         raise _usage(str(exc)) from None
     except RuntimeError as exc:
@@ -66,5 +69,8 @@ def add_parsers(subparsers) -> None:
                                            "(default: start a local Ray instance)")
     gen.add_argument("--limit", type=_positive,
                      help="generate a reproducible subset of this many episodes (the same ids every time)")
+    gen.add_argument("--copies", type=_positive, default=DEFAULT_COPIES,
+                     help="episodes each worker runs side by side in one SUMO instance, on that many copies of "
+                          "the network (default: %(default)s; the dataset is byte-identical for any value)")
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_cmd_generate)

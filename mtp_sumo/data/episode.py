@@ -49,7 +49,8 @@ from mtp_sumo.data.grid import EpisodeSpec
 from mtp_sumo.network import Intersection
 from mtp_sumo.network.geometry import split_lane_id
 from mtp_sumo.rollout import TrafficLoop
-from mtp_sumo.sim.session import SnapshotSession, SumoError, SumoSession  # noqa: F401 (SnapshotSession: re-exported)
+from mtp_sumo.sim.session import (CopiesSession, SnapshotSession, SumoError,  # noqa: F401 (re-exported)
+                                  SumoSession)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
 from mtp_sumo.trial import DriverParams, VehicleSpec, cap_at_speed_limit, draw_params
 
@@ -145,8 +146,73 @@ class EpisodeRunner:
     def close(self) -> None:
         self.session.close()
 
+    @property
+    def copies(self) -> int:
+        """Episodes this runner runs side by side (its session's network copies; 1 for a plain session)."""
+        return len(self.session.copies) if isinstance(self.session, CopiesSession) else 1
+
     def run(self, spec: EpisodeSpec) -> EpisodeResult:
-        config, session = self.config, self.session
+        """One episode (on a :class:`CopiesSession`, alone in its first copy)."""
+        if isinstance(self.session, CopiesSession):
+            outcome = self.run_batch([spec])[0]
+            if isinstance(outcome, BaseException):
+                raise outcome
+            return outcome
+        episode = self.episode(spec, self.session)
+        while True:
+            try:
+                next(episode)  # the episode's own session steps SUMO
+            except StopIteration as done:
+                return done.value
+
+    def run_batch(self, specs: list[EpisodeSpec], inject: list[bool] | None = None
+                  ) -> list[EpisodeResult | BaseException]:
+        """Up to K episodes side by side, one per network copy of this runner's :class:`CopiesSession`.
+
+        Each outcome is the episode's result or the exception it raised (the others go on without it).
+        ``inject[i]``: episode i raises :class:`InjectedFailure` at its start (the test hook)."""
+        owner = self.session
+        if len(specs) > len(owner.copies):
+            raise ValueError(f"{len(specs)} episodes for {len(owner.copies)} network copies")
+        outcomes: list[EpisodeResult | BaseException | None] = [None] * len(specs)
+        live: dict[int, object] = {}
+        owner.reset(0)
+        for i, spec in enumerate(specs):
+            copy = owner.copies[i]
+            try:
+                if inject is not None and inject[i]:
+                    raise InjectedFailure("injected failure (attempt 1)")
+                episode = self.episode(spec, copy)
+                next(episode)  # start: the copy's vehicles are in, waiting for the first step
+                live[i] = episode
+            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
+                outcomes[i] = exc
+                copy.release()
+        while live:
+            try:
+                owner.step()
+            except Exception as exc:  # noqa: BLE001 - SUMO itself failed: every episode still running fails
+                for i in live:
+                    outcomes[i] = exc
+                break
+            for i, episode in list(live.items()):
+                try:
+                    next(episode)
+                    continue
+                except StopIteration as done:
+                    outcomes[i] = done.value
+                except Exception as exc:  # noqa: BLE001
+                    outcomes[i] = exc
+                del live[i]
+                owner.copies[i].release()
+        return outcomes  # type: ignore[return-value]
+
+    def episode(self, spec: EpisodeSpec, session: SumoSession):
+        """One episode in ``session`` as a generator: it yields once before each SUMO step and returns the
+        :class:`EpisodeResult`. In a plain session the episode steps SUMO itself (the yield is only a
+        pause); in a :class:`~mtp_sumo.sim.session.CopySession` the owner steps every copy at once
+        between two resumptions (:meth:`run_batch`)."""
+        config = self.config
         step_s = config.step_s
         n = spec.n_agents
         vehicles = vehicle_specs(spec, self.intersection, config)
@@ -171,6 +237,7 @@ class EpisodeRunner:
         times: list[float] = []
         agents = list(zip(ids, end_s, free_s))
         for _ in range(n_steps):
+            yield
             t, states = loop.step()
             if len(states) != n:
                 missing = [vid for vid in ids if vid not in states]
@@ -218,20 +285,50 @@ class EpisodeRunner:
                              mode_key=mode_to_key(mode))
 
 
+def _reason(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
+
 def run_with_retry(runner: EpisodeRunner, spec: EpisodeSpec, inject_failures: int = 0,
-                   attempts: int = 2) -> EpisodeResult:
+                   attempts: int = 2, first_attempt: int = 0, reason: str = "") -> EpisodeResult:
     """Run an episode; on an exception drop the SUMO instance and try once more, then record the failure.
 
     ``inject_failures``: the first that many attempts raise :class:`InjectedFailure` (tests).
+    ``first_attempt``: attempts already made (by :func:`run_episodes`' batch), the last one's ``reason``.
     Outcomes (ok / collision / timeout) are deterministic, so only exceptions are retried.
     """
-    reason = ""
-    for attempt in range(attempts):
+    for attempt in range(first_attempt, attempts):
         try:
             if attempt < inject_failures:
                 raise InjectedFailure(f"injected failure (attempt {attempt + 1})")
             return runner.run(spec)
         except Exception as exc:  # noqa: BLE001 - any failure of one episode must not stop the run
             runner.session.abandon()
-            reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+            reason = _reason(exc)
     return EpisodeResult(spec, "failed", f"failed after {attempts} attempts: {reason}")
+
+
+def run_episodes(runner: EpisodeRunner, specs: list[EpisodeSpec], inject_failures: dict[int, int] | None = None,
+                 attempts: int = 2) -> list[EpisodeResult]:
+    """Every episode of ``specs``, in order, each retried as :func:`run_with_retry` does.
+
+    On a runner with K network copies they run K at a time side by side (:meth:`EpisodeRunner.run_batch`);
+    an episode that raises there is retried alone on a fresh SUMO instance, so that it fails alone and
+    its outcome is the one it would have had one episode per instance.
+    """
+    inject_failures = inject_failures or {}
+    if runner.copies == 1:
+        return [run_with_retry(runner, spec, inject_failures.get(spec.episode_id, 0), attempts) for spec in specs]
+    out: list[EpisodeResult] = []
+    k = runner.copies
+    for start in range(0, len(specs), k):
+        batch = specs[start:start + k]
+        outcomes = runner.run_batch(batch, inject=[inject_failures.get(s.episode_id, 0) > 0 for s in batch])
+        if any(isinstance(o, BaseException) for o in outcomes):
+            runner.session.abandon()  # the retries, and the next batch, on a fresh instance
+        for spec, outcome in zip(batch, outcomes):
+            if isinstance(outcome, BaseException):
+                outcome = run_with_retry(runner, spec, inject_failures.get(spec.episode_id, 0), attempts,
+                                         first_attempt=1, reason=_reason(outcome))
+            out.append(outcome)
+    return out

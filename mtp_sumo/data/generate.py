@@ -17,6 +17,11 @@ them; each episode starts SUMO from the same snapshot; drivers and draws are see
 contents and file bytes do not depend on which worker ran what, so any number of workers, local
 or on Ray, gives byte-identical shards and manifest.
 
+Episodes side by side: each worker runs ``copies`` episodes at a time in its one SUMO instance, on a
+network holding that many copies of the junction (:mod:`mtp_sumo.network.copies`); one SUMO step then
+serves them all. The copies do not interact and start from the same snapshot, so the shards are
+byte-identical for any ``copies`` too (tests/test_copies.py).
+
 Failures: an episode that raises is retried once on a fresh SUMO instance, then recorded as failed
 with its reason; a chunk whose worker process dies is run once more, then all its episodes are
 recorded as failed; an episode that does not finish within ``time_limit_s`` is failed with reason
@@ -40,6 +45,7 @@ from tqdm import tqdm
 from mtp_sumo import parallel
 from mtp_sumo.data.config import DatasetConfig
 from mtp_sumo.data.grid import episode_spec, grid_size, select_ids, shard_blocks
+from mtp_sumo.network.copies import DEFAULT_COPIES
 from mtp_sumo.data.store import (MANIFEST, SHARD_RE, SHARDS_DIR, ShardInfo, StoreError, build_manifest,
                                  check_shard_belongs, episode_rows, read_shard_info, remove_stale_temporaries,
                                  sha256_file, shard_path, write_manifest, write_shard)
@@ -57,6 +63,7 @@ class ChunkTask:
     chunk: int
     episode_ids: tuple[int, ...]
     inject_failures: dict[int, int] = field(default_factory=dict)
+    copies: int = 1  #: episodes side by side in the worker's SUMO instance (no effect on what comes out)
 
 
 @dataclass
@@ -72,35 +79,41 @@ class ChunkResult:
     cpu_seconds: float = 0.0  #: CPU time of the worker process on the chunk
 
 
-def episode_runner(config: DatasetConfig):
-    """This process's runner for ``config`` (one SUMO instance per process, kept across tasks)."""
+def episode_runner(config: DatasetConfig, copies: int = 1):
+    """This process's runner for ``config`` (one SUMO instance per process, kept across tasks), on
+    ``copies`` copies of the network (1: the network itself)."""
 
     def build():
         from mtp_sumo.data.config import dataset_intersection
-        from mtp_sumo.data.episode import EpisodeRunner, SnapshotSession
+        from mtp_sumo.data.episode import EpisodeRunner
+        from mtp_sumo.sim.session import CopiesSession, SnapshotSession
 
         intersection = dataset_intersection(config)
-        return EpisodeRunner(config, SnapshotSession(intersection, config.step_s, snapshot_seed=config.seed))
+        if copies > 1:
+            session = CopiesSession(intersection, config.step_s, n_copies=copies, snapshot_seed=config.seed)
+        else:
+            session = SnapshotSession(intersection, config.step_s, snapshot_seed=config.seed)
+        return EpisodeRunner(config, session)
 
-    return parallel.process_local("sumo", ("dataset", config.config_hash), build)
+    return parallel.process_local("sumo", ("dataset", config.config_hash, copies), build)
 
 
-def warm_worker(config: DatasetConfig) -> None:
+def warm_worker(job: tuple[DatasetConfig, int]) -> None:
     """Start SUMO in this worker (one empty episode reset) so that timing excludes start-up."""
-    runner = episode_runner(config)
+    config, copies = job
+    runner = episode_runner(config, copies)
     runner.session.reset(0)
 
 
 def run_chunk(task: ChunkTask) -> ChunkResult:
     """Run a chunk's episodes in this worker; never raises for an episode's failure."""
-    from mtp_sumo.data.episode import STATUS_COLLISION, STATUS_OK, STATUS_TIMEOUT, run_with_retry
+    from mtp_sumo.data.episode import STATUS_COLLISION, STATUS_OK, STATUS_TIMEOUT, run_episodes
 
     t0, c0 = time.perf_counter(), time.process_time()
-    runner = episode_runner(task.config)
+    runner = episode_runner(task.config, task.copies)
     kept, pruned, failed = [], [], []
-    for eid in task.episode_ids:
-        spec = episode_spec(task.config, eid)
-        result = run_with_retry(runner, spec, inject_failures=task.inject_failures.get(eid, 0))
+    specs = [episode_spec(task.config, eid) for eid in task.episode_ids]
+    for eid, result in zip(task.episode_ids, run_episodes(runner, specs, task.inject_failures)):
         if result.status == STATUS_OK:
             kept.append(result)
         elif result.status == STATUS_COLLISION:
@@ -197,12 +210,18 @@ def _check_manifest(out_dir: Path, config: DatasetConfig, limit: int | None) -> 
 
 def generate(config: DatasetConfig, out_dir: Path | str, workers: int | None = None, executor: str = "local",
              ray_address: str | None = None, limit: int | None = None, progress: bool = True,
-             chunk_size: int = DEFAULT_CHUNK, inject_failures: dict[int, int] | None = None) -> GenerateSummary:
-    """Generate (or resume) the dataset of ``config`` into ``out_dir``; returns what was done."""
+             chunk_size: int = DEFAULT_CHUNK, inject_failures: dict[int, int] | None = None,
+             copies: int = DEFAULT_COPIES) -> GenerateSummary:
+    """Generate (or resume) the dataset of ``config`` into ``out_dir``; returns what was done.
+
+    ``copies``: episodes each worker runs side by side in its SUMO instance (on that many copies of the
+    network); the shards are byte-identical for any value."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     if limit is not None and limit < 1:
         raise ValueError(f"--limit must be at least 1, got {limit}")
+    if copies < 1:
+        raise ValueError(f"--copies must be at least 1, got {copies}")
     if inject_failures is None:
         inject_failures = parse_injections(os.environ.get(INJECT_ENV))
     ids = select_ids(config, limit)
@@ -224,7 +243,7 @@ def generate(config: DatasetConfig, out_dir: Path | str, workers: int | None = N
         for j, part in enumerate(parts):
             ids_part = tuple(int(i) for i in part)
             inj = {i: inject_failures[i] for i in ids_part if i in inject_failures}
-            tasks.append(ChunkTask(config, k, j, ids_part, inj))
+            tasks.append(ChunkTask(config, k, j, ids_part, inj, copies))
 
     generation_s = 0.0
     worker_seconds = worker_cpu = 0.0
@@ -233,7 +252,7 @@ def generate(config: DatasetConfig, out_dir: Path | str, workers: int | None = N
         ex = parallel.make_executor(executor, workers, ray_address)
         bar = None
         try:
-            ex.warmup(warm_worker, config)
+            ex.warmup(warm_worker, (config, copies))
             t_gen = time.perf_counter()
             done_eps = sum(len(blocks[k]) for k in done)
             bar = tqdm(total=len(ids), initial=done_eps, unit="ep", desc=config.name, disable=not progress,

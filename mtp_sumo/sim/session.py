@@ -117,13 +117,21 @@ class SumoSession:
         self._profiles_xml = ""
         self.use_profiles(profiles)
         self._running = False
+        self._new_vehicle_tables()
+        self._drawn: dict[str, list[str]] = {}
+
+    #: prepended to every vehicle, vType, route and edge id this session sends to SUMO ("" here; a copy's
+    #: own prefix in a :class:`CopySession`, which runs in one of K copies of the network)
+    id_prefix = ""
+
+    def _new_vehicle_tables(self) -> None:
         self._specs: dict[str, VehicleSpec] = {}
         self._length: dict[str, float] = {}
-        self._fixed: dict[str, tuple[float, float, tuple[int, int]]] = {}  # start_s, half length, movement
+        #: per vehicle: SUMO's id for it, start_s, half length, movement
+        self._fixed: dict[str, tuple[str, float, float, tuple[int, int]]] = {}
         self._controlled_by: dict[str, str] = {}
         self._speed_cmd: dict[str, float] = {}
         self._constraint: dict[str, "Constraint"] = {}
-        self._drawn: dict[str, list[str]] = {}
         self.time_s = 0.0
 
     # ----------------------------------------------------------------- lifecycle
@@ -163,11 +171,7 @@ class SumoSession:
             else:
                 self.sumo.start([sumo_binary("sumo"), *args])
             self._running = True
-            for (o, d), movement in self.intersection.movements.items():
-                # one route per edge a car may depart from (more than one where the road was followed upstream)
-                first_exit = movement.route_lanes.index(movement.exit_lane)
-                for k in range(first_exit):
-                    self.sumo.route.add(_route_id(movement.key, k), list(movement.edges[k:]))
+            self._add_routes("")
             self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
         except self._errors() as exc:
             self._running = False
@@ -176,6 +180,19 @@ class SumoSession:
         self._drawn: dict[str, list[str]] = {}
         self._profiles_changed = False
         self._clear_vehicles()
+
+    def _add_routes(self, prefix: str) -> None:
+        """Every movement's routes, ids and edges carrying ``prefix`` (a network copy's; "" in the original)."""
+        from mtp_sumo.network.copies import copied_id
+
+        for movement in self.intersection.movements.values():
+            # one route per edge a car may depart from (more than one where the road was followed upstream)
+            first_exit = movement.route_lanes.index(movement.exit_lane)
+            for k in range(first_exit):
+                edges = list(movement.edges[k:])
+                if prefix:
+                    edges = [copied_id(e, prefix) for e in edges]
+                self.sumo.route.add(prefix + _route_id(movement.key, k), edges)
 
     def _clear_vehicles(self) -> None:
         """Forget the vehicles of the last trial (their specs, controllers and constraints)."""
@@ -236,7 +253,8 @@ class SumoSession:
     def add_vehicle(self, spec: VehicleSpec) -> None:
         """Insert a vehicle with its own copy of its profile's vType, carrying its drawn parameters."""
         p = spec.params
-        vtype = f"vt_{spec.vehicle_id}"
+        sumo_id = self.id_prefix + spec.vehicle_id
+        vtype = f"vt_{sumo_id}"
         v = self.sumo.vehicletype
         v.copy(vtype_id(p.profile) if p.profile in self._profile_names else BASE_VTYPE, vtype)
         v.setMaxSpeed(vtype, p.target_speed_mps)
@@ -254,11 +272,11 @@ class SumoSession:
         # the target speed, unless a slow lane just ahead (a sharp bend upstream on a real map) forbids it
         depart_speed = movement.departure_speed_mps(start_s, p.target_speed_mps, p.decel_mps2)
         self.sumo.vehicle.add(
-            spec.vehicle_id, _route_id(spec.movement, k), typeID=vtype, depart=depart,
+            sumo_id, self.id_prefix + _route_id(spec.movement, k), typeID=vtype, depart=depart,
             departLane=str(split_lane_id(lane)[1]), departPos=f"{pos_m:.3f}", departSpeed=f"{depart_speed:.3f}")
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
-        self._fixed[spec.vehicle_id] = (start_s, 0.5 * CAR_LENGTH_M, spec.movement)
+        self._fixed[spec.vehicle_id] = (sumo_id, start_s, 0.5 * CAR_LENGTH_M, spec.movement)
         self._controlled_by[spec.vehicle_id] = "driver"
 
     def step(self) -> None:
@@ -269,21 +287,30 @@ class SumoSession:
             self.sumo.vehicle.subscribe(vid, _SUBSCRIBED)
         self._colliding = sim.get(tc.VAR_COLLIDING_VEHICLES_NUMBER, 0)
 
+    def _subscription_results(self) -> dict:
+        return self.sumo.vehicle.getAllSubscriptionResults()
+
+    def _lane(self, sumo_lane_id: str) -> str:
+        """A lane id as the intersection knows it (a copy maps its own lanes back to the original's)."""
+        return sumo_lane_id
+
     def states(self) -> dict[str, VehicleState]:
         """Every vehicle in the network now, keyed by id in insertion order (libsumo and traci agree)."""
         out: dict[str, VehicleState] = {}
         fixed = self._fixed
         controlled_by = self._controlled_by
+        lane_of = None if not self.id_prefix else self._lane
         cos, sin, radians, pi, two_pi = math.cos, math.sin, math.radians, math.pi, 2 * math.pi
-        results = self.sumo.vehicle.getAllSubscriptionResults()
-        for vid, (start_s, half, movement) in fixed.items():  # insertion order, whatever the backend
-            r = results.get(vid)
+        results = self._subscription_results()
+        for vid, (sumo_id, start_s, half, movement) in fixed.items():  # insertion order, whatever the backend
+            r = results.get(sumo_id)
             if r is None:
                 continue
             fx, fy = r[_POS]
             heading = (radians(90.0 - r[_ANGLE]) + pi) % two_pi - pi
+            lane = r[_LANE] if lane_of is None else lane_of(r[_LANE])
             out[vid] = VehicleState(vid, fx - half * cos(heading), fy - half * sin(heading), heading, r[_SPEED],
-                                    start_s + r[_DIST], r[_LANE], movement, controlled_by[vid])
+                                    start_s + r[_DIST], lane, movement, controlled_by[vid])
         return out
 
     def collisions(self) -> list[SumoCollision]:
@@ -298,7 +325,7 @@ class SumoSession:
         value = -1.0 if speed_mps is None else float(speed_mps)
         if self._speed_cmd.get(vehicle_id, -1.0) == value:
             return
-        self.sumo.vehicle.setSpeed(vehicle_id, value)
+        self.sumo.vehicle.setSpeed(self.id_prefix + vehicle_id, value)
         self._speed_cmd[vehicle_id] = value
 
     def constrain(self, vehicle_id: str, constraint: "Constraint") -> None:
@@ -311,32 +338,38 @@ class SumoSession:
         from mtp_sumo.sim.drivers import FREE
 
         old = self._constraint.get(vehicle_id, FREE)
-        if old == constraint:
+        if old is constraint or old == constraint:
             return
+        sumo_id = self.id_prefix + vehicle_id
         if old.stop_s != constraint.stop_s:
             spec = self._specs[vehicle_id]
             edge, lane = self._approach_lane(spec.movement)
             movement = self.intersection.movements[spec.movement]
             if old.stop_s is not None:
-                self.sumo.vehicle.setStop(vehicle_id, edge, pos=movement.lane_position(movement.approach_lane,
+                self.sumo.vehicle.setStop(sumo_id, edge, pos=movement.lane_position(movement.approach_lane,
                                                                                        old.stop_s),
                                           laneIndex=lane, duration=0)
             if constraint.stop_s is not None:
                 try:
-                    self.sumo.vehicle.setStop(vehicle_id, edge, laneIndex=lane, duration=1e6,
+                    self.sumo.vehicle.setStop(sumo_id, edge, laneIndex=lane, duration=1e6,
                                               pos=movement.lane_position(movement.approach_lane, constraint.stop_s))
                 except self.errors:
                     constraint = dataclasses.replace(constraint, stop_s=None)
         if old.max_speed_mps != constraint.max_speed_mps:
             cap = constraint.max_speed_mps
-            self.sumo.vehicle.setMaxSpeed(vehicle_id, self._specs[vehicle_id].params.target_speed_mps
+            self.sumo.vehicle.setMaxSpeed(sumo_id, self._specs[vehicle_id].params.target_speed_mps
                                           if cap is None else float(cap))
         if old.speed_mps != constraint.speed_mps:
             self.set_speed(vehicle_id, constraint.speed_mps)
         self._constraint[vehicle_id] = constraint
 
     def _approach_lane(self, movement: tuple[int, int]) -> tuple[str, int]:
-        return split_lane_id(self.intersection.movements[movement].approach_lane)
+        edge, index = split_lane_id(self.intersection.movements[movement].approach_lane)
+        return self._edge(edge), index
+
+    def _edge(self, edge_id: str) -> str:
+        """An edge of the intersection as SUMO knows it here (a copy's own edge in a CopySession)."""
+        return edge_id
 
     def take_over(self, vehicle_id: str, controller: str) -> None:
         """Every SUMO check off: the controller's setSpeed is exact from now on (the driver's
@@ -344,11 +377,11 @@ class SumoSession:
         from mtp_sumo.sim.drivers import FREE
 
         self.constrain(vehicle_id, FREE)
-        self.sumo.vehicle.setSpeedMode(vehicle_id, SPEED_MODE_EXACT)
+        self.sumo.vehicle.setSpeedMode(self.id_prefix + vehicle_id, SPEED_MODE_EXACT)
         self._controlled_by[vehicle_id] = controller
 
     def hand_back(self, vehicle_id: str) -> None:
-        self.sumo.vehicle.setSpeedMode(vehicle_id, SPEED_MODE_DEFAULT)
+        self.sumo.vehicle.setSpeedMode(self.id_prefix + vehicle_id, SPEED_MODE_DEFAULT)
         self.set_speed(vehicle_id, None)
         self._controlled_by[vehicle_id] = "driver"
 
@@ -356,15 +389,17 @@ class SumoSession:
         """Place a vehicle's centre at (x, y) with a heading (kinematic control via moveToXY)."""
         half = 0.5 * self._length[vehicle_id]
         fx, fy = x_m + half * math.cos(heading_rad), y_m + half * math.sin(heading_rad)
-        self.sumo.vehicle.moveToXY(vehicle_id, "", -1, fx, fy, heading_to_sumo_angle(heading_rad), keepRoute=2)
+        self.sumo.vehicle.moveToXY(self.id_prefix + vehicle_id, "", -1, fx, fy, heading_to_sumo_angle(heading_rad),
+                                   keepRoute=2)
         self.set_speed(vehicle_id, speed_mps)
 
     def park(self, vehicle_id: str, edge_id: str, pos_m: float, lane_index: int = 0) -> None:
         """A stop (for good) at ``pos_m`` on ``edge_id``: keeps a finished dataset agent in the network."""
-        self.sumo.vehicle.setStop(vehicle_id, edge_id, pos=pos_m, laneIndex=lane_index, duration=1e6)
+        self.sumo.vehicle.setStop(self.id_prefix + vehicle_id, self._edge(edge_id), pos=pos_m, laneIndex=lane_index,
+                                  duration=1e6)
 
     def remove(self, vehicle_id: str) -> None:
-        self.sumo.vehicle.remove(vehicle_id)
+        self.sumo.vehicle.remove(self.id_prefix + vehicle_id)
 
     # ----------------------------------------------------------------- gui
     def screenshot(self, path: Path) -> None:
@@ -443,3 +478,169 @@ class SnapshotSession(SumoSession):
     def abandon(self) -> None:
         super().abandon()
         self._snapshot = None
+
+
+class CopiesSession(SnapshotSession):
+    """One SUMO instance on K copies of the intersection's network (:mod:`mtp_sumo.network.copies`), so
+    that K episodes run side by side: ``copies[j]`` is a :class:`CopySession` that episodes use like a
+    session of their own, while this object steps SUMO once for all of them.
+
+    ::
+
+        owner.reset(seed)                 # every copy empty at t = 0 (the snapshot)
+        for copy, spec in zip(owner.copies, specs):
+            copy.reset(seed)              # the copy's own bookkeeping
+            copy.add_vehicle(...)
+        while ...:
+            owner.step()                  # one SUMO step for every copy
+            copy.step(); copy.states() ... copy.constrain(...)
+            copy.release()                # its episode is over: its vehicles leave SUMO
+
+    Every copy starts each batch from the same t = 0 snapshot and the copies lie on the same
+    coordinates without interacting, so an episode in any copy, beside any others, is the same bit for
+    bit as alone in a :class:`SnapshotSession` (tests/test_copies.py).
+    """
+
+    def __init__(self, intersection: Intersection, step_s: float = 0.1, n_copies: int = 8,
+                 profiles: Mapping[str, "DriverProfile"] | None = None, snapshot_seed: int = 0):
+        from mtp_sumo.network.copies import network_copies
+
+        if n_copies < 1:
+            raise ValueError(f"n_copies must be at least 1, got {n_copies}")
+        super().__init__(intersection, step_s, profiles=profiles, snapshot_seed=snapshot_seed)
+        self.n_copies = n_copies
+        self.net_file = network_copies(intersection.net_file, n_copies)
+        self.copies = [CopySession(self, j) for j in range(n_copies)]
+        self._results: dict | None = None
+        self._step_collisions: list[SumoCollision] | None = None
+        #: vehicles removed since the last step: SUMO carries a removal out at its next step, and a
+        #: loadState before that leaves the lanes of the removed vehicles in a state that freezes the next
+        #: vehicles on them (measured: a car that stops moving while SUMO reports its speed)
+        self.removed_since_step = False
+
+    def _args(self, seed: int) -> list[str]:
+        args = super()._args(seed)
+        args[args.index("-n") + 1] = str(self.net_file)
+        return args
+
+    def _add_routes(self, prefix: str) -> None:
+        from mtp_sumo.network.copies import copy_prefix
+
+        for j in range(self.n_copies):
+            super()._add_routes(copy_prefix(j))
+
+    def reset(self, seed: int) -> None:
+        if self._running and self.removed_since_step:
+            try:
+                self.sumo.simulationStep()
+            except self.errors as exc:
+                self.abandon()
+                raise SumoError(str(exc)) from exc
+        self.removed_since_step = False
+        super().reset(seed)
+        self._results = None
+        self._step_collisions = None
+        for c in self.copies:
+            c._new_vehicle_tables()
+
+    def add_vehicle(self, spec: VehicleSpec) -> None:
+        raise TypeError("a CopiesSession holds no vehicles of its own: add them to one of its copies")
+
+    def step(self) -> None:
+        super().step()
+        self.removed_since_step = False
+        self._results = None
+        self._step_collisions = None
+
+    def shared_results(self) -> dict:
+        """This step's subscription results of every vehicle in every copy (read once per step)."""
+        if self._results is None:
+            self._results = self.sumo.vehicle.getAllSubscriptionResults()
+        return self._results
+
+    def all_collisions(self) -> list[SumoCollision]:
+        """This step's SUMO collisions in every copy, with SUMO's ids (read once per step)."""
+        if self._step_collisions is None:
+            self._step_collisions = super().collisions()
+        return self._step_collisions
+
+
+class CopySession(SumoSession):
+    """One copy of the network inside a :class:`CopiesSession`: a session for one episode at a time.
+
+    It sends every id to SUMO with its copy's prefix and maps lanes back, so that the intersection,
+    the drivers and the episode see the original network's ids. It does not step SUMO (its owner does):
+    :meth:`step` only takes the owner's time. ``reset`` forgets the copy's last vehicles; the owner's
+    reset must come first, for every copy at once.
+    """
+
+    def __init__(self, owner: CopiesSession, index: int):
+        from mtp_sumo.network.copies import copy_prefix
+
+        self.owner = owner
+        self.index = index
+        self.intersection = owner.intersection
+        self.step_s = owner.step_s
+        self.gui = False
+        self.sumo = owner.sumo
+        self.id_prefix = copy_prefix(index)
+        self._profile_names = owner._profile_names
+        self._lanes: dict[str, str] = {}
+        self._new_vehicle_tables()
+
+    @property
+    def errors(self) -> tuple[type[BaseException], ...]:
+        return self.owner.errors
+
+    def use_profiles(self, profiles: Mapping[str, "DriverProfile"] | None) -> None:
+        self.owner.use_profiles(profiles)
+        self._profile_names = self.owner._profile_names
+
+    def reset(self, seed: int) -> None:
+        self.sumo = self.owner.sumo
+        self._new_vehicle_tables()
+
+    def step(self) -> None:
+        self.time_s = self.owner.time_s
+
+    def _subscription_results(self) -> dict:
+        return self.owner.shared_results()
+
+    def _lane(self, sumo_lane_id: str) -> str:
+        lane = self._lanes.get(sumo_lane_id)
+        if lane is None:
+            from mtp_sumo.network.copies import original_id
+
+            lane = self._lanes[sumo_lane_id] = original_id(sumo_lane_id, self.id_prefix)
+        return lane
+
+    def _edge(self, edge_id: str) -> str:
+        from mtp_sumo.network.copies import copied_id
+
+        return copied_id(edge_id, self.id_prefix)
+
+    def collisions(self) -> list[SumoCollision]:
+        prefix = self.id_prefix
+        n = len(prefix)
+        return [SumoCollision(c.collider[n:], c.victim[n:], c.kind) for c in self.owner.all_collisions()
+                if c.collider.startswith(prefix)]
+
+    def release(self) -> None:
+        """Take this copy's vehicles out of SUMO (its episode is over; the others go on)."""
+        for sumo_id, *_ in self._fixed.values():
+            try:
+                self.sumo.vehicle.unsubscribe(sumo_id)
+                self.sumo.vehicle.remove(sumo_id)
+            except self.errors:
+                pass  # not (or no longer) in the network
+        self.owner.removed_since_step = True
+        self._new_vehicle_tables()
+
+    def move_to(self, vehicle_id: str, x_m: float, y_m: float, heading_rad: float, speed_mps: float) -> None:
+        raise TypeError("moveToXY cannot tell overlapping network copies apart: move_to needs a SumoSession")
+
+    def abandon(self) -> None:
+        self.owner.abandon()
+
+    def close(self) -> None:
+        self.owner.close()
