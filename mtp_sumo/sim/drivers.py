@@ -290,11 +290,11 @@ class DecentralizedDrivers(_YieldingLayer):
         self.rng = rng
         self.error = {vid: float(params[vid].perception_error * rng.standard_normal()) for vid in self.ids}
         # per driver, the Ornstein-Uhlenbeck step: error' = decay * error + kick * N(0, 1)
-        decays = [math.exp(-step_s / params[vid].perception_correlation_s) for vid in self.ids]
-        self._ou_decay = np.array(decays)
-        self._ou_kick = np.array([params[vid].perception_error * math.sqrt(1.0 - d * d)
-                                  for vid, d in zip(self.ids, decays)])
-        self._error = np.array([self.error[vid] for vid in self.ids])
+        self._ou: dict[str, tuple[float, float]] = {}
+        for vid in self.ids:
+            p = params[vid]
+            decay = math.exp(-step_s / p.perception_correlation_s)
+            self._ou[vid] = (decay, p.perception_error * math.sqrt(1.0 - decay * decay))
         self.delay_steps = {vid: int(round(params[vid].reaction_time_s / step_s)) for vid in self.ids}
         self.seen: deque[dict[str, VehicleState]] = deque(maxlen=max(self.delay_steps.values(), default=0) + 1)
         self.next_decision_s: dict[str, float] = {}
@@ -316,11 +316,10 @@ class DecentralizedDrivers(_YieldingLayer):
         return 3.0 + self.params[vehicle_id].creep_distance_m
 
     def _drift(self) -> None:
-        """One step of every driver's Ornstein-Uhlenbeck perception error (drawn in a fixed order; one
-        array draw is the same numbers as one scalar draw per driver, and the element-wise products and
-        sum round as the scalar ones)."""
-        self._error = self._ou_decay * self._error + self._ou_kick * self.rng.standard_normal(len(self.ids))
-        self.error = dict(zip(self.ids, self._error.tolist()))
+        """One step of every driver's Ornstein-Uhlenbeck perception error (drawn in a fixed order)."""
+        for vid in self.ids:
+            decay, kick = self._ou[vid]
+            self.error[vid] = decay * self.error[vid] + kick * self.rng.standard_normal()
 
     def observed(self, vehicle_id: str) -> dict[str, VehicleState]:
         """What the driver sees: the others as they were its reaction time ago (cars that had not
