@@ -161,6 +161,25 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_network_family(args: argparse.Namespace) -> int:
+    from mtp_sumo.network.family import draw_family, write_family
+
+    try:
+        members = draw_family(args.count, args.seed, max_skew_deg=args.max_skew_deg)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    family = write_family(Path(args.out), members, args.dataset)
+    for entry in family["members"]:
+        dirs = " ".join(f"{d:.0f}" for d in entry["arm_directions_deg"])
+        print(f"  {Path(entry['net_file']).name.removesuffix('.net.xml')}: arms at {dirs} deg, lane width {entry['lane_width_m']:.2f} m, "
+              f"corner radius {entry['corner_radius_m']:.1f} m" + (f"  -> {entry['dataset']}" if "dataset" in entry else ""))
+    print(f"wrote {len(members)} junctions under {args.out} and {Path(args.out) / 'family.json'}")
+    if args.dataset:
+        print(f"generate each: mtp-sumo generate {Path(args.out) / 'datasets'}/<name>.yaml --out data/<name> --limit N; "
+              "then train on all: mtp-sumo train --data DIR1 DIR2 ... --out OUT.pt")
+    return 0
+
+
 def _cmd_network_junctions(args: argparse.Namespace) -> int:
     from mtp_sumo.network.build import default_net_file
     from mtp_sumo.network.junctions import format_table, survey_junctions
@@ -260,6 +279,18 @@ def build_parser() -> argparse.ArgumentParser:
                            help="only junctions whose every approach edge is at least this long (m)")
     junctions.add_argument("--limit", type=int, default=50, help="at most this many lines (0: all; default 50)")
     junctions.set_defaults(func=_cmd_network_junctions)
+    fam = net_sub.add_parser(
+        "family", help="a family of varied four-arm junctions (arm angles, lane widths, corner radii) to train on",
+        description="Build COUNT four-arm junctions, the bundled cross varied (arm directions, lane width, corner "
+                    "radius; drawn from --seed), and with --dataset one dataset YAML per junction.")
+    fam.add_argument("out", help="output folder (nets/, datasets/, family.json)")
+    fam.add_argument("--count", type=int, default=8, help="junctions (default 8)")
+    fam.add_argument("--seed", type=int, default=0)
+    fam.add_argument("--max-skew-deg", type=float, default=20.0,
+                     help="each arm turned by up to this from its compass direction (default 20)")
+    fam.add_argument("--dataset", help="a dataset YAML whose grid and drivers each junction's dataset YAML takes, "
+                                      "e.g. scenarios/datasets/three_agent.yaml")
+    fam.set_defaults(func=_cmd_network_family)
     return parser
 
 

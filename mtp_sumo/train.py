@@ -22,12 +22,13 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from mtp_sumo.data.windows import Batch, DataError, WindowConfig, load_splits, normalisation_stats, read_manifest
+from mtp_sumo.data.windows import (Batch, DataError, WindowConfig, data_dirs, load_splits, normalisation_stats,
+                                   read_manifest)
 from mtp_sumo.model import build_modules
 from mtp_sumo.model.checkpoint import CheckpointError, read_payload, save_checkpoint
 from mtp_sumo.model.mtp import MODEL_KINDS, ModelConfig
@@ -143,12 +144,17 @@ def card_path(out: Path) -> Path:
 
 def write_card(out: Path, mcfg: ModelConfig, meta: dict) -> Path:
     """``OUT.json`` beside the checkpoint: the exact command, the dataset config, sizes, training record."""
-    manifest = meta["dataset"]["manifest"]
+    def block(dataset: dict) -> dict:
+        manifest = dataset["manifest"]
+        return {"path": dataset["path"],
+                **{k: manifest[k] for k in ("config", "config_hash", "limit", "grid_size", "selected",
+                                            "episodes", "pruned_collisions", "timeouts") if k in manifest}}
+
+    # one dataset: its block under "dataset"; a family of several: the first under "dataset", all under "datasets"
+    family = meta.get("datasets", [])
     card = {"checkpoint": out.name, "model": mcfg.kind, "n_agents": mcfg.n_agents,
-            "command": meta["train"]["command"],
-            "dataset": {"path": meta["dataset"]["path"],
-                        **{k: manifest[k] for k in ("config", "config_hash", "limit", "grid_size", "selected",
-                                                     "episodes", "pruned_collisions", "timeouts") if k in manifest}},
+            "command": meta["train"]["command"], "dataset": block(meta["dataset"]),
+            **({"datasets": [block(d) for d in family]} if len(family) > 1 else {}),
             "model_config": mcfg.to_dict(), "windows": meta["windows"],
             "train": {k: v for k, v in meta["train"].items() if k != "history"},
             "validation_history": meta["train"]["history"]}
@@ -157,12 +163,16 @@ def write_card(out: Path, mcfg: ModelConfig, meta: dict) -> Path:
     return path
 
 
-def train(data_dir: Path | str, out: Path | str, cfg: TrainConfig, resume: bool = False, progress: bool = True,
-          command: str | None = None, log: Callable[[str], None] | None = None) -> dict:
-    """Train one model; returns a summary dict (also stored as the checkpoint's ``meta["train"]``)."""
+def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: TrainConfig, resume: bool = False,
+          progress: bool = True, command: str | None = None, log: Callable[[str], None] | None = None) -> dict:
+    """Train one model; returns a summary dict (also stored as the checkpoint's ``meta["train"]``).
+
+    ``data_dir``: one dataset folder, or several (a family of junctions; :func:`~mtp_sumo.data.windows.load_splits`
+    splits each on its own and joins them)."""
     from tqdm import tqdm
 
-    data_dir, out = Path(data_dir), Path(out)
+    dirs, out = data_dirs(data_dir), Path(out)
+    data_dir = dirs[0] if len(dirs) == 1 else dirs
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     write = log or (lambda s: tqdm.write(s))
@@ -170,7 +180,7 @@ def train(data_dir: Path | str, out: Path | str, cfg: TrainConfig, resume: bool 
     episodes, splits = load_splits(data_dir, window_cfg)
     train_w, val_w = splits["train"], splits["val"]
     if len(train_w) == 0 or len(val_w) == 0:
-        raise DataError(f"{data_dir}: {len(train_w)} training and {len(val_w)} validation windows; need both "
+        raise DataError(f"{', '.join(map(str, dirs))}: {len(train_w)} training and {len(val_w)} validation windows; need both "
                         f"(episodes of at least {window_cfg.length} steps, and enough episodes to split)")
     norm = normalisation_stats(train_w, seed=cfg.seed)
     mcfg = ModelConfig(kind=cfg.model, n_agents=episodes.n_agents, past=window_cfg.past, future=window_cfg.future,
@@ -226,7 +236,9 @@ def train(data_dir: Path | str, out: Path | str, cfg: TrainConfig, resume: bool 
                 "best_val": best, "history": history}
 
     def meta() -> dict:
-        return {"windows": window_cfg.to_dict(), "dataset": _dataset_meta(data_dir), "train": summary()}
+        datasets = [_dataset_meta(d) for d in dirs]
+        return {"windows": window_cfg.to_dict(), "dataset": datasets[0],
+                **({"datasets": datasets} if len(datasets) > 1 else {}), "train": summary()}
 
     def save(final: bool) -> None:
         best_modules = build_modules(mcfg)

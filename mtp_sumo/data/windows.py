@@ -22,8 +22,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -333,12 +334,44 @@ class Windows:
                      e.destinations[r], e.edge_classes[r], e.episode_ids[r], self.local_starts[idx])
 
 
-def load_splits(data_dir: Path | str, cfg: WindowConfig = WindowConfig(), cache: bool = True
+#: in a training set made of several datasets (a family of junctions), the k-th dataset's episode ids
+#: are shifted by k times this, so that ids stay unique (grid ids are far below it)
+DATASET_ID_STRIDE = 1 << 40
+
+
+def data_dirs(data_dir: Path | str | Sequence[Path | str]) -> list[Path]:
+    """One dataset folder or several, as a list."""
+    if isinstance(data_dir, (str, Path)):
+        return [Path(data_dir)]
+    dirs = [Path(d) for d in data_dir]
+    if not dirs:
+        raise DataError("no dataset folder given")
+    return dirs
+
+
+def load_splits(data_dir: Path | str | Sequence[Path | str], cfg: WindowConfig = WindowConfig(), cache: bool = True
                 ) -> tuple[Episodes, dict[str, Windows]]:
-    """Episodes of ``data_dir`` and their train/val/test :class:`Windows`."""
-    episodes = load_episodes(data_dir, cache=cache)
-    split = split_episodes(episodes.episode_ids, cfg)
-    return episodes, {name: Windows(episodes, ids, cfg) for name, ids in split.items()}
+    """Episodes of ``data_dir`` and their train/val/test :class:`Windows`.
+
+    Several folders (a family of junctions, each its own dataset) are split each on its own, exactly as
+    alone, then joined (ids shifted by :data:`DATASET_ID_STRIDE` per folder after the first): the first
+    folder's test windows are the same whether it is trained on alone or in a family."""
+    parts: list[Episodes] = []
+    split_ids: dict[str, list[np.ndarray]] = {"train": [], "val": [], "test": []}
+    for k, d in enumerate(data_dirs(data_dir)):
+        episodes = load_episodes(d, cache=cache)
+        split = split_episodes(episodes.episode_ids, cfg)
+        if k:
+            if episodes.n_agents != parts[0].n_agents:
+                raise DataError(f"{d}: {episodes.n_agents}-agent episodes; {data_dirs(data_dir)[0]} has "
+                                f"{parts[0].n_agents}: a training set has one agent count")
+            episodes = replace(episodes, episode_ids=episodes.episode_ids + k * DATASET_ID_STRIDE)
+            split = {name: ids + k * DATASET_ID_STRIDE for name, ids in split.items()}
+        parts.append(episodes)
+        for name, ids in split.items():
+            split_ids[name].append(ids)
+    episodes = parts[0] if len(parts) == 1 else concat_episodes(parts)
+    return episodes, {name: Windows(episodes, np.concatenate(ids), cfg) for name, ids in split_ids.items()}
 
 
 def normalisation_stats(windows: Windows, max_windows: int = 20000, seed: int = 0) -> dict[str, float]:

@@ -39,7 +39,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                           threads=args.threads, hidden=args.hidden, recurrent=args.recurrent, latent=args.latent,
                           beta=args.beta, max_train_windows=args.max_train_windows)
         command = getattr(args, "command_line", None) or _command_line()
-        summary = train(args.data, args.out, cfg, resume=args.resume, progress=not args.quiet, command=command)
+        data = args.data[0] if len(args.data) == 1 else args.data
+        summary = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet, command=command)
     except (DataError, CheckpointError, ValueError) as exc:
         return _error(exc)
     best = ", ".join(f"{k} {v:.4g}" for k, v in summary["best_val"].items())
@@ -73,7 +74,9 @@ def add_parsers(subparsers) -> None:
     """Register ``train`` and ``evaluate-prediction`` on ``subparsers`` (from ``add_subparsers``)."""
     tr = subparsers.add_parser("train", help="train MTP or a baseline on a dataset store",
                                description="Train a model on DIR's training episodes (9:1 split by episode).")
-    tr.add_argument("--data", required=True, help="dataset folder (manifest.json + shards/)")
+    tr.add_argument("--data", required=True, nargs="+", metavar="DIR",
+                    help="dataset folder (manifest.json + shards/); several: train on all of them (a family of "
+                         "junctions), each split 9:1 on its own")
     tr.add_argument("--model", choices=MODEL_KINDS, default="mtp", help="model to train (default mtp)")
     tr.add_argument("--out", required=True, help="checkpoint to write (best weights); OUT.last.pt holds the resume state")
     tr.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
