@@ -28,6 +28,12 @@ in), heading counterclockwise from the frame's +x (rad), speed (m/s). Label: the
 episode (:func:`mtp_sumo.topology.pairwise_winding_numbers`, clockwise positive) and the mode
 ``(S, D, W)`` (:func:`mtp_sumo.topology.episode_mode`).
 
+Side by side: :meth:`EpisodeRunner.episode` is the episode as a generator that pauses before each SUMO
+step, so that :meth:`EpisodeRunner.run_batch` can run K of them in the K network copies of one
+:class:`~mtp_sumo.sim.session.CopiesSession`, one SUMO step for all (:func:`run_episodes` batches a list
+and retries a failed episode alone). Each copy starts from the same t = 0 snapshot and the copies do not
+interact, so every episode comes out as it would alone (tests/test_copies.py).
+
 The step, the collision checks and the drivers are :class:`mtp_sumo.rollout.TrafficLoop`'s, the same
 as the navigation trials' (:class:`mtp_sumo.rollout.ClosedLoop` builds on it); the SUMO calls are all
 in :mod:`mtp_sumo.sim.session` (:class:`~mtp_sumo.sim.session.SnapshotSession`).
