@@ -172,12 +172,11 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
     from tqdm import tqdm
 
     dirs, out = data_dirs(data_dir), Path(out)
-    data_dir = dirs[0] if len(dirs) == 1 else dirs
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     write = log or (lambda s: tqdm.write(s))
     window_cfg = WindowConfig()
-    episodes, splits = load_splits(data_dir, window_cfg)
+    episodes, splits = load_splits(dirs, window_cfg)
     train_w, val_w = splits["train"], splits["val"]
     if len(train_w) == 0 or len(val_w) == 0:
         raise DataError(f"{', '.join(map(str, dirs))}: {len(train_w)} training and {len(val_w)} validation windows; need both "

@@ -358,12 +358,13 @@ def load_splits(data_dir: Path | str | Sequence[Path | str], cfg: WindowConfig =
     folder's test windows are the same whether it is trained on alone or in a family."""
     parts: list[Episodes] = []
     split_ids: dict[str, list[np.ndarray]] = {"train": [], "val": [], "test": []}
-    for k, d in enumerate(data_dirs(data_dir)):
+    dirs = data_dirs(data_dir)
+    for k, d in enumerate(dirs):
         episodes = load_episodes(d, cache=cache)
         split = split_episodes(episodes.episode_ids, cfg)
         if k:
             if episodes.n_agents != parts[0].n_agents:
-                raise DataError(f"{d}: {episodes.n_agents}-agent episodes; {data_dirs(data_dir)[0]} has "
+                raise DataError(f"{d}: {episodes.n_agents}-agent episodes; {dirs[0]} has "
                                 f"{parts[0].n_agents}: a training set has one agent count")
             episodes = replace(episodes, episode_ids=episodes.episode_ids + k * DATASET_ID_STRIDE)
             split = {name: ids + k * DATASET_ID_STRIDE for name, ids in split.items()}

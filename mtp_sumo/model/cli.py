@@ -39,8 +39,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                           threads=args.threads, hidden=args.hidden, recurrent=args.recurrent, latent=args.latent,
                           beta=args.beta, max_train_windows=args.max_train_windows)
         command = getattr(args, "command_line", None) or _command_line()
-        data = args.data[0] if len(args.data) == 1 else args.data
-        summary = train(data, args.out, cfg, resume=args.resume, progress=not args.quiet, command=command)
+        summary = train(args.data, args.out, cfg, resume=args.resume, progress=not args.quiet, command=command)
     except (DataError, CheckpointError, ValueError) as exc:
         return _error(exc)
     best = ", ".join(f"{k} {v:.4g}" for k, v in summary["best_val"].items())

@@ -446,6 +446,11 @@ class SnapshotSession(SumoSession):
         super().__init__(*args, **kwargs)
         self.snapshot_seed = int(snapshot_seed)
         self._snapshot: str | None = None
+        #: vehicles removed since the last step (here, or by a CopySession's release): SUMO carries a
+        #: removal out at its next step, and a loadState before that leaves the removed vehicles' lanes in
+        #: a state that freezes the next vehicles on them (measured: a car that stops moving while SUMO
+        #: reports its speed), so reset steps once first
+        self.removed_since_step = False
 
     def _args(self, seed: int) -> list[str]:
         return [*super()._args(seed), "--save-state.rng", "true"]
@@ -458,6 +463,7 @@ class SnapshotSession(SumoSession):
             super().reset(self.snapshot_seed)
             self._snapshot = str(self._tmp / "t0.state.xml")
             self.sumo.simulation.saveState(self._snapshot)
+            self.removed_since_step = False  # a fresh load: nothing is pending
         try:
             # subscriptions of vehicles that loadState removes would go stale (a new vehicle of the
             # same id then reads frozen values): drop them first
@@ -465,8 +471,9 @@ class SnapshotSession(SumoSession):
             for vid in vids:
                 self.sumo.vehicle.unsubscribe(vid)
                 self.sumo.vehicle.remove(vid)
-            if vids:
+            if vids or self.removed_since_step:
                 self.sumo.simulationStep()
+            self.removed_since_step = False
             self.sumo.simulation.loadState(self._snapshot)
             # loadState drops subscriptions: SumoSession.step reads departures from this one
             self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
@@ -474,6 +481,14 @@ class SnapshotSession(SumoSession):
             self.abandon()
             raise SumoError(str(exc)) from exc
         self._clear_vehicles()  # they and their vTypes went with the state
+
+    def step(self) -> None:
+        super().step()
+        self.removed_since_step = False
+
+    def remove(self, vehicle_id: str) -> None:
+        super().remove(vehicle_id)
+        self.removed_since_step = True
 
     def abandon(self) -> None:
         super().abandon()
@@ -513,10 +528,6 @@ class CopiesSession(SnapshotSession):
         self.copies = [CopySession(self, j) for j in range(n_copies)]
         self._results: dict | None = None
         self._step_collisions: list[SumoCollision] | None = None
-        #: vehicles removed since the last step: SUMO carries a removal out at its next step, and a
-        #: loadState before that leaves the lanes of the removed vehicles in a state that freezes the next
-        #: vehicles on them (measured: a car that stops moving while SUMO reports its speed)
-        self.removed_since_step = False
 
     def _args(self, seed: int) -> list[str]:
         args = super()._args(seed)
@@ -530,13 +541,6 @@ class CopiesSession(SnapshotSession):
             super()._add_routes(copy_prefix(j))
 
     def reset(self, seed: int) -> None:
-        if self._running and self.removed_since_step:
-            try:
-                self.sumo.simulationStep()
-            except self.errors as exc:
-                self.abandon()
-                raise SumoError(str(exc)) from exc
-        self.removed_since_step = False
         super().reset(seed)
         self._results = None
         self._step_collisions = None
@@ -548,7 +552,6 @@ class CopiesSession(SnapshotSession):
 
     def step(self) -> None:
         super().step()
-        self.removed_since_step = False
         self._results = None
         self._step_collisions = None
 
@@ -597,7 +600,6 @@ class CopySession(SumoSession):
         self._profile_names = self.owner._profile_names
 
     def reset(self, seed: int) -> None:
-        self.sumo = self.owner.sumo
         self._new_vehicle_tables()
 
     def step(self) -> None:
@@ -633,7 +635,7 @@ class CopySession(SumoSession):
                 self.sumo.vehicle.remove(sumo_id)
             except self.errors:
                 pass  # not (or no longer) in the network
-        self.owner.removed_since_step = True
+        self.owner.removed_since_step = True  # the owner's next reset steps once first (SnapshotSession)
         self._new_vehicle_tables()
 
     def move_to(self, vehicle_id: str, x_m: float, y_m: float, heading_rad: float, speed_mps: float) -> None:
