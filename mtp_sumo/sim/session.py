@@ -171,7 +171,7 @@ class SumoSession:
             else:
                 self.sumo.start([sumo_binary("sumo"), *args])
             self._running = True
-            self._add_routes("")
+            self._add_routes()
             self.sumo.simulation.subscribe([tc.VAR_DEPARTED_VEHICLES_IDS, tc.VAR_COLLIDING_VEHICLES_NUMBER])
         except self._errors() as exc:
             self._running = False
@@ -181,18 +181,20 @@ class SumoSession:
         self._profiles_changed = False
         self._clear_vehicles()
 
-    def _add_routes(self, prefix: str) -> None:
-        """Every movement's routes, ids and edges carrying ``prefix`` (a network copy's; "" in the original)."""
+    #: the id prefixes of the network copies SUMO holds ("": the network itself; one per copy in a CopiesSession)
+    route_prefixes: tuple[str, ...] = ("",)
+
+    def _add_routes(self) -> None:
+        """Every movement's routes in every copy of the network, ids and edges carrying the copy's prefix."""
         from mtp_sumo.network.copies import copied_id
 
-        for movement in self.intersection.movements.values():
-            # one route per edge a car may depart from (more than one where the road was followed upstream)
-            first_exit = movement.route_lanes.index(movement.exit_lane)
-            for k in range(first_exit):
-                edges = list(movement.edges[k:])
-                if prefix:
-                    edges = [copied_id(e, prefix) for e in edges]
-                self.sumo.route.add(prefix + _route_id(movement.key, k), edges)
+        for prefix in self.route_prefixes:
+            for movement in self.intersection.movements.values():
+                # one route per edge a car may depart from (more than one where the road was followed upstream)
+                first_exit = movement.route_lanes.index(movement.exit_lane)
+                for k in range(first_exit):
+                    edges = [copied_id(e, prefix) if prefix else e for e in movement.edges[k:]]
+                    self.sumo.route.add(prefix + _route_id(movement.key, k), edges)
 
     def _clear_vehicles(self) -> None:
         """Forget the vehicles of the last trial (their specs, controllers and constraints)."""
@@ -526,6 +528,7 @@ class CopiesSession(SnapshotSession):
         self.n_copies = n_copies
         self.net_file = network_copies(intersection.net_file, n_copies)
         self.copies = [CopySession(self, j) for j in range(n_copies)]
+        self.route_prefixes = tuple(c.id_prefix for c in self.copies)
         self._results: dict | None = None
         self._step_collisions: list[SumoCollision] | None = None
 
@@ -533,12 +536,6 @@ class CopiesSession(SnapshotSession):
         args = super()._args(seed)
         args[args.index("-n") + 1] = str(self.net_file)
         return args
-
-    def _add_routes(self, prefix: str) -> None:
-        from mtp_sumo.network.copies import copy_prefix
-
-        for j in range(self.n_copies):
-            super()._add_routes(copy_prefix(j))
 
     def reset(self, seed: int) -> None:
         super().reset(seed)
