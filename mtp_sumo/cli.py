@@ -165,14 +165,22 @@ def _cmd_network_family(args: argparse.Namespace) -> int:
     from mtp_sumo.network.family import draw_family, write_family
 
     try:
-        members = draw_family(args.count, args.seed, max_skew_deg=args.max_skew_deg)
+        members = draw_family(args.count, args.seed, max_skew_deg=args.max_skew_deg,
+                              three_arm_fraction=args.three_arm_fraction, lane_counts=tuple(args.lanes))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     family = write_family(Path(args.out), members, args.dataset)
     for entry in family["members"]:
         dirs = " ".join(f"{d:.0f}" for d in entry["arm_directions_deg"])
-        print(f"  {Path(entry['net_file']).name.removesuffix('.net.xml')}: arms at {dirs} deg, lane width {entry['lane_width_m']:.2f} m, "
-              f"corner radius {entry['corner_radius_m']:.1f} m" + (f"  -> {entry['dataset']}" if "dataset" in entry else ""))
+        if "missing_arm" in entry:  # a T: the missing arm's direction is not drawn
+            dirs = " ".join("-" if k == entry["missing_arm"] else f"{d:.0f}"
+                            for k, d in enumerate(entry["arm_directions_deg"]))
+        kind = f"T (no {('south', 'east', 'north', 'west')[entry['missing_arm']]} arm), " if "missing_arm" in entry else ""
+        lanes = f", {entry['lanes']} lanes each way" if "lanes" in entry else ""
+        target = (f"  -> {entry['dataset']}" if "dataset" in entry
+                  else f"  (no dataset: {entry['dataset_skipped']})" if "dataset_skipped" in entry else "")
+        print(f"  {Path(entry['net_file']).name.removesuffix('.net.xml')}: {kind}arms at {dirs} deg, lane width "
+              f"{entry['lane_width_m']:.2f} m, corner radius {entry['corner_radius_m']:.1f} m{lanes}{target}")
     print(f"wrote {len(members)} junctions under {args.out} and {Path(args.out) / 'family.json'}")
     if args.dataset:
         print(f"generate each: mtp-sumo generate {Path(args.out) / 'datasets'}/<name>.yaml --out data/<name> --limit N; "
@@ -280,14 +288,20 @@ def build_parser() -> argparse.ArgumentParser:
     junctions.add_argument("--limit", type=int, default=50, help="at most this many lines (0: all; default 50)")
     junctions.set_defaults(func=_cmd_network_junctions)
     fam = net_sub.add_parser(
-        "family", help="a family of varied four-arm junctions (arm angles, lane widths, corner radii) to train on",
-        description="Build COUNT four-arm junctions, the bundled cross varied (arm directions, lane width, corner "
-                    "radius; drawn from --seed), and with --dataset one dataset YAML per junction.")
+        "family", help="a family of varied junctions (arm angles, lane widths and counts, corner radii, T junctions) "
+                       "to train on",
+        description="Build COUNT junctions, the bundled cross varied (arm directions, lane width, corner radius; "
+                    "with --three-arm-fraction some are T junctions, with --lanes some have two lanes each way; "
+                    "drawn from --seed), and with --dataset one dataset YAML per junction.")
     fam.add_argument("out", help="output folder (nets/, datasets/, family.json)")
     fam.add_argument("--count", type=int, default=8, help="junctions (default 8)")
     fam.add_argument("--seed", type=int, default=0)
     fam.add_argument("--max-skew-deg", type=float, default=20.0,
                      help="each arm turned by up to this from its compass direction (default 20)")
+    fam.add_argument("--three-arm-fraction", type=float, default=0.0,
+                     help="the chance that a junction is a T: its east, north or west arm left out (default 0)")
+    fam.add_argument("--lanes", type=int, nargs="+", default=[1], metavar="N",
+                     help="lanes each way a junction may have, drawn uniformly: 1, 2 or both (default 1)")
     fam.add_argument("--dataset", help="a dataset YAML whose grid and drivers each junction's dataset YAML takes, "
                                       "e.g. scenarios/datasets/three_agent.yaml")
     fam.set_defaults(func=_cmd_network_family)

@@ -87,6 +87,37 @@ def test_configurations_are_distinct_origins_and_other_destinations(n):
         assert all(o != d for o, d in zip(origins, dests))
 
 
+@pytest.mark.parametrize("n, count", [(2, 8), (3, 16)])
+def test_t_junction_configurations_use_its_three_arms(n, count):
+    confs = configurations(n, (0, 1, 3))
+    assert len(confs) == len(set(confs)) == count
+    for origins, dests in confs:
+        assert origins[0] == 0 and len(set(origins)) == n
+        assert set(origins) | set(dests) <= {0, 1, 3}
+        assert all(o != d for o, d in zip(origins, dests))
+    assert configurations(n) == configurations(n, (0, 1, 2, 3))  # four arms: the grid as before
+    with pytest.raises(ValueError, match="do not fit"):
+        configurations(4, (0, 1, 3))
+
+
+def test_t_junction_config_errors_are_one_line_on_the_field(repo_root):
+    from mtp_sumo.config import ConfigError
+    from mtp_sumo.data.config import check_geometry
+
+    config = _config(arms=[3, 0, 1])
+    assert config.arms == (0, 1, 3) and grid_shape(config)[0] == 8
+    assert "arms" not in _config().model_dump(mode="json")  # four arms: the JSON and hash as before
+    with pytest.raises(ConfigError, match="arms: must include arm 0"):
+        _config(arms=[1, 2, 3])
+    with pytest.raises(ConfigError, match="arms: a junction has three or four arms"):
+        _config(arms=[0, 1])
+    with pytest.raises(ConfigError, match="n_agents: 4 agents need 4 arms"):
+        _config(n_agents=4, arms=[0, 1, 2])
+    with pytest.raises(ConfigError, match=r"arms: junction C has the arms south, east, north, west \(\[0, 1, 2, 3\]\), "
+                                          r"the config says \[0, 1, 3\]: leave it out"):
+        check_geometry(config)
+
+
 def test_episode_spec_decodes_every_combination_once():
     config = _config()
     seen = set()

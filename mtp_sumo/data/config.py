@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_serializer, model_validator
 
 from mtp_sumo.config import (DEFAULT_PROFILES, ConfigError, DriverProfile, DriverRegime, Float, Int, NetworkConfig,
                              _Frozen, _PROFILE_NAME, range_field, read_yaml_mapping, validate_mapping)
@@ -95,6 +95,11 @@ class DatasetConfig(_Frozen):
             finish early then drive on along their exit arm instead of reaching its end while a slow
             agent is still crossing (see :mod:`mtp_sumo.data.episode`). ``null``: the net as it is.
         n_agents: 2, 3 or 4 agents; agent 0 always starts on arm 0 (south).
+        arms: the arm slots the junction has (0 south, 1 east, 2 north, 3 west): ``null`` (the default)
+            for a four-arm junction; a T junction names its three, e.g. ``[0, 1, 3]`` (it must have
+            arm 0, where agent 0 starts, and at least ``n_agents`` arms). The grid's configurations use
+            these arms only. Left out of the config's JSON (and so of ``config_hash``) when ``null``, so
+            that four-arm datasets made before the field existed keep their hashes.
         seed: dataset seed; episode ``k``'s seed is derived from (seed, k) with numpy's SeedSequence.
         target_speeds_mps: the values one agent's target speed takes; the grid has every combination
             over agents (``len ** n_agents``). An agent's target speed is its vType maxSpeed and its
@@ -116,6 +121,7 @@ class DatasetConfig(_Frozen):
     network: NetworkConfig = NetworkConfig()
     arm_length_m: Optional[Float] = Field(None, ge=100.0, le=5000.0)
     n_agents: Int = Field(ge=2, le=4)
+    arms: Optional[tuple[int, ...]] = None
     seed: Int = Field(0, ge=0, lt=2**31)
     target_speeds_mps: tuple[float, ...]
     accels_mps2: tuple[float, ...]
@@ -133,10 +139,40 @@ class DatasetConfig(_Frozen):
     _accels = field_validator("accels_mps2", mode="before")(_bounded_values(0.1, 10.0))
     _start = field_validator("start_distance_m", mode="before")(range_field(ge=1.0, le=1000.0))
 
+    @field_validator("arms", mode="before")
+    @classmethod
+    def _arm_slots(cls, value: Any) -> Any:
+        if value is None:
+            return None
+        if not isinstance(value, (list, tuple)) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise ValueError("expected a list of arm slots (0 south, 1 east, 2 north, 3 west)")
+        if len(set(value)) != len(value) or not set(value) <= {0, 1, 2, 3}:
+            raise ValueError(f"arm slots must be distinct values of 0 (south), 1, 2, 3 (west), got {list(value)}")
+        if len(value) not in (3, 4):
+            raise ValueError(f"a junction has three or four arms, got {len(value)}")
+        if 0 not in value:
+            raise ValueError("must include arm 0 (south): agent 0 starts there")
+        return tuple(sorted(value))
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if isinstance(data, dict) and data.get("arms", 0) is None:
+            del data["arms"]  # four arms: the JSON (and config_hash) of configs made before the field
+        return data
+
+    @property
+    def arm_slots(self) -> tuple[int, ...]:
+        """The arm slots the grid uses: ``arms``, or all four."""
+        return self.arms if self.arms is not None else (0, 1, 2, 3)
+
     @model_validator(mode="after")
     def _cross_checks(self) -> "DatasetConfig":
         from mtp_sumo.data.grid import grid_size
 
+        if self.n_agents > len(self.arm_slots):
+            raise ValueError(f"n_agents: {self.n_agents} agents need {self.n_agents} arms, the junction has "
+                             f"{len(self.arm_slots)} (arms: {list(self.arm_slots)})")
         if self.arm_length_m is not None and self.network.net_file is not None:
             raise ValueError("arm_length_m: only for the bundled network (network.net_file: null)")
         for name in self.profiles:
@@ -224,6 +260,7 @@ def check_geometry(config: DatasetConfig) -> None:
     """Raise ConfigError unless every movement of the grid fits the start and end distances."""
     from mtp_sumo.data.grid import configurations
     from mtp_sumo.network import GeometryError, NetworkError
+    from mtp_sumo.network.geometry import ARM_NAMES
 
     net = config.network.net_file
     if net is not None and not Path(net).is_file():
@@ -235,7 +272,14 @@ def check_geometry(config: DatasetConfig) -> None:
         raise ConfigError(field, str(exc)) from None
     except NetworkError as exc:
         raise ConfigError("network.net_file", str(exc)) from None
-    keys = {(o, d) for origins, dests in configurations(config.n_agents) for o, d in zip(origins, dests)}
+    have = tuple(arm.index for arm in intersection.arms)
+    if have != config.arm_slots:
+        names = ", ".join(ARM_NAMES[k] for k in have)
+        hint = "leave it out (four arms)" if len(have) == 4 else f"set arms: {list(have)}"
+        raise ConfigError("arms", f"junction {config.network.junction} has the arms {names} ({list(have)}), the config "
+                                  f"says {list(config.arm_slots)}: {hint}")
+    keys = {(o, d) for origins, dests in configurations(config.n_agents, config.arm_slots)
+            for o, d in zip(origins, dests)}
     for o, d in sorted(keys):
         if (o, d) not in intersection.movements:
             raise ConfigError("network", f"junction {config.network.junction} has no movement from arm {o} to {d}")

@@ -9,6 +9,10 @@ Configurations (origin and destination arm per agent; arms 0 south, 1 east, 2 no
   6 x 3^3 = 162 (the paper's ``27 x 2 x 3``);
 * four agents: one agent per arm, agent i on arm i: 3^4 = 81.
 
+On a T junction (``arms`` in the config: three slots, always with arm 0) the same rules take the arms it
+has: agent 0 on arm 0, the others on distinct other arms (ordered), destinations among its arms but the
+agent's own: two agents 2 x 2^2 = 8 configurations, three agents 2 x 2^3 = 16; four agents do not fit.
+
 Episode id ``k`` in ``[0, grid_size)`` is a mixed-radix number, slowest digit first:
 configuration, then each agent's target-speed index (agent 0 first), then each agent's
 acceleration index (agent 0 first). Configurations are ordered by origins (lexicographic),
@@ -38,17 +42,22 @@ from mtp_sumo.trial import trial_seed
 N_ARMS = 4
 
 
-@lru_cache(maxsize=8)
-def configurations(n_agents: int) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
-    """(origins, destinations) per configuration, in configuration-index order."""
-    others = range(1, N_ARMS)
+@lru_cache(maxsize=16)
+def configurations(n_agents: int, arms: tuple[int, ...] = tuple(range(N_ARMS))
+                   ) -> tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]:
+    """(origins, destinations) per configuration, in configuration-index order, on a junction with the
+    arm slots ``arms`` (default: all four)."""
+    arms = tuple(sorted(arms))
+    if 0 not in arms or n_agents > len(arms):
+        raise ValueError(f"{n_agents} agents do not fit the arms {list(arms)} (agent 0 starts on arm 0)")
+    others = [a for a in arms if a != 0]
     if n_agents == N_ARMS:
         origin_sets = [tuple(range(N_ARMS))]
     else:
         origin_sets = [(0, *p) for p in itertools.permutations(others, n_agents - 1)]
     out = []
     for origins in origin_sets:
-        choices = [[a for a in range(N_ARMS) if a != o] for o in origins]
+        choices = [[a for a in arms if a != o] for o in origins]
         for dests in itertools.product(*choices):
             out.append((origins, tuple(dests)))
     return tuple(out)
@@ -57,7 +66,7 @@ def configurations(n_agents: int) -> tuple[tuple[tuple[int, ...], tuple[int, ...
 def grid_shape(config: DatasetConfig) -> tuple[int, int, int]:
     """(configurations, speed combinations, acceleration combinations)."""
     n = config.n_agents
-    return (len(configurations(n)), len(config.target_speeds_mps) ** n, len(config.accels_mps2) ** n)
+    return (len(configurations(n, config.arm_slots)), len(config.target_speeds_mps) ** n, len(config.accels_mps2) ** n)
 
 
 def grid_size(config: DatasetConfig) -> int:
@@ -101,7 +110,7 @@ def episode_spec(config: DatasetConfig, episode_id: int) -> EpisodeSpec:
     conf, speed_index = divmod(rest, n_speed)
     speeds = tuple(config.target_speeds_mps[i] for i in _digits(speed_index, len(config.target_speeds_mps), n))
     accels = tuple(config.accels_mps2[i] for i in _digits(acc_index, len(config.accels_mps2), n))
-    origins, dests = configurations(n)[conf]
+    origins, dests = configurations(n, config.arm_slots)[conf]
     seed = trial_seed(config.seed, k)
     rng = np.random.default_rng(seed)
     lo, hi = config.start_distance_m
