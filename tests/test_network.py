@@ -762,6 +762,25 @@ def test_real_osm_junctions_run_the_stock_hard_scenario(name, tmp_path, run_cli)
     assert len(results) == 2 and results["error"].isna().all()
 
 
+def test_a_real_t_junction_runs_mtpnav_in_the_closed_loop(tmp_path, run_cli):
+    """scenarios/real/drt_t_junction.yaml (an OSM T junction: south, north and west arms): MTPnav drives the
+    ego's left turn into the stem with the bundled predictor (modes toward the missing arm dropped)."""
+    import pandas as pd
+
+    from mtp_sumo.config import load_scenario
+    from mtp_sumo.network import resolve_intersection
+
+    scenario = load_scenario(REPO / "scenarios" / "real" / "drt_t_junction.yaml")
+    arms = resolve_intersection(scenario.network.net_file, scenario.network.junction).arms
+    assert [a.name for a in arms] == ["south", "north", "west"]
+    out = run_cli("run", str(REPO / "scenarios" / "real" / "drt_t_junction.yaml"), "--trials", "2", "--controller",
+                  "mtpnav", "--quiet", "--out", str(tmp_path / "out"), timeout=600)
+    assert out.returncode == 0, out.stderr
+    results = pd.read_csv(tmp_path / "out" / "results.csv")
+    assert len(results) == 2 and results["error"].isna().all()
+    assert results["takeover_time_s"].notna().all()  # MTPnav took the ego over in every trial
+
+
 def test_missing_net_file_is_reported(tmp_path):
     with pytest.raises(NetworkError, match="not found"):
         derive_unsignalised(tmp_path / "missing.net.xml", "J")
