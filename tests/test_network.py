@@ -781,6 +781,33 @@ def test_a_real_t_junction_runs_mtpnav_in_the_closed_loop(tmp_path, run_cli):
     assert results["takeover_time_s"].notna().all()  # MTPnav took the ego over in every trial
 
 
+def test_a_departure_speed_rounded_past_the_cars_max_speed_still_departs():
+    """Trial 18 (seed 2020) of the real T junction: agent0 starts 0.7 m before the end of a lane at its target
+    speed, 10.7537 m/s. Written with three decimals, 10.754 m/s is above its vType's maxSpeed, and SUMO refused
+    the insertion ("slow lane ahead": the next lane's limit for the car is that maxSpeed); the departure speed
+    is now capped at the maxSpeed itself."""
+    from mtp_sumo.config import load_scenario
+    from mtp_sumo.network import resolve_intersection
+    from mtp_sumo.sim.session import SumoSession
+    from mtp_sumo.trial import sample_trial
+
+    scenario = load_scenario(REPO / "scenarios" / "real" / "drt_t_junction.yaml")
+    intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
+    spec = sample_trial(scenario, intersection, 18, 2020)
+    agent0 = next(v for v in spec.vehicles if v.vehicle_id == "agent0")
+    assert float(f"{agent0.params.target_speed_mps:.3f}") > agent0.params.target_speed_mps  # the case itself
+    session = SumoSession(intersection, 0.1)
+    try:
+        session.reset(1)
+        for vehicle in spec.vehicles:
+            session.add_vehicle(vehicle)
+        session.step()
+        assert set(session.states()) == {"ego", "agent0", "agent1"}
+        assert session.states()["agent0"].speed_mps <= agent0.params.target_speed_mps
+    finally:
+        session.close()
+
+
 def test_missing_net_file_is_reported(tmp_path):
     with pytest.raises(NetworkError, match="not found"):
         derive_unsignalised(tmp_path / "missing.net.xml", "J")

@@ -273,9 +273,15 @@ class SumoSession:
         # exactly as before; upstream it may move back to the end of the edge before a node
         # the target speed, unless a slow lane just ahead (a sharp bend upstream on a real map) forbids it
         depart_speed = movement.departure_speed_mps(start_s, p.target_speed_mps, p.decel_mps2)
+        speed_text = f"{depart_speed:.3f}"
+        if float(speed_text) > p.target_speed_mps:
+            # rounded up past the vType's maxSpeed: SUMO caps it there on the departure lane, but refuses the
+            # insertion outright ("slow lane ahead") where the lane ends within the braking distance and the
+            # next lane's limit for the car is that maxSpeed; the capped value itself, exactly, is the same start
+            speed_text = repr(float(p.target_speed_mps))
         self.sumo.vehicle.add(
             sumo_id, self.id_prefix + _route_id(spec.movement, k), typeID=vtype, depart=depart,
-            departLane=str(split_lane_id(lane)[1]), departPos=f"{pos_m:.3f}", departSpeed=f"{depart_speed:.3f}")
+            departLane=str(split_lane_id(lane)[1]), departPos=f"{pos_m:.3f}", departSpeed=speed_text)
         self._specs[spec.vehicle_id] = spec
         self._length[spec.vehicle_id] = CAR_LENGTH_M
         self._fixed[spec.vehicle_id] = (sumo_id, start_s, 0.5 * CAR_LENGTH_M, spec.movement)
