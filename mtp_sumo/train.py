@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from mtp_sumo.data.windows import (Batch, DataError, WindowConfig, data_dirs, load_splits, normalisation_stats,
+from mtp_sumo.data.windows import (DATASET_ID_STRIDE, Batch, DataError, WindowConfig, data_dirs, load_splits, normalisation_stats,
                                    read_manifest)
 from mtp_sumo.model import build_modules
 from mtp_sumo.model.checkpoint import CheckpointError, read_payload, save_checkpoint
@@ -44,7 +44,9 @@ class TrainConfig:
         clip: gradient-norm clip per module. eval_every: steps between validations.
         val_windows: validation windows (from the validation episodes). seed: weights, batches, noise.
         threads: torch CPU threads. hidden/recurrent/latent/beta: model sizes. max_train_windows: if
-        set, train on a fixed random subset of that many training windows.
+        set, train on a fixed random subset of that many training windows. data_repeats: with several
+        dataset folders, how many times each one's training windows enter an epoch (one per folder, in
+        order; None: once each), to weight a folder (the bundled cross, say) against the others.
     """
 
     model: str = "mtp"
@@ -63,8 +65,13 @@ class TrainConfig:
     latent: int = 20
     beta: float = 8.0
     max_train_windows: int | None = None
+    data_repeats: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.data_repeats is not None:
+            object.__setattr__(self, "data_repeats", tuple(int(r) for r in self.data_repeats))
+            if any(r < 1 for r in self.data_repeats):
+                raise ValueError(f"--data-repeat: every repeat must be at least 1, got {list(self.data_repeats)}")
         if self.model not in MODEL_KINDS:
             raise ValueError(f"--model: unknown model {self.model!r} (choose from {', '.join(MODEL_KINDS)})")
         if self.lr_schedule not in ("constant", "cosine"):
@@ -191,6 +198,12 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
     if cfg.max_train_windows is not None and cfg.max_train_windows < len(train_w):
         train_rows = np.sort(np.random.default_rng([cfg.seed, 7]).choice(len(train_w), cfg.max_train_windows,
                                                                           replace=False))
+    if cfg.data_repeats is not None:
+        if len(cfg.data_repeats) != len(dirs):
+            raise ValueError(f"--data-repeat: {len(cfg.data_repeats)} repeats for {len(dirs)} dataset folders "
+                             "(one per --data folder)")
+        folder = episodes.episode_ids[train_w.rows[train_rows]] // DATASET_ID_STRIDE  # each window's --data folder
+        train_rows = np.repeat(train_rows, np.asarray(cfg.data_repeats, dtype=np.int64)[folder])
     schedule = BatchSchedule(len(train_rows), cfg.batch_size, cfg.seed)
     val_idx = np.sort(np.random.default_rng([cfg.seed, 11]).choice(len(val_w), min(cfg.val_windows, len(val_w)),
                                                                     replace=False))

@@ -122,6 +122,17 @@ def test_family_datasets_generate_and_train_together_each_split_as_alone(tmp_pat
     card = json.loads(ckpt.with_suffix(".json").read_text())
     assert [d["path"] for d in card["datasets"]] == [str(d) for d in dirs]
     assert card["dataset"]["path"] == str(dirs[0])
+    # --data-repeat weights a folder: its training windows enter each epoch that many times
+    weighted = tmp_path / "mtp-family-weighted.pt"
+    assert main(["train", "--data", *map(str, dirs), "--data-repeat", "3", "1", "--model", "mtp-fc", "--out",
+                 str(weighted), "--steps", "3", "--batch-size", "8", "--eval-every", "3", "--val-windows", "10",
+                 "--quiet"]) == 0
+    weighted_card = json.loads(weighted.with_suffix(".json").read_text())
+    first_alone = len(alone["train"])
+    assert weighted_card["train"]["train_windows"] == card["train"]["train_windows"] + 2 * first_alone
+    assert weighted_card["train"]["config"]["data_repeats"] == [3, 1]
+    assert main(["train", "--data", *map(str, dirs), "--data-repeat", "2", "--out", str(tmp_path / "bad.pt"),
+                 "--steps", "1", "--quiet"]) == 2
 
 
 def test_training_sets_of_different_agent_counts_do_not_mix(tmp_path, monkeypatch):

@@ -37,7 +37,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                           lr_schedule=args.lr_schedule, lr_final=args.lr_final, clip=args.clip,
                           eval_every=args.eval_every, val_windows=args.val_windows, seed=args.seed,
                           threads=args.threads, hidden=args.hidden, recurrent=args.recurrent, latent=args.latent,
-                          beta=args.beta, max_train_windows=args.max_train_windows)
+                          beta=args.beta, max_train_windows=args.max_train_windows,
+                          data_repeats=tuple(args.data_repeat) if args.data_repeat else None)
         command = getattr(args, "command_line", None) or _command_line()
         summary = train(args.data, args.out, cfg, resume=args.resume, progress=not args.quiet, command=command)
     except (DataError, CheckpointError, ValueError) as exc:
@@ -87,6 +88,9 @@ def add_parsers(subparsers) -> None:
     tr.add_argument("--eval-every", type=int, default=250, help="steps between validations")
     tr.add_argument("--val-windows", type=int, default=2000)
     tr.add_argument("--max-train-windows", type=int, default=None, help="train on a random subset of windows")
+    tr.add_argument("--data-repeat", type=int, nargs="+", metavar="N",
+                    help="with several --data folders: how many times each one's training windows enter an epoch, "
+                         "one per folder (default 1 each), e.g. 2 1 1 to weight the first folder twice")
     tr.add_argument("--hidden", type=int, default=30)
     tr.add_argument("--recurrent", type=int, default=20)
     tr.add_argument("--latent", type=int, default=20)
