@@ -163,6 +163,7 @@ def _cmd_network_info(args: argparse.Namespace) -> int:
 
 def _cmd_network_family(args: argparse.Namespace) -> int:
     from mtp_sumo.network.family import draw_family, write_family
+    from mtp_sumo.network.geometry import ARM_NAMES
 
     try:
         members = draw_family(args.count, args.seed, max_skew_deg=args.max_skew_deg,
@@ -175,7 +176,7 @@ def _cmd_network_family(args: argparse.Namespace) -> int:
         if "missing_arm" in entry:  # a T: the missing arm's direction is not drawn
             dirs = " ".join("-" if k == entry["missing_arm"] else f"{d:.0f}"
                             for k, d in enumerate(entry["arm_directions_deg"]))
-        kind = f"T (no {('south', 'east', 'north', 'west')[entry['missing_arm']]} arm), " if "missing_arm" in entry else ""
+        kind = f"T (no {ARM_NAMES[entry['missing_arm']]} arm), " if "missing_arm" in entry else ""
         lanes = f", {entry['lanes']} lanes each way" if "lanes" in entry else ""
         target = (f"  -> {entry['dataset']}" if "dataset" in entry
                   else f"  (no dataset: {entry['dataset_skipped']})" if "dataset_skipped" in entry else "")

@@ -27,8 +27,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from mtp_sumo.data.windows import (DATASET_ID_STRIDE, Batch, DataError, WindowConfig, data_dirs, load_splits, normalisation_stats,
-                                   read_manifest)
+from mtp_sumo.data.windows import (DATASET_ID_STRIDE, Batch, DataError, WindowConfig, data_dirs, load_splits,
+                                   normalisation_stats, read_manifest)
 from mtp_sumo.model import build_modules
 from mtp_sumo.model.checkpoint import CheckpointError, read_payload, save_checkpoint
 from mtp_sumo.model.mtp import MODEL_KINDS, ModelConfig

@@ -272,7 +272,7 @@ def check_geometry(config: DatasetConfig) -> None:
         raise ConfigError(field, str(exc)) from None
     except NetworkError as exc:
         raise ConfigError("network.net_file", str(exc)) from None
-    have = tuple(arm.index for arm in intersection.arms)
+    have = intersection.arm_slots
     if have != config.arm_slots:
         names = ", ".join(ARM_NAMES[k] for k in have)
         hint = "leave it out (four arms)" if len(have) == 4 else f"set arms: {list(have)}"

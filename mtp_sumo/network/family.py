@@ -164,18 +164,19 @@ def write_family(out_dir: Path | str, members: list[FamilyMember], dataset_templ
 
     out_dir = Path(out_dir)
     entries = []
-    template = None
+    template = template_agents = None
     if dataset_template is not None:
-        load_dataset_config(dataset_template)  # a bad template is one clear error, before any net is built
+        # a bad template is one clear error, before any net is built
+        template_agents = load_dataset_config(dataset_template).n_agents
         template = yaml.safe_load(Path(dataset_template).read_text())
     for member in members:
         net = build_member(member, out_dir / "nets")
         intersection = resolve_intersection(net, "C")  # the member must be a usable junction
-        if tuple(a.index for a in intersection.arms) != member.arm_slots:
-            raise ValueError(f"{net}: arms {[a.index for a in intersection.arms]}, expected {list(member.arm_slots)}")
+        if intersection.arm_slots != member.arm_slots:
+            raise ValueError(f"{net}: arms {list(intersection.arm_slots)}, expected {list(member.arm_slots)}")
         entry = {**member.describe(), "net_file": str(net.relative_to(out_dir))}
-        if template is not None and int(template.get("n_agents", 0)) > len(member.arm_slots):
-            entry["dataset_skipped"] = (f"{template['n_agents']} agents do not fit a junction with "
+        if template is not None and template_agents > len(member.arm_slots):
+            entry["dataset_skipped"] = (f"{template_agents} agents do not fit a junction with "
                                         f"{len(member.arm_slots)} arms")
         elif template is not None:
             data = {**template, "name": f"{template.get('name', 'dataset')}_{member.name}",

@@ -275,6 +275,11 @@ class Intersection:
     movements: dict[tuple[int, int], Movement]
     conflicts: dict[tuple[tuple[int, int], tuple[int, int]], ConflictZone]
 
+    @property
+    def arm_slots(self) -> tuple[int, ...]:
+        """The slots of the junction's arms (0 south, 1 east, 2 north, 3 west), in order: three on a T."""
+        return tuple(arm.index for arm in self.arms)
+
     def arm(self, slot: int | str) -> Arm:
         """The arm in a slot (0 south, 1 east, 2 north, 3 west); a T junction lacks one of them."""
         k = arm_index(slot)

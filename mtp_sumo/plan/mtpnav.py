@@ -226,7 +226,7 @@ class MTPnav(Planner):
             local[..., :2], local[..., 2] = inter.to_frame(history[..., :2], history[..., 2])
             pred = self.predictor.predict(local, origins, ego_destination=obs.ego_movement.destination)
             pred = dataclasses.replace(pred, trajectories=inter.from_frame(pred.trajectories))
-        return _without_missing_arms(pred, {arm.index for arm in inter.arms})
+        return _without_missing_arms(pred, set(inter.arm_slots))
 
     def _non_yielding(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
                       ) -> tuple[np.ndarray, np.ndarray]:
