@@ -221,8 +221,9 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
             raise CheckpointError(f"{resume_file}: cannot resume a {prev.kind!r} {prev.n_agents}-agent run as a "
                                   f"{mcfg.kind!r} {mcfg.n_agents}-agent one")
         r = payload["resume"]
-        if r["train_config"] != asdict(cfg):
-            changed = [k for k, v in asdict(cfg).items() if r["train_config"].get(k) != v]
+        saved_cfg, now_cfg = r["train_config"], asdict(cfg)
+        changed = sorted(k for k in saved_cfg.keys() | now_cfg.keys() if saved_cfg.get(k) != now_cfg.get(k))
+        if changed:  # a key only one side has (an option added since) counts only if its value is set
             write(f"resume: options changed since the saved run: {', '.join(changed)}")
         mcfg = prev  # keep the saved normalisation
         modules = build_modules(mcfg)

@@ -334,6 +334,7 @@ def test_train_cli_best_checkpoint_and_resume(fake_store, tmp_path, capsys):
     assert (tmp_path / "gru.pt.last.pt").is_file()
     argv[argv.index("6")] = "9"
     assert run_cli(argv + ["--resume"]) == 0
+    assert "resume: options changed since the saved run: steps\n" in capsys.readouterr().out  # that one only
     ck = load_checkpoint(out)
     assert ck.meta["train"]["steps_done"] == 9
     assert [h["step"] for h in ck.meta["train"]["history"]] == [3, 6, 9]
