@@ -179,6 +179,9 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
     from tqdm import tqdm
 
     dirs, out = data_dirs(data_dir), Path(out)
+    if cfg.data_repeats is not None and len(cfg.data_repeats) != len(dirs):  # before minutes of loading
+        raise ValueError(f"--data-repeat: {len(cfg.data_repeats)} repeats for {len(dirs)} dataset folders "
+                         "(one per --data folder)")
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     write = log or (lambda s: tqdm.write(s))
@@ -199,9 +202,6 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
         train_rows = np.sort(np.random.default_rng([cfg.seed, 7]).choice(len(train_w), cfg.max_train_windows,
                                                                           replace=False))
     if cfg.data_repeats is not None:
-        if len(cfg.data_repeats) != len(dirs):
-            raise ValueError(f"--data-repeat: {len(cfg.data_repeats)} repeats for {len(dirs)} dataset folders "
-                             "(one per --data folder)")
         folder = episodes.episode_ids[train_w.rows[train_rows]] // DATASET_ID_STRIDE  # each window's --data folder
         train_rows = np.repeat(train_rows, np.asarray(cfg.data_repeats, dtype=np.int64)[folder])
     schedule = BatchSchedule(len(train_rows), cfg.batch_size, cfg.seed)
