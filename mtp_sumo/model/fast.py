@@ -39,10 +39,23 @@ from mtp_sumo.model.graph import GraphDecoder, GraphEncoder, GraphNetBlock, Recu
 
 # Weights, as numba-friendly (nested) named tuples of float64 arrays. A linear layer is a tuple
 # (W^T (d_in, d_out), bias (d_out,)), zeros where the torch layer has no bias; a LayerNorm (gain, bias).
-Block = namedtuple("Block", "e_edge e_node e_glob e_ln e_out v1 v_ln v2 u1 u_ln u2")
-Core = namedtuple("Core", "e_edge e_node e_glob e_hh v_ih v_hh u_ih u_hh read_e read_v read_u")
-Encoder = namedtuple("Encoder", "embed_e embed_v block")
-Decoder = namedtuple("Decoder", "embed_e embed_v embed_u block head")
+# The layers are not always the torch ones: where two linear maps follow each other with nothing
+# between them (an embedding then the first layer of an update; the last layer of an update then a
+# read-out), they are multiplied out once, here, into one map (see "Fused weights" below).
+#
+# Block: a GraphNetBlock on the latent graph (the stateless core of MTP-fc). The first linear layer
+#   of the node update is split by input: ``v_in`` over (mean incoming edge, node), ``v_glob`` over the
+#   global (one row per graph instead of one per node); the mode's parts are in the Cond tables.
+Block = namedtuple("Block", "e_edge e_node e_glob e_ln e_out v_in v_glob v_ln v2 u1 u_ln u2")
+# Core: G_re (GRU cells as the updates); the node GRU's input layer split like Block's.
+Core = namedtuple("Core", "e_edge e_node e_glob e_hh v_in v_glob v_hh u_ih u_hh read_e read_v read_u")
+# Encoder: G_en with its embeddings fused into the first layers (its global input is zero).
+Encoder = namedtuple("Encoder", "embed_e embed_v x_e x_v e_ln e_out v1 v_ln v2 u1 u_ln u2")
+# Decoder: G_de reduced to what its node head reads (its edge and global outputs are never used).
+Decoder = namedtuple("Decoder", "x_e x_v x_u e_ln v_in v_glob v_ln head")
+# Cond: the mode's contribution to each update's first layer, per class: winding class (2, d) for
+# the edge updates, destination (4, d) for the node updates, of G_en, G_re (or the MTP-fc block), G_de.
+Cond = namedtuple("Cond", "enc_e enc_v core_e core_v dec_e dec_v")
 Topology = namedtuple("Topology", "n senders receivers")
 
 LN_EPS = 1e-5  #: torch.nn.LayerNorm's default, checked when weights are copied
@@ -135,32 +148,45 @@ def _aggregate(edges, topo):
     return out * DTYPE(1.0 / (n - 1))
 
 
+
 @njit(cache=True, error_model="numpy")
-def _edge_input(edges, nodes, globals_, ce, edge_layer, node_layer, glob_layer, topo):
-    """:class:`~mtp_sumo.model.graph.EdgeInput`: ``Linear(cat(e, w)) + P_s v_s + P_r v_r + P_u u``."""
+def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_layer, topo):
+    """:class:`~mtp_sumo.model.graph.EdgeInput`: ``Linear(e) + P_s v_s + P_r v_r + P_u u`` plus the mode's
+    term ``c_edge (B * E, d)`` (its part of the linear layer, precomputed per call)."""
     n, senders, receivers = topo
     e = senders.shape[0]
-    x = _linear(_cat(edges, ce), edge_layer)
+    x = _linear(edges, edge_layer)
     d = x.shape[1]
     pv = _linear(nodes, node_layer)  # (B * N, 2d): sender part, receiver part
     pu = _linear(globals_, glob_layer)
     for b in range(globals_.shape[0]):
         for k in range(e):
-            xr = x[b * e + k]
+            xr, cr = x[b * e + k], c_edge[b * e + k]
             ps, pr, pg = pv[b * n + senders[k]], pv[b * n + receivers[k]], pu[b]
             for j in range(d):
-                xr[j] += ps[j] + pr[d + j] + pg[j]
+                xr[j] += ps[j] + pr[d + j] + pg[j] + cr[j]
     return x
 
 
 @njit(cache=True, error_model="numpy")
-def _block(nodes, edges, globals_, ce, cv, w, topo):
-    """:class:`~mtp_sumo.model.graph.GraphNetBlock` (residual edge, node and global updates)."""
+def _add_per_node(x, per_graph, c_node, n):
+    """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)``, in place."""
+    for r in range(x.shape[0]):
+        g, xr, cr = per_graph[r // n], x[r], c_node[r]
+        for j in range(x.shape[1]):
+            xr[j] += g[j] + cr[j]
+    return x
+
+
+@njit(cache=True, error_model="numpy")
+def _block(nodes, edges, globals_, c_edge, c_node, w, topo):
+    """:class:`~mtp_sumo.model.graph.GraphNetBlock` (residual edge, node and global updates); the mode's
+    terms ``c_edge``, ``c_node`` precomputed."""
     n = topo[0]
-    x = _edge_input(edges, nodes, globals_, ce, w.e_edge, w.e_node, w.e_glob, topo)
+    x = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
     edges2 = edges + _linear(_ln_relu(x, w.e_ln), w.e_out)
-    node_in = _cat(_cat(_cat(_aggregate(edges2, topo), nodes), _per_node(globals_, n)), cv)
-    nodes2 = nodes + _mlp(node_in, w.v1, w.v_ln, w.v2)
+    h = _add_per_node(_linear(_cat(_aggregate(edges2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
+    nodes2 = nodes + _linear(_ln_relu(h, w.v_ln), w.v2)
     glob_in = _cat(_cat(_mean_rows(edges2, topo[1].shape[0]), _mean_rows(nodes2, n)), globals_)
     globals2 = globals_ + _mlp(glob_in, w.u1, w.u_ln, w.u2)
     return nodes2, edges2, globals2
@@ -208,14 +234,15 @@ def _gru(gates_in, gates_h, h):
     return out
 
 
+
 @njit(cache=True, error_model="numpy")
-def _core(nodes, edges, globals_, hv, he, hu, ce, cv, w, topo):
+def _core(nodes, edges, globals_, hv, he, hu, c_edge, c_node, w, topo):
     """:class:`~mtp_sumo.model.graph.RecurrentGraphBlock`: GRU cells as phi_e, phi_v, phi_u."""
     n = topo[0]
-    gi = _edge_input(edges, nodes, globals_, ce, w.e_edge, w.e_node, w.e_glob, topo)
+    gi = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
     he2 = _gru(gi, _linear(he, w.e_hh), he)
-    node_in = _cat(_cat(_cat(_aggregate(he2, topo), nodes), _per_node(globals_, n)), cv)
-    hv2 = _gru(_linear(node_in, w.v_ih), _linear(hv, w.v_hh), hv)
+    gv = _add_per_node(_linear(_cat(_aggregate(he2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
+    hv2 = _gru(gv, _linear(hv, w.v_hh), hv)
     glob_in = _cat(_cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), globals_)
     hu2 = _gru(_linear(glob_in, w.u_ih), _linear(hu, w.u_hh), hu)
     return hv2, he2, hu2
@@ -228,20 +255,42 @@ def _modify(nodes, edges, globals_, hv, he, hu, w):
 
 
 @njit(cache=True, error_model="numpy")
-def _encode(node_attr, edge_attr, ce, cv, w, topo):
-    """G_en: linear embeddings (the zero global embedded as zeros) then one block."""
-    nb = node_attr.shape[0] // topo[0]
-    nodes = _linear(node_attr, w.embed_v)
-    edges = _linear(edge_attr, w.embed_e)
-    return _block(nodes, edges, np.zeros((nb, nodes.shape[1]), DTYPE), ce, cv, w.block, topo)
+def _encode(node_attr, edge_attr, c_edge, c_node, w, topo):
+    """G_en on raw attributes (``node_attr (B * N, 4)``, ``edge_attr (B * E, 2)``): the linear embeddings
+    (v, e; the global is zero) fused into the block's first layers, then its residual updates."""
+    n, senders, receivers = topo
+    e = senders.shape[0]
+    nb = node_attr.shape[0] // n
+    x = _linear(edge_attr, w.x_e)  # Linear(embed_e(a)), as one map of a
+    pv = _linear(node_attr, w.x_v)  # P(embed_v(a))
+    d = x.shape[1]
+    for b in range(nb):
+        for k in range(e):
+            xr, cr = x[b * e + k], c_edge[b * e + k]
+            ps, pr = pv[b * n + senders[k]], pv[b * n + receivers[k]]
+            for j in range(d):
+                xr[j] += ps[j] + pr[d + j] + cr[j]
+    edges = _linear(edge_attr, w.embed_e) + _linear(_ln_relu(x, w.e_ln), w.e_out)
+    h = _linear(_cat(_aggregate(edges, topo), node_attr), w.v1)  # [mean incoming edge, embed_v(a)] -> phi_v
+    for r in range(h.shape[0]):
+        h[r] += c_node[r]
+    nodes = _linear(node_attr, w.embed_v) + _linear(_ln_relu(h, w.v_ln), w.v2)
+    glob = _mlp(_cat(_mean_rows(edges, e), _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
+    return nodes, edges, glob
 
 
 @njit(cache=True, error_model="numpy")
-def _decode(nodes, edges, globals_, ce, cv, w, topo):
-    """G_de: embeddings, one block, the node head (change of the normalised displacement)."""
-    v, _, _ = _block(_linear(nodes, w.embed_v), _linear(edges, w.embed_e), _linear(globals_, w.embed_u),
-                     ce, cv, w.block, topo)
-    return _linear(v, w.head)
+def _decode(nodes, edges, globals_, c_edge, c_node, w, topo):
+    """G_de's node head: embeddings, the block's edge update and node update, then the head (the change
+    of the normalised displacement, ``(B * N, 2)``). The block's edges are only read through their
+    mean per receiving node, so that mean is taken before the (linear) edge output layer and the
+    embedding; its global update is never read and not computed."""
+    n = topo[0]
+    x = _edge_input(edges, nodes, globals_, c_edge, w.x_e, w.x_v, w.x_u, topo)
+    r = _ln_relu(x, w.e_ln)
+    h = _linear(_cat(_cat(_aggregate(edges, topo), _aggregate(r, topo)), nodes), w.v_in)
+    h = _add_per_node(h, _linear(globals_, w.v_glob), c_node, n)
+    return _linear(_cat(nodes, _ln_relu(h, w.v_ln)), w.head)
 
 
 @njit(cache=True, error_model="numpy")
@@ -295,56 +344,69 @@ def _embed(classes, table):
     return out
 
 
+
 # ------------------------------------------------------------------------------- whole passes ---
 
 @njit(cache=True, error_model="numpy")
-def _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent, read_out, topo):
-    """One graph step: G_en, then G_re (and, with ``read_out``, g_l1 = g_l0 + Linear(g_h), which only the
-    steps whose output is used need) or, for MTP-fc, the stateless block. Returns the latent graph and
-    the hidden graph."""
-    v, ee, u = _encode(node_attr, edge_attr, ce, cv, enc, topo)
-    if recurrent:
-        hv, he, hu = _core(v, ee, u, hv, he, hu, ce, cv, core, topo)
-        if read_out:
-            v, ee, u = _modify(v, ee, u, hv, he, hu, core)
-    else:
-        v, ee, u = _block(v, ee, u, ce, cv, core_fc, topo)
-    return v, ee, u, hv, he, hu
+def _tile(x, times):
+    """``(R, D)`` -> ``(times * R, D)``: the rows repeated ``times`` times, in blocks."""
+    out = np.empty((times * x.shape[0], x.shape[1]), DTYPE)
+    for t in range(times):
+        out[t * x.shape[0]:(t + 1) * x.shape[0]] = x
+    return out
 
 
 @njit(cache=True, error_model="numpy")
-def _history(past_xy, ce, cv, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo):
-    """The steps over the history ``past_xy (B, N, P, 2)`` from the zero hidden graph, read out at the last
-    one (MTP-fc has no state: only the last history graph matters). Returns the last latent graph, the
-    hidden graph and the last step's node attributes."""
+def _history(past_xy, cond_terms, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo):
+    """The steps over the history ``past_xy (B, N, P, 2)`` from the zero hidden graph, read out (g_l1) at the
+    last one. G_en has no state, so it runs on every history graph in one batch (rows ordered step,
+    scene, element); only G_re runs step by step. MTP-fc has no state: only the last graph matters.
+    ``cond_terms`` = the mode's terms (enc edge, enc node, core edge, core node), ``(B * E, .)`` /
+    ``(B * N, .)``. Returns the last latent graph, the hidden graph and the last step's node attributes."""
+    ce_enc, cv_enc, ce_core, cv_core = cond_terms
     n = topo[0]
     e = topo[1].shape[0]
     nb, _, p, _ = past_xy.shape
-    r = core.e_hh[0].shape[0] if recurrent else 0
+    first = 0 if recurrent else p - 1
+    steps = p - first
+    node_attr = np.empty((steps * nb * n, 4), DTYPE)
+    edge_attr = np.empty((steps * nb * e, 2), DTYPE)
+    for s in range(steps):
+        na, ea = _graph_at(past_xy, first + s, pos_scale, disp_scale, topo)
+        node_attr[s * nb * n:(s + 1) * nb * n] = na
+        edge_attr[s * nb * e:(s + 1) * nb * e] = ea
+    v_all, e_all, u_all = _encode(node_attr, edge_attr, _tile(ce_enc, steps), _tile(cv_enc, steps), enc, topo)
+    last_v, last_e, last_u = v_all[(steps - 1) * nb * n:], e_all[(steps - 1) * nb * e:], u_all[(steps - 1) * nb:]
+    last_attr = node_attr[(steps - 1) * nb * n:]
+    if not recurrent:
+        v, ee, u = _block(last_v, last_e, last_u, ce_core, cv_core, core_fc, topo)
+        z = np.zeros((0, 0), DTYPE)
+        return v, ee, u, z, z, z, last_attr
+    r = core.e_hh[0].shape[0]
     hv = np.zeros((nb * n, r), DTYPE)
     he = np.zeros((nb * e, r), DTYPE)
     hu = np.zeros((nb, r), DTYPE)
-    for t in range(0 if recurrent else p - 1, p - 1):
-        node_attr, edge_attr = _graph_at(past_xy, t, pos_scale, disp_scale, topo)
-        _, _, _, hv, he, hu = _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent,
-                                    False, topo)
-    node_attr, edge_attr = _graph_at(past_xy, p - 1, pos_scale, disp_scale, topo)
-    v, ee, u, hv, he, hu = _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent, True, topo)
-    return v, ee, u, hv, he, hu, node_attr
+    for s in range(steps):
+        hv, he, hu = _core(v_all[s * nb * n:(s + 1) * nb * n], e_all[s * nb * e:(s + 1) * nb * e],
+                           u_all[s * nb:(s + 1) * nb], hv, he, hu, ce_core, cv_core, core, topo)
+    v, ee, u = _modify(last_v, last_e, last_u, hv, he, hu, core)
+    return v, ee, u, hv, he, hu, last_attr
 
 
 @njit(cache=True, error_model="numpy")
-def _reconstruct(past_xy, edge_classes, destinations, wind, dest, enc, core, core_fc, dec, recurrent,
+def _reconstruct(past_xy, edge_classes, destinations, cond, enc, core, core_fc, dec, recurrent,
                  future, pos_scale, disp_scale, topo):
     """``MTPTrajectory.forward``: ``past_xy (B, N, P, 2)`` m (float64) and a mode per scene -> ``(B, N, F, 2)``
     m."""
     n = topo[0]
     nb, _, p, _ = past_xy.shape
-    ce = _embed(edge_classes, wind)
-    cv = _embed(destinations, dest)
-    v, ee, u, hv, he, hu, node_attr = _history(past_xy, ce, cv, enc, core, core_fc, recurrent, pos_scale,
-                                               disp_scale, topo)
-    disp = node_attr[:, 2:] + _decode(v, ee, u, ce, cv, dec, topo)  # the normalised per-step displacement
+    # the mode's terms in every update, looked up once for the whole pass
+    ce_enc, cv_enc = _embed(edge_classes, cond.enc_e), _embed(destinations, cond.enc_v)
+    ce_core, cv_core = _embed(edge_classes, cond.core_e), _embed(destinations, cond.core_v)
+    ce_dec, cv_dec = _embed(edge_classes, cond.dec_e), _embed(destinations, cond.dec_v)
+    v, ee, u, hv, he, hu, node_attr = _history(past_xy, (ce_enc, cv_enc, ce_core, cv_core), enc, core, core_fc,
+                                               recurrent, pos_scale, disp_scale, topo)
+    disp = node_attr[:, 2:] + _decode(v, ee, u, ce_dec, cv_dec, dec, topo)  # the normalised per-step displacement
     pos = np.empty((nb * n, 2))
     for b in range(nb):
         for i in range(n):
@@ -353,9 +415,13 @@ def _reconstruct(past_xy, edge_classes, destinations, wind, dest, enc, core, cor
     for f in range(future):
         if f > 0:
             node_attr, edge_attr = _graph_of(pos, disp, pos_scale, topo)
-            v, ee, u, hv, he, hu = _step(node_attr, edge_attr, hv, he, hu, ce, cv, enc, core, core_fc, recurrent,
-                                         True, topo)
-            disp = disp + _decode(v, ee, u, ce, cv, dec, topo)
+            v, ee, u = _encode(node_attr, edge_attr, ce_enc, cv_enc, enc, topo)
+            if recurrent:
+                hv, he, hu = _core(v, ee, u, hv, he, hu, ce_core, cv_core, core, topo)
+                v, ee, u = _modify(v, ee, u, hv, he, hu, core)
+            else:
+                v, ee, u = _block(v, ee, u, ce_core, cv_core, core_fc, topo)
+            disp = disp + _decode(v, ee, u, ce_dec, cv_dec, dec, topo)
         pos = pos + disp * disp_scale
         for b in range(nb):
             for i in range(n):
@@ -368,14 +434,23 @@ def _history_params(past_xy, enc, core, core_fc, gauss_e, gauss_v, recurrent, po
     """``MTPModePredictor.history_params``: the latent Gaussian at the last history step, as the outputs
     of the two Gaussian heads: edges ``(B * E, 2Z)`` and nodes ``(B * N, 2Z)`` (mu, then the log-variance)."""
     nb = past_xy.shape[0]
-    no_ce = np.zeros((nb * topo[1].shape[0], 0), DTYPE)  # no mode input
-    no_cv = np.zeros((nb * topo[0], 0), DTYPE)
-    v, ee, _, _, _, _, _ = _history(past_xy, no_ce, no_cv, enc, core, core_fc, recurrent, pos_scale, disp_scale,
-                                    topo)
+    rows_e, rows_v = nb * topo[1].shape[0], nb * topo[0]
+    d_enc = enc.e_out[0].shape[1]  # no mode input: zero terms
+    d_core = core.e_hh[0].shape[1] if recurrent else d_enc
+    d_core_v = core.v_hh[0].shape[1] if recurrent else d_enc
+    terms = (np.zeros((rows_e, d_enc), DTYPE), np.zeros((rows_v, d_enc), DTYPE),
+             np.zeros((rows_e, d_core), DTYPE), np.zeros((rows_v, d_core_v), DTYPE))
+    v, ee, _, _, _, _, _ = _history(past_xy, terms, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo)
     return _linear(ee, gauss_e), _linear(v, gauss_v)
 
 
 # ------------------------------------------------------------------------- weights from torch ---
+#
+# Fused weights. With (W, b) a layer computing ``x W + b`` (W = torch's weight transposed), a layer
+# applied to another's output is one layer: ``(x W1 + b1) W2 + b2 = x (W1 W2) + (b1 W2 + b2)``; a layer on a
+# concatenation is the sum of its row blocks applied to the parts; and a mean over rows (a node's
+# incoming edges, weights summing to 1) commutes with any such layer. Those identities, and nothing
+# else, turn the torch modules into the layers below; the products are taken in float64.
 
 def _arr(t) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy().astype(DTYPE))
@@ -394,39 +469,104 @@ def _ln(m: nn.LayerNorm) -> tuple[np.ndarray, np.ndarray]:
     return _arr(m.weight), _arr(m.bias)
 
 
-def _block_weights(b: GraphNetBlock) -> Block:
+def _rows(layer, start: int, stop: int, bias: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The part of a layer that reads inputs ``start:stop`` (with the bias, or a zero bias)."""
+    wt, b = layer
+    return np.ascontiguousarray(wt[start:stop]), (b.copy() if bias else np.zeros_like(b))
+
+
+def _then(first, second) -> tuple[np.ndarray, np.ndarray]:
+    """``second`` applied to ``first``'s output, as one layer."""
+    (w1, b1), (w2, b2) = first, second
+    return np.ascontiguousarray(w1 @ w2), b1 @ w2 + b2
+
+
+def _stack(*parts) -> tuple[np.ndarray, np.ndarray]:
+    """Layers on the parts of a concatenated input, summed: one layer on the concatenation."""
+    return np.ascontiguousarray(np.vstack([w for w, _ in parts])), sum(b for _, b in parts)
+
+
+def _table(embedding: np.ndarray, layer) -> np.ndarray:
+    """A mode embedding (classes, C) through the rows of a layer that read it: (classes, d), no bias."""
+    return np.ascontiguousarray(embedding @ layer[0]) if layer[0].shape[0] else np.zeros(
+        (embedding.shape[0], layer[0].shape[1]), DTYPE)
+
+
+def _split_block(b: GraphNetBlock, de: int, dv: int, du: int):
+    """A block's first layers split by input: edge layer (over e, then the mode), node update's first
+    layer (over mean incoming edge, node, global, then the mode)."""
+    e_edge = _lin(b.phi_e_in.edge)
+    v1 = _lin(b.phi_v[0])
+    return (_rows(e_edge, 0, de), _rows(e_edge, de, e_edge[0].shape[0], bias=False),
+            _rows(v1, 0, de + dv), _rows(v1, de + dv, de + dv + du, bias=False),
+            _rows(v1, de + dv + du, v1[0].shape[0], bias=False))
+
+
+def _block_weights(b: GraphNetBlock, d: int) -> tuple[Block, np.ndarray | None, np.ndarray | None]:
+    """A block on d-sized attributes, and the layers of its mode inputs (edge, node)."""
+    e_edge, e_mode, v_in, v_glob, v_mode = _split_block(b, d, d, d)
     ei = b.phi_e_in
-    return Block(_lin(ei.edge), _lin(ei.node), _lin(ei.glob),
-                 _ln(b.phi_e_out[0]), _lin(b.phi_e_out[2]),
-                 _lin(b.phi_v[0]), _ln(b.phi_v[1]), _lin(b.phi_v[3]),
-                 _lin(b.phi_u[0]), _ln(b.phi_u[1]), _lin(b.phi_u[3]))
+    w = Block(e_edge, _lin(ei.node), _lin(ei.glob), _ln(b.phi_e_out[0]), _lin(b.phi_e_out[2]),
+              v_in, v_glob, _ln(b.phi_v[1]), _lin(b.phi_v[3]), _lin(b.phi_u[0]), _ln(b.phi_u[1]), _lin(b.phi_u[3]))
+    return w, e_mode, v_mode
 
 
-def _core_weights(c: RecurrentGraphBlock) -> Core:
+def _core_weights(c: RecurrentGraphBlock, d: int):
+    """G_re on d-sized attributes, and the layers of its mode inputs (edge, node)."""
     if not c.residual:
         raise ValueError("fast inference assumes the residual G_re (g_l1 = g_l0 + Linear(g_h))")
-    ei = c.gru_e_in
-    return Core(_lin(ei.edge), _lin(ei.node), _lin(ei.glob), _lin(c.gru_e_hh),
-                _lin(None, c.gru_v.weight_ih, c.gru_v.bias_ih),
-                _lin(None, c.gru_v.weight_hh, c.gru_v.bias_hh),
-                _lin(None, c.gru_u.weight_ih, c.gru_u.bias_ih),
-                _lin(None, c.gru_u.weight_hh, c.gru_u.bias_hh),
-                _lin(c.read_e), _lin(c.read_v), _lin(c.read_u))
+    ei, r = c.gru_e_in, c.recurrent
+    e_edge = _lin(ei.edge)
+    v_ih = _lin(None, c.gru_v.weight_ih, c.gru_v.bias_ih)
+    w = Core(_rows(e_edge, 0, d), _lin(ei.node), _lin(ei.glob), _lin(c.gru_e_hh),
+             _rows(v_ih, 0, r + d), _rows(v_ih, r + d, r + 2 * d, bias=False),
+             _lin(None, c.gru_v.weight_hh, c.gru_v.bias_hh),
+             _lin(None, c.gru_u.weight_ih, c.gru_u.bias_ih),
+             _lin(None, c.gru_u.weight_hh, c.gru_u.bias_hh),
+             _lin(c.read_e), _lin(c.read_v), _lin(c.read_u))
+    return w, _rows(e_edge, d, e_edge[0].shape[0], bias=False), _rows(v_ih, r + 2 * d, v_ih[0].shape[0], bias=False)
 
 
-def _encoder_weights(e: GraphEncoder) -> Encoder:
-    return Encoder(_lin(e.embed_e), _lin(e.embed_v), _block_weights(e.block))
+def _encoder_weights(e: GraphEncoder):
+    """G_en with its embeddings fused into the block's first layers, and the layers of its mode inputs."""
+    b, d = e.block, e.hidden
+    e_edge, e_mode, v_in, _, v_mode = _split_block(b, d, d, d)  # the global input is zero: its rows unused
+    embed_e, embed_v = _lin(e.embed_e), _lin(e.embed_v)
+    v_agg, v_node = _rows(v_in, 0, d), _rows(v_in, d, 2 * d, bias=False)
+    u1 = _rows(_lin(b.phi_u[0]), 0, 2 * d)  # over (mean edge, mean node); the zero global's rows unused
+    node_p = _lin(b.phi_e_in.node)
+    w = Encoder(embed_e, embed_v, _then(embed_e, e_edge), _then(embed_v, node_p),
+                _ln(b.phi_e_out[0]), _lin(b.phi_e_out[2]),
+                _stack(v_agg, _then(embed_v, v_node)), _ln(b.phi_v[1]), _lin(b.phi_v[3]),
+                u1, _ln(b.phi_u[1]), _lin(b.phi_u[3]))
+    return w, e_mode, v_mode
 
 
-def _decoder_weights(d: GraphDecoder) -> Decoder:
-    return Decoder(_lin(d.embed_e), _lin(d.embed_v), _lin(d.embed_u), _block_weights(d.block), _lin(d.head))
+def _decoder_weights(dec: GraphDecoder):
+    """G_de's node head, fused (see :func:`_decode`), and the layers of its mode inputs."""
+    b, d = dec.block, dec.embed_e.out_features
+    e_edge, e_mode, v_in, v_glob, v_mode = _split_block(b, d, d, d)
+    embed_e, embed_v, embed_u = _lin(dec.embed_e), _lin(dec.embed_v), _lin(dec.embed_u)
+    e_out = _lin(b.phi_e_out[2])
+    v_agg, v_node = _rows(v_in, 0, d), _rows(v_in, d, 2 * d, bias=False)
+    # mean_in(edges') = mean_in(embed_e(e)) + e_out(mean_in(r)): phi_v's first layer over (mean_in e, mean_in r, v)
+    v_in_fused = _stack(_then(embed_e, v_agg), _then(e_out, _rows(v_agg, 0, d, bias=False)),
+                        _then(embed_v, v_node))
+    head = _lin(dec.head)
+    # head(v' + phi_v_out(q)) over (v, q)
+    head_fused = _stack(_then(embed_v, head), _then(_lin(b.phi_v[3]), (head[0], np.zeros_like(head[1]))))
+    w = Decoder(_then(embed_e, e_edge), _then(embed_v, _lin(b.phi_e_in.node)),
+                _then(embed_u, _lin(b.phi_e_in.glob)), _ln(b.phi_e_out[0]),
+                v_in_fused, _then(embed_u, v_glob), _ln(b.phi_v[1]), head_fused)
+    return w, e_mode, v_mode
 
 
 _NO_LIN = (np.zeros((0, 0), DTYPE), np.zeros(0, DTYPE))
 _NO_LN = (np.zeros(0, DTYPE), np.zeros(0, DTYPE))
 #: zero-size stand-ins for the core a kind does not have, so that MTP and MTP-fc share one kernel signature
-_NO_CORE = Core(*([_NO_LIN] * 11))
-_NO_BLOCK = Block(_NO_LIN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN)
+_NO_CORE = Core(*([_NO_LIN] * 12))
+_NO_BLOCK = Block(_NO_LIN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN, _NO_LIN, _NO_LN,
+                  _NO_LIN)
 
 
 class FastMTP:
@@ -453,19 +593,21 @@ class FastMTP:
         if bool(mode.recurrent) != self.recurrent:
             raise ValueError("mode predictor and trajectory model disagree on recurrence")
         step = trajectory.step
-        self.wind = _arr(trajectory.cond.wind.weight)
-        self.dest = _arr(trajectory.cond.dest.weight)
-        self.t_enc = _encoder_weights(step.encoder)
-        self.t_dec = _decoder_weights(step.decoder)
-        self.m_enc = _encoder_weights(mode.encoder)
+        d = cfg.hidden
+        wind, dest = _arr(trajectory.cond.wind.weight), _arr(trajectory.cond.dest.weight)
+        self.t_enc, enc_e, enc_v = _encoder_weights(step.encoder)
+        self.t_dec, dec_e, dec_v = _decoder_weights(step.decoder)
+        self.m_enc, _, _ = _encoder_weights(mode.encoder)  # the mode predictor has no mode input
         self.m_gauss_e = _lin(mode.edge_gauss)
         self.m_gauss_v = _lin(mode.node_gauss)
         if self.recurrent:
-            self.t_core, self.t_core_fc = _core_weights(step.core), _NO_BLOCK
-            self.m_core, self.m_core_fc = _core_weights(mode.core), _NO_BLOCK
+            (self.t_core, core_e, core_v), self.t_core_fc = _core_weights(step.core, d), _NO_BLOCK
+            self.m_core, self.m_core_fc = _core_weights(mode.core, d)[0], _NO_BLOCK
         else:
-            self.t_core, self.t_core_fc = _NO_CORE, _block_weights(step.core)
-            self.m_core, self.m_core_fc = _NO_CORE, _block_weights(mode.core)
+            self.t_core, (self.t_core_fc, core_e, core_v) = _NO_CORE, _block_weights(step.core, d)
+            self.m_core, self.m_core_fc = _NO_CORE, _block_weights(mode.core, d)[0]
+        self.cond = Cond(_table(wind, enc_e), _table(dest, enc_v), _table(wind, core_e), _table(dest, core_v),
+                         _table(wind, dec_e), _table(dest, dec_v))
 
     def history_params(self, past_xy: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """``past_xy (B, N, P, 2)`` m -> ``[(mu, logvar) edges (B, E, Z), (mu, logvar) nodes (B, N, Z)]``
@@ -487,7 +629,7 @@ class FastMTP:
         (float32), as ``MTPTrajectory.forward``."""
         xy = np.ascontiguousarray(past_xy, dtype=np.float64)
         out = _reconstruct(xy, np.ascontiguousarray(edge_classes, dtype=np.int64),
-                           np.ascontiguousarray(destinations, dtype=np.int64), self.wind, self.dest,
+                           np.ascontiguousarray(destinations, dtype=np.int64), self.cond,
                            self.t_enc, self.t_core, self.t_core_fc, self.t_dec, self.recurrent,
                            int(future or self.future), self.pos_scale, self.disp_scale, self.topo)
         return out.astype(np.float32)
