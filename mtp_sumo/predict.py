@@ -34,7 +34,7 @@ from torch import Tensor
 
 from mtp_sumo.model.baselines import ConstantVelocity
 from mtp_sumo.model.checkpoint import Checkpoint, CheckpointError, bundled_mtp, load_checkpoint
-from mtp_sumo.model.graph import N_DEST, CompleteGraph, symmetric_windings
+from mtp_sumo.model.graph import N_DEST, CompleteGraph
 from mtp_sumo.model.mtp import ModelConfig
 from mtp_sumo.topology import Mode, ordered_pairs, unordered_pairs
 
@@ -88,7 +88,9 @@ class BatchPrediction:
         rows = np.flatnonzero(self.window == b)
         modes = None
         if origins is not None and len(rows) and self.destinations[rows[0], 0] >= 0:
-            modes = [_mode_of(origins, self.edge_classes[r], self.destinations[r]) for r in rows]
+            o = tuple(int(a) for a in origins)
+            signs = np.where(self.edge_classes[rows][:, _pair_edges(len(o))] == 1, 1, -1).tolist()
+            modes = [Mode(o, tuple(d), tuple(w)) for d, w in zip(self.destinations[rows].tolist(), signs)]
         return Prediction(modes, self.probabilities[rows], self.trajectories[rows], int(self.samples_kept[b]))
 
 
@@ -99,46 +101,51 @@ def _pair_edges(n: int) -> np.ndarray:
     return np.array([index[p] for p in unordered_pairs(n)], dtype=np.int64)
 
 
-def _mode_of(origins: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray) -> Mode:
-    w = np.where(edge_classes[_pair_edges(len(origins))] == 1, 1, -1)
-    return Mode(tuple(int(o) for o in origins), tuple(int(d) for d in destinations), tuple(int(x) for x in w))
+def distinct_classes(edge_classes: np.ndarray, destinations: np.ndarray, origins: np.ndarray,
+                     ego_destination: np.ndarray, reverse: np.ndarray, ego_index: int = 0
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Distinct, filtered modes of S sampled modes per scene, batched over scenes (numpy).
+
+    Args:
+        edge_classes ``(B, S, E)`` winding classes, destinations ``(B, S, N)`` arms (the argmax of each
+        sample's logits); origins ``(B, N)``; ego_destination ``(B,)`` arm or -1 (unknown: no ego
+        filter); reverse ``(E,)`` the edge (j, i) of each edge (i, j).
+    Returns:
+        window ``(M,)``, edge classes ``(M, E)``, destinations ``(M, N)``, probabilities ``(M,)`` (per
+        scene they sum to 1 over the surviving samples), kept samples per scene ``(B,)``. Scenes
+        with no surviving sample have no rows. Rows are grouped by scene, most probable first (ties:
+        in the order of their codes).
+    """
+    ec, dn = np.asarray(edge_classes, np.int64), np.asarray(destinations, np.int64)
+    b, _, e = ec.shape
+    n = dn.shape[2]
+    origins = np.asarray(origins, np.int64)
+    ego = np.asarray(ego_destination, np.int64)[:, None]
+    valid = (ec == ec[..., reverse]).all(-1) & (dn != origins[:, None]).all(-1)
+    valid &= (ego < 0) | (dn[..., ego_index] == ego)
+    kept = valid.sum(1)
+    w_edge = 2 ** np.arange(e, dtype=np.int64)
+    w_node = 4 ** np.arange(n, dtype=np.int64) * (2 ** e)
+    code = ec @ w_edge + dn @ w_node  # (B, S)
+    base = 2 ** (e + 2 * n)
+    key = (np.arange(b, dtype=np.int64)[:, None] * base + code)[valid]
+    uniq, counts = np.unique(key, return_counts=True)
+    window = uniq // base
+    code = uniq % base
+    prob = counts.astype(np.float64) / kept[window].astype(np.float64)
+    order = np.lexsort((-prob, window))
+    window, code, prob = window[order], code[order], prob[order]
+    return window, (code[:, None] // w_edge) % 2, (code[:, None] // w_node) % 4, prob, kept
 
 
 def distinct_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, ego_destination: Tensor,
                    graph: CompleteGraph, ego_index: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Distinct, filtered modes of S latent samples per scene, batched over scenes.
-
-    Args:
-        edge_logits ``(B, S, E, 2)``, node_logits ``(B, S, N, 4)``; origins ``(B, N)`` arms;
-        ego_destination ``(B,)`` arm or -1 (unknown: no ego filter).
-    Returns:
-        window ``(M,)``, edge classes ``(M, E)``, destinations ``(M, N)``, probabilities ``(M,)`` (per
-        scene they sum to 1 over the surviving samples), kept samples per scene ``(B,)``. Scenes
-        with no surviving sample have no rows. Rows are grouped by scene, most probable first.
-    """
-    b, s, e, _ = edge_logits.shape
-    n = node_logits.shape[2]
-    ec = edge_logits.argmax(-1)
-    dn = node_logits.argmax(-1)
-    valid = symmetric_windings(ec, graph) & (dn != origins.unsqueeze(1)).all(-1)
-    ego = ego_destination.unsqueeze(1)
-    valid &= (ego < 0) | (dn[..., ego_index] == ego)
-    kept = valid.sum(1)
-    w_edge = 2 ** torch.arange(e, dtype=torch.long)
-    w_node = 4 ** torch.arange(n, dtype=torch.long) * (2 ** e)
-    code = (ec * w_edge).sum(-1) + (dn * w_node).sum(-1)  # (B, S)
-    base = 2 ** (e + 2 * n)
-    key = (torch.arange(b, dtype=torch.long).unsqueeze(1) * base + code)[valid]
-    uniq, counts = torch.unique(key, return_counts=True)
-    window = uniq // base
-    code = uniq % base
-    prob = counts.to(torch.float64) / kept[window].to(torch.float64)
-    order = np.lexsort((-prob.numpy(), window.numpy()))
-    order = torch.from_numpy(order)
-    window, code, prob = window[order], code[order], prob[order]
-    edge_classes = (code.unsqueeze(1) // w_edge) % 2
-    destinations = (code.unsqueeze(1) // w_node) % 4
-    return window, edge_classes, destinations, prob, kept
+    """:func:`distinct_classes` of the argmax of S latent samples' logits per scene: ``edge_logits
+    (B, S, E, 2)``, ``node_logits (B, S, N, 4)``, origins ``(B, N)``, ego_destination ``(B,)``; the same
+    outputs, as tensors."""
+    out = distinct_classes(edge_logits.argmax(-1).numpy(), node_logits.argmax(-1).numpy(), origins.numpy(),
+                           ego_destination.numpy(), graph.reverse.numpy(), ego_index)
+    return tuple(torch.from_numpy(np.ascontiguousarray(x)) for x in out)
 
 
 def fallback_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, ego_destination: Tensor,
@@ -187,6 +194,7 @@ class Predictor:
         self.chunk = chunk
         self.generator = torch.Generator().manual_seed(seed)
         self.graph = CompleteGraph(self.config.n_agents)
+        self._reverse = self.graph.reverse.numpy()
         self._want_fast = fast and self.config.kind in FAST_KINDS
         self._cv = ConstantVelocity(self.config.future)
 
@@ -284,32 +292,34 @@ class Predictor:
                                    mean.reshape(b * k, *mean.shape[2:]).numpy(),
                                    -np.ones((b * k, self.graph.n_edges), np.int64),
                                    -np.ones((b * k, self.n_agents), np.int64), np.zeros(b, np.int64))
-        origins_t = torch.from_numpy(origins)
-        ego_t = torch.from_numpy(ego)
         mode = self.ckpt.modules["mode"]
         fast = self._fast()
         if fast is not None:
-            pairs = [(torch.from_numpy(mu), torch.from_numpy(lv)) for mu, lv in fast.history_params(xy.numpy())]
+            params = fast.history_params(xy.numpy())
         else:
-            pairs = mode.history_params(xy)
-        zs = []
-        for mu, lv in pairs:
-            eps = torch.randn((b, self.samples) + tuple(mu.shape[1:]), generator=self.generator)
-            zs.append(mu.unsqueeze(1) + eps * (self.latent_temperature * (0.5 * lv).exp()).unsqueeze(1))
-        edge_logits, node_logits = mode.decode(zs)
-        window, ec, dn, prob, kept = distinct_modes(edge_logits, node_logits, origins_t, ego_t, self.graph,
-                                                    ego_index)
-        empty = torch.nonzero(kept == 0).flatten()
-        if len(empty):
-            e_mean, n_mean = mode.decode([mu[empty] for mu, _ in pairs])
-            f_ec, f_dn = fallback_modes(e_mean, n_mean, origins_t[empty], ego_t[empty], self.graph, ego_index)
-            window = torch.cat([window, empty])
-            ec, dn = torch.cat([ec, f_ec]), torch.cat([dn, f_dn])
-            prob = torch.cat([prob, torch.ones(len(empty), dtype=prob.dtype)])
-            order = torch.from_numpy(np.lexsort((-prob.numpy(), window.numpy())))
+            params = [(mu.numpy(), lv.numpy()) for mu, lv in mode.history_params(xy)]
+        # the latent samples: the predictor's generator, in the same order on either path
+        eps = [torch.randn((b, self.samples) + mu.shape[1:], generator=self.generator).numpy() for mu, _ in params]
+        scales = [np.float32(self.latent_temperature) * np.exp(np.float32(0.5) * lv) for _, lv in params]
+        if fast is not None:
+            ec_s, dn_s = fast.sample_classes(params, eps, scales)
+        else:
+            zs = [torch.from_numpy(mu[:, None] + e * sc[:, None]) for (mu, _), e, sc in zip(params, eps, scales)]
+            edge_logits, node_logits = mode.decode(zs)
+            ec_s, dn_s = edge_logits.argmax(-1).numpy(), node_logits.argmax(-1).numpy()
+        window, ec, dn, prob, kept = distinct_classes(ec_s, dn_s, origins, ego, self._reverse, ego_index)
+        empty = np.flatnonzero(kept == 0)
+        if len(empty):  # no sample survived the filters: the constrained mode of the latent means
+            e_mean, n_mean = mode.decode([torch.from_numpy(mu[empty]) for mu, _ in params])
+            f_ec, f_dn = fallback_modes(e_mean, n_mean, torch.from_numpy(origins[empty]),
+                                        torch.from_numpy(ego[empty]), self.graph, ego_index)
+            window = np.concatenate([window, empty])
+            ec, dn = np.concatenate([ec, f_ec.numpy()]), np.concatenate([dn, f_dn.numpy()])
+            prob = np.concatenate([prob, np.ones(len(empty))])
+            order = np.lexsort((-prob, window))
             window, ec, dn, prob = window[order], ec[order], dn[order], prob[order]
-        traj = self.reconstruct(xy[window], ec, dn)
-        return BatchPrediction(window.numpy(), prob.numpy(), traj.numpy(), ec.numpy(), dn.numpy(), kept.numpy())
+        traj = self.reconstruct(xy[torch.from_numpy(window)], torch.from_numpy(ec), torch.from_numpy(dn))
+        return BatchPrediction(window, prob, traj.numpy(), ec, dn, kept)
 
     @property
     def backend(self) -> str:

@@ -310,3 +310,22 @@ def test_compiled_activations_match_numpy():
     assert np.max(np.abs(got[0] / np.exp(np.clip(x, -20.0, 20.0)) - 1.0)) < 1e-10
     assert np.max(np.abs(got[1] - 1.0 / (1.0 + np.exp(-x)))) < 1e-8
     assert np.max(np.abs(got[2] - np.tanh(x))) < 1e-8
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_compiled_sampling_gives_the_torch_decoders_classes(n):
+    """The compiled path samples and decodes the latent modes itself (``FastMTP.sample_classes``); on the
+    bundled models it gives the class torch's F_cn + argmax gives for every one of 10,000 samples."""
+    pred = Predictor(load_checkpoint(BUNDLED_DIR / f"mtp-{n}agents.pt"))
+    fast, mode = pred._fast(), pred.ckpt.modules["mode"]
+    g = torch.Generator().manual_seed(n)
+    xy = torch.randn(50, n, 1, 2, generator=g) * 30 + torch.linspace(0, 1.4, 15).view(1, 1, 15, 1) \
+        * torch.randn(50, n, 1, 2, generator=g) * 7
+    params = fast.history_params(xy.numpy())
+    eps = [torch.randn((50, 200) + mu.shape[1:], generator=g).numpy() for mu, _ in params]
+    scales = [np.exp(np.float32(0.5) * lv) for _, lv in params]
+    edge_classes, destinations = fast.sample_classes(params, eps, scales)
+    with torch.inference_mode():
+        el, nl = mode.decode([torch.from_numpy(mu[:, None] + e * s[:, None]) for (mu, _), e, s in zip(params, eps, scales)])
+    assert np.array_equal(edge_classes, el.argmax(-1).numpy())
+    assert np.array_equal(destinations, nl.argmax(-1).numpy())

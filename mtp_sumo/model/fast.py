@@ -64,15 +64,57 @@ DTYPE = np.float64  #: the arithmetic: float64 is closer to exact and, at these 
 
 # ---------------------------------------------------------------- primitives (rows x features) ---
 
+#: below this many multiply-adds (or with at most this many inputs) a layer runs as a compiled loop:
+#: a BLAS call costs about 2 us before it multiplies anything, more than the whole product of a small layer
+SMALL_GEMM_MACS = 24_000
+SMALL_GEMM_INPUTS = 8
+
+
+@njit(cache=True, error_model="numpy", fastmath=True)
+def _gemm_small(x, wt, b):
+    """``x @ wt + b`` as a loop nest, four rows at a time (each weight row loaded once per four rows)."""
+    rows, d_in = x.shape
+    d_out = wt.shape[1]
+    out = np.empty((rows, d_out), DTYPE)
+    i = 0
+    while i + 4 <= rows:
+        o0, o1, o2, o3 = out[i], out[i + 1], out[i + 2], out[i + 3]
+        for j in range(d_out):
+            o0[j] = b[j]
+            o1[j] = b[j]
+            o2[j] = b[j]
+            o3[j] = b[j]
+        for k in range(d_in):
+            a0, a1, a2, a3, w = x[i, k], x[i + 1, k], x[i + 2, k], x[i + 3, k], wt[k]
+            for j in range(d_out):
+                o0[j] += a0 * w[j]
+                o1[j] += a1 * w[j]
+                o2[j] += a2 * w[j]
+                o3[j] += a3 * w[j]
+        i += 4
+    while i < rows:
+        o = out[i]
+        for j in range(d_out):
+            o[j] = b[j]
+        for k in range(d_in):
+            a, w = x[i, k], wt[k]
+            for j in range(d_out):
+                o[j] += a * w[j]
+        i += 1
+    return out
+
+
 @njit(cache=True, error_model="numpy")
 def _linear(x, layer):
     """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: one BLAS gemm (numba's ``np.dot``, through
-    SciPy's BLAS), which at these sizes is 2-3x faster than a compiled triple loop."""
+    SciPy's BLAS) for the larger layers, a compiled loop for the small ones (:data:`SMALL_GEMM_MACS`)."""
     wt, b = layer
     if x.shape[1] == 0:  # a zero-width input (no conditioning): the bias alone
         out = np.empty((x.shape[0], wt.shape[1]), DTYPE)
         out[:] = b
         return out
+    if x.shape[1] <= SMALL_GEMM_INPUTS or x.shape[0] * x.shape[1] * wt.shape[1] <= SMALL_GEMM_MACS:
+        return _gemm_small(x, wt, b)
     out = np.dot(x, wt)
     for r in range(out.shape[0]):
         out[r] += b
@@ -444,6 +486,21 @@ def _history_params(past_xy, enc, core, core_fc, gauss_e, gauss_v, recurrent, po
     return _linear(ee, gauss_e), _linear(v, gauss_v)
 
 
+@njit(cache=True, error_model="numpy")
+def _classes(z, l1, ln, l2):
+    """F_cn: latent samples ``(rows, Z)`` -> the class of largest logit per row (the first on a tie, as
+    ``torch.argmax``), through Linear -> LayerNorm -> ReLU -> Linear."""
+    logits = _linear(_ln_relu(_linear(z, l1), ln), l2)
+    out = np.empty(logits.shape[0], np.int64)
+    for r in range(logits.shape[0]):
+        best = 0
+        for c in range(1, logits.shape[1]):
+            if logits[r, c] > logits[r, best]:
+                best = c
+        out[r] = best
+    return out
+
+
 # ------------------------------------------------------------------------- weights from torch ---
 #
 # Fused weights. With (W, b) a layer computing ``x W + b`` (W = torch's weight transposed), a layer
@@ -600,6 +657,8 @@ class FastMTP:
         self.m_enc, _, _ = _encoder_weights(mode.encoder)  # the mode predictor has no mode input
         self.m_gauss_e = _lin(mode.edge_gauss)
         self.m_gauss_v = _lin(mode.node_gauss)
+        self.m_edge_cn = (_lin(mode.edge_cn[0]), _ln(mode.edge_cn[1]), _lin(mode.edge_cn[3]))
+        self.m_node_cn = (_lin(mode.node_cn[0]), _ln(mode.node_cn[1]), _lin(mode.node_cn[3]))
         if self.recurrent:
             (self.t_core, core_e, core_v), self.t_core_fc = _core_weights(step.core, d), _NO_BLOCK
             self.m_core, self.m_core_fc = _core_weights(mode.core, d)[0], _NO_BLOCK
@@ -623,6 +682,18 @@ class FastMTP:
             out.append((mu, logvar))
         return out
 
+    def sample_classes(self, params, eps, scales) -> tuple[np.ndarray, np.ndarray]:
+        """The classes of latent samples, as ``MTPModePredictor.decode`` then argmax: per latent tensor
+        (edges, then nodes) the Gaussian ``(mu, logvar)`` ``(B, R, Z)``, unit normal draws ``(B, S, R, Z)``
+        and the standard deviations used ``(B, R, Z)``; samples ``mu + eps * scale`` (float32, as torch).
+        Returns winding classes ``(B, S, E)`` and destinations ``(B, S, N)``."""
+        out = []
+        for (mu, _), e, sc, (l1, ln, l2) in zip(params, eps, scales, (self.m_edge_cn, self.m_node_cn)):
+            z = mu[:, None] + e * sc[:, None]  # float32, the same arithmetic as the torch path
+            classes = _classes(np.ascontiguousarray(z.reshape(-1, z.shape[-1]), dtype=DTYPE), l1, ln, l2)
+            out.append(classes.reshape(z.shape[:-1]))
+        return out[0], out[1]
+
     def reconstruct(self, past_xy: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray,
                     future: int | None = None) -> np.ndarray:
         """``past_xy (B, N, P, 2)`` m, mode ``(B, E)`` / ``(B, N)`` -> future positions ``(B, N, F, 2)`` m
@@ -638,6 +709,8 @@ class FastMTP:
         """Run both passes once on a small input: compiles the kernels on a machine that has no cached
         machine code yet (about a minute and a half on a slow 2-core machine), else loads them. Returns self."""
         xy = np.cumsum(np.full((1, self.n_agents, 3, 2), 0.5), axis=2) + 10.0
-        self.history_params(xy)
+        params = self.history_params(xy)
+        eps = [np.zeros((1, 2) + mu.shape[1:], np.float32) for mu, _ in params]
+        self.sample_classes(params, eps, [np.ones_like(mu) for mu, _ in params])
         self.reconstruct(xy, np.zeros((1, self.n_edges), np.int64), np.ones((1, self.n_agents), np.int64), future=2)
         return self
