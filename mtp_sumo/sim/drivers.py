@@ -203,12 +203,12 @@ class _YieldingLayer:
         return 3.0
 
     def _update_waiting(self, states: dict[str, VehicleState], time_s: float) -> None:
+        lines, waiting = self._lines, self.waiting_since
         for vid, st in states.items():
-            near_line = -STOP_MARGIN_M <= self._stop_line(st) - st.s_m < self._near_line_m(vid)
-            if st.speed_mps < WAITING_SPEED_MPS and near_line:
-                self.waiting_since.setdefault(vid, time_s)
+            if st.speed_mps < WAITING_SPEED_MPS and -STOP_MARGIN_M <= lines[st.movement] - st.s_m < self._near_line_m(vid):
+                waiting.setdefault(vid, time_s)
             else:
-                self.waiting_since.pop(vid, None)
+                waiting.pop(vid, None)
 
     def commands(self, states: dict[str, VehicleState], time_s: float, exclude: set[str] = frozenset()
                  ) -> dict[str, Constraint]:
@@ -317,9 +317,11 @@ class DecentralizedDrivers(_YieldingLayer):
 
     def _drift(self) -> None:
         """One step of every driver's Ornstein-Uhlenbeck perception error (drawn in a fixed order)."""
-        for vid in self.ids:
-            decay, kick = self._ou[vid]
-            self.error[vid] = decay * self.error[vid] + kick * self.rng.standard_normal()
+        # one draw of len(ids) normals is the same stream as len(ids) single draws, in the same order
+        error, ou = self.error, self._ou
+        for vid, z in zip(self.ids, self.rng.standard_normal(len(self.ids)).tolist()):
+            decay, kick = ou[vid]
+            error[vid] = decay * error[vid] + kick * z
 
     def observed(self, vehicle_id: str) -> dict[str, VehicleState]:
         """What the driver sees: the others as they were its reaction time ago (cars that had not

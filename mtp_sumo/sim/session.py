@@ -23,6 +23,7 @@ import traci.constants as tc
 from mtp_sumo.errors import UserError
 from mtp_sumo.network import Intersection
 from mtp_sumo.network.geometry import split_lane_id
+from mtp_sumo.sim.drivers import FREE as _FREE
 from mtp_sumo.sumo_tools import sumo_binary
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M, VehicleState, heading_to_sumo_angle
 from mtp_sumo.trial import VehicleSpec
@@ -343,9 +344,7 @@ class SumoSession:
         the drawn target speed) and an imposed speed (``setSpeed``; released with -1). Between them SUMO's
         car-following model stays in charge. If SUMO refuses the stop (the car can no longer brake for
         it), the car drives on unconstrained by a stop."""
-        from mtp_sumo.sim.drivers import FREE
-
-        old = self._constraint.get(vehicle_id, FREE)
+        old = self._constraint.get(vehicle_id, _FREE)
         if old is constraint or old == constraint:
             return
         sumo_id = self.id_prefix + vehicle_id
