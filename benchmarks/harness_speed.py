@@ -98,7 +98,9 @@ def bare_episode(session: SumoSession, spec, n_steps: int, schedule=None):
 class _RecordingVehicle:
     """Forwards to libsumo.vehicle, logging the calls that change the simulation."""
 
-    LOGGED = ("setSpeed", "setSpeedMode", "moveToXY", "remove", "slowDown", "changeTarget")
+    #: every call the harness makes that changes a vehicle (the drivers' stops and speed caps, the parking
+    #: stops at the exits, the ego's speed commands)
+    LOGGED = ("setSpeed", "setSpeedMode", "setStop", "setMaxSpeed", "moveToXY", "remove", "slowDown", "changeTarget")
 
     def __init__(self, real, owner):
         self._real, self._owner = real, owner
@@ -325,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print("x bare: episode time over bare SUMO's (the same reset + insert + steps); cpu = this thread's CPU "
           "time (robust to other processes);")
-    print("bare_replay: bare SUMO plus the autopilot harness's setSpeed/setSpeedMode calls replayed at the same "
+    print("bare_replay: bare SUMO plus the autopilot harness's vehicle commands (stops, speed caps, speeds) replayed at the same "
           "steps (the same traffic, no Python loop work);")
     print("loop = wall episode minus the median bare reset + insert, per step; veh-steps = vehicles in the "
           "network summed over the steps")

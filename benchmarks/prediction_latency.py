@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_info, threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -124,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         predictor = Predictor(path, samples=args.samples, seed=args.seed, fast=args.backend == "numba",
                               latent_temperature=args.latent_temperature).warm_up()
         setup_ms = (time.perf_counter() - t0) * 1e3
+        # the BLAS pools too (the compiled path's gemms run in scipy's OpenBLAS, one thread per core by
+        # default), now that warm_up has loaded them: "one thread" means one thread
+        threadpool_limits(args.threads)
         scenes = data_scenes(args.data, n, 200, args.seed) if args.data else synthetic_scenes(n, 200, args.seed)
         r = measure(predictor, scenes, args.calls, args.warmup)
         r["backend"] = predictor.backend
@@ -148,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
            "backend": args.backend, "latent_temperature": args.latent_temperature,
            "histories": str(args.data) if args.data else "synthetic",
            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+           "blas_threads": sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}),
            # other work on the machine inflates p95 most: the 1-minute load average before and after
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}
     print(json.dumps(out))

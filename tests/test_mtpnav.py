@@ -235,3 +235,19 @@ def test_modes_toward_a_missing_arm_are_dropped_on_a_t_junction():
     assert out.modes == modes[1:] and np.allclose(out.probabilities, [0.6, 0.4])
     assert np.array_equal(out.trajectories, pred.trajectories[1:])
     assert _without_missing_arms(pred, {0, 1, 2, 3}) is pred  # a four-arm junction: untouched
+
+
+def test_the_planners_predictor_runs_its_blas_on_one_thread():
+    """OpenBLAS starts one thread per core; two planner processes on two cores then fight over them (the
+    compiled predictor's gemms go through scipy's OpenBLAS). load_predictor leaves every BLAS pool the
+    process has loaded, and torch, on one thread."""
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from mtp_sumo.plan import load_predictor
+
+    predictor = load_predictor(None, 2, 100)
+    assert predictor.backend == "numba"
+    blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
+    assert blas and all(p["num_threads"] == 1 for p in blas)
+    assert torch.get_num_threads() == 1

@@ -72,13 +72,29 @@ def controller_names(name: str) -> str:
     return name.rsplit(":", 1)[-1].rsplit(".", 1)[-1] if ":" in name else name
 
 
+def one_thread() -> None:
+    """Run this process's numerical libraries on one thread each: torch, and every BLAS and OpenMP
+    pool loaded so far (numpy's and scipy's OpenBLAS: the compiled predictor's gemms go through
+    scipy's). Call it after the libraries are loaded (after :meth:`Predictor.warm_up`), since a pool
+    that loads later keeps its default.
+
+    OpenBLAS otherwise starts a thread per core: with two planner processes on two cores, their
+    gemms fight over the cores (measured: three-agent prediction p50 18 ms in each of two concurrent
+    processes, 7.3 ms with one thread each)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(1)
+    threadpool_limits(1)  # kept for the rest of the process
+
+
 @lru_cache(maxsize=4)
 def load_predictor(checkpoint: str | None, n_agents: int, samples: int):
     """The MTP predictor for ``n_agents`` (bundled when ``checkpoint`` is None), loaded once per process.
 
-    The planner runs on one CPU thread: trials run in parallel as processes (one SUMO each), and
-    torch's default of one thread per core makes them fight over the cores (measured: planning p50
-    60-90 ms instead of 16 ms beside one other busy process on 2 cores)."""
+    The planner runs on one CPU thread (:func:`one_thread`): trials run in parallel as processes (one
+    SUMO each), and one thread per core in each makes them fight over the cores (measured: planning
+    p50 60-90 ms instead of 16 ms beside one other busy process on 2 cores)."""
     import torch
 
     from mtp_sumo.model.checkpoint import load_checkpoint
@@ -86,9 +102,12 @@ def load_predictor(checkpoint: str | None, n_agents: int, samples: int):
 
     torch.set_num_threads(1)
     if checkpoint is None:
-        return Predictor.bundled(n_agents, samples=samples).warm_up()
-    ckpt = load_checkpoint(Path(checkpoint), n_agents=n_agents, kind=("mtp", "mtp-fc", "gru"))
-    return Predictor(ckpt, samples=samples).warm_up()
+        predictor = Predictor.bundled(n_agents, samples=samples).warm_up()
+    else:
+        ckpt = load_checkpoint(Path(checkpoint), n_agents=n_agents, kind=("mtp", "mtp-fc", "gru"))
+        predictor = Predictor(ckpt, samples=samples).warm_up()
+    one_thread()
+    return predictor
 
 
 def fastest_target_speed_mps(scenario) -> float:
@@ -142,4 +161,4 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
 
 __all__ = ["CONTROLLERS", "Controller", "EgoCommand", "Observation", "PlannedTrajectory", "Planner", "PluginError",
            "PredictorProtocol", "Tracker", "controller_names", "resolve_plugin",
-           "fastest_target_speed_mps", "load_predictor", "make_controller"]
+           "fastest_target_speed_mps", "load_predictor", "make_controller", "one_thread"]
