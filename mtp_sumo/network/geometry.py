@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -210,19 +210,26 @@ class Movement:
         d = self.xy[seg + 1] - self.xy[seg]
         return np.arctan2(d[..., 1], d[..., 0])
 
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The polyline's segments, for :meth:`project`: starts (S, 2), vectors (S, 2), squared lengths and
+        lengths (S,)."""
+        a = self.xy[:-1]
+        d = self.xy[1:] - a
+        seg_len2 = np.maximum((d * d).sum(axis=1), 1e-12)
+        return a, d, seg_len2, np.sqrt(seg_len2)
+
     def project(self, xy: np.ndarray) -> np.ndarray:
         """Arc length (m) of the nearest point on the path for each point of ``xy`` (..., 2) -> (...)."""
         xy = np.asarray(xy, dtype=float)
-        a = self.xy[:-1]  # (S, 2) segment starts
-        d = self.xy[1:] - a
-        seg_len2 = np.maximum((d * d).sum(axis=1), 1e-12)
+        a, d, seg_len2, seg_len = self._segments  # (S, 2) segment starts and vectors
         rel = xy[..., None, :] - a  # (..., S, 2)
         u = np.clip((rel * d).sum(axis=-1) / seg_len2, 0.0, 1.0)  # (..., S)
         nearest = a + u[..., None] * d
         dist2 = ((xy[..., None, :] - nearest) ** 2).sum(axis=-1)
         k = dist2.argmin(axis=-1)
         u_k = np.take_along_axis(u, k[..., None], axis=-1)[..., 0]
-        return self.s[k] + u_k * np.sqrt(seg_len2[k])
+        return self.s[k] + u_k * seg_len[k]
 
     def s_at_distance_before_centre(self, distance_m: float) -> float:
         """Arc length on the approach at which the path is ``distance_m`` from the centre."""

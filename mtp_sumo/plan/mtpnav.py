@@ -37,10 +37,13 @@ class ModePredictor(Protocol):
 
 
 def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Project predicted centre positions (T, 2) onto the path: front-bumper arc length and speed per step
-    (speeds from the predicted points themselves, so an offset of the first point does not matter)."""
-    s_centre = np.maximum.accumulate(path.project(ego_xy))  # never backwards
-    speeds = np.diff(s_centre, prepend=s_centre[0] - (s_centre[1] - s_centre[0] if len(s_centre) > 1 else 0.0)) / dt
+    """Project predicted centre positions (..., T, 2) onto the path: front-bumper arc length and speed per
+    step, (..., T) each (speeds from the predicted points themselves, so an offset of the first point does
+    not matter)."""
+    s_centre = np.maximum.accumulate(path.project(ego_xy), axis=-1)  # never backwards
+    first = s_centre[..., :1]
+    step = s_centre[..., 1:2] - first if s_centre.shape[-1] > 1 else np.zeros_like(first)
+    speeds = np.diff(s_centre, axis=-1, prepend=first - step) / dt
     return s_centre + 0.5 * CAR_LENGTH_M, speeds
 
 
@@ -264,10 +267,9 @@ class MTPnav(Planner):
         futures come from drivers up to 12.5 m/s and ran at up to twice the target (and the limit)."""
         v_max = float(obs.ego_params.target_speed_mps)
         out = np.array(plans_xy, dtype=float)
-        for k in range(len(out)):
-            _s, v = _speed_profile_along(obs.ego_movement, out[k], obs.step_s)
-            if v.max() > v_max + 1e-6:
-                out[k] = _driven_along_path(obs, np.clip(v, 0.0, v_max))
+        _s, v = _speed_profile_along(obs.ego_movement, out, obs.step_s)  # every mode at once: (M, T)
+        for k in np.flatnonzero(v.max(axis=-1) > v_max + 1e-6):
+            out[k] = _driven_along_path(obs, np.clip(v[k], 0.0, v_max))
         return out
 
     def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
