@@ -12,11 +12,17 @@ and runs
 
 * :meth:`FastMTP.history_params` = ``MTPModePredictor.history_params`` (the Gaussian of the latent mode
   at the last history step);
+* :meth:`FastMTP.sample_classes` = ``MTPModePredictor.decode`` then argmax (the classes of latent samples);
 * :meth:`FastMTP.reconstruct` = ``MTPTrajectory.forward`` (the mode-conditioned future positions).
 
-The functions are those of :mod:`mtp_sumo.model.graph` and :mod:`mtp_sumo.model.mtp` step for step
-(their docstrings give the equations); the only differences are float64 arithmetic and the order of
-the sums, so outputs agree with the float32 torch modules to float32 rounding (tested: <= 1e-5 m).
+The functions are those of :mod:`mtp_sumo.model.graph` and :mod:`mtp_sumo.model.mtp` (their docstrings
+give the equations), computed with less work: linear maps that follow each other are multiplied out
+once when the weights are copied (an embedding into the first layer of the update after it), G_de
+computes only what its node head reads, the mode's part of every first layer is looked up per class
+once per call, G_en runs on all history steps in one batch, and small layers run as compiled loops
+instead of BLAS calls ("Fused weights" below). The only differences are float64 arithmetic and the
+order of the sums, so outputs agree with the float32 torch modules to float32 rounding (tested: <= 1e-5 m
+from the float64 torch model; the same sampled classes as torch on 10,000 samples per bundled model).
 Training never uses this module; the torch modules stay the single definition of the model.
 
 Layout: a batch of B complete graphs with N nodes and E = N(N-1) edges is stored flat: node rows
