@@ -251,3 +251,28 @@ def test_the_planners_predictor_runs_its_blas_on_one_thread():
     blas = [p for p in threadpool_info() if p["user_api"] == "blas"]
     assert blas and all(p["num_threads"] == 1 for p in blas)
     assert torch.get_num_threads() == 1
+
+
+def test_footprints_collide_gives_the_full_nine_pair_test():
+    """MTPnav's collision terms test the nine circle pairs only where two cars' centres are near enough;
+    the booleans are those of the full test, also for cars just within and just beyond reach."""
+    from mtp_sumo.plan.circles import (CIRCLE_RADIUS_M, circle_centres, circle_collisions,
+                                       footprints_collide)
+    from mtp_sumo.state import CAR_LENGTH_M
+
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-8, 8, (10, 1, 1, 25, 2))
+    ha = rng.uniform(-np.pi, np.pi, (10, 1, 1, 25))
+    b = rng.uniform(-8, 8, (1, 6, 2, 25, 2))
+    hb = rng.uniform(-np.pi, np.pi, (1, 6, 2, 25))
+    # b's first car placed end to end with a's cars, at about the largest distance at which they touch
+    reach = 2 * CIRCLE_RADIUS_M + 0.3 + 2 * CAR_LENGTH_M / 3
+    along = np.stack([np.cos(ha[:, 0, 0]), np.sin(ha[:, 0, 0])], -1)
+    b[0, 0, 0] = a[0, 0, 0] + along[0] * (reach + rng.uniform(-0.05, 0.05, (25, 1)))
+    hb[0, 0, 0] = ha[0, 0, 0]
+    full = circle_collisions(circle_centres(a, ha), circle_centres(b, hb), 0.3)
+    fast = footprints_collide(a, ha, b, hb, 0.3)
+    assert fast.shape == full.shape == (10, 6, 2, 25)
+    assert np.array_equal(fast, full)
+    assert full.any() and not full.all()
+    assert full[0, 0, 0].any() and not full[0, 0, 0].all()  # some end-to-end cars touch, some do not

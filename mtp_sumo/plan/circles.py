@@ -35,3 +35,30 @@ def circle_collisions(a: np.ndarray, b: np.ndarray, margin_m: float = 0.0) -> np
             h = dx * dx + dy * dy < limit2
             hit = h if hit is None else (hit | h)
     return hit
+
+
+#: two cars can touch only if their centres are within this much more than their circles' reach:
+#: each circle centre is at most L/3 from its car's centre (the 1e-6 m keeps rounding on the safe side)
+_CENTRE_REACH_M = 2.0 * CAR_LENGTH_M / 3.0 + 1e-6
+
+
+def footprints_collide(xy_a: np.ndarray, heading_a: np.ndarray, xy_b: np.ndarray, heading_b: np.ndarray,
+                       margin_m: float = 0.0) -> np.ndarray:
+    """Cars a (centres ``xy_a`` (..., 2), headings (...)) against cars b, broadcast -> (...) True where any
+    circle pair overlaps: ``circle_collisions(circle_centres(a), circle_centres(b), margin_m)``, with the
+    nine circle pairs computed only where the cars' centres are near enough to touch (in the planners'
+    scenes most are not). The booleans are those of the full computation: a pair left out is farther
+    apart than any of its circles can reach."""
+    shape = np.broadcast_shapes(np.shape(heading_a), np.shape(heading_b))
+    dx = xy_a[..., 0] - xy_b[..., 0]
+    dy = xy_a[..., 1] - xy_b[..., 1]
+    reach = 2.0 * CIRCLE_RADIUS_M + margin_m + _CENTRE_REACH_M
+    near = np.broadcast_to(dx * dx + dy * dy < reach * reach, shape)
+    out = np.zeros(shape, bool)
+    if not near.any():
+        return out
+    idx = np.nonzero(near)
+    ca = circle_centres(np.broadcast_to(xy_a, shape + (2,))[idx], np.broadcast_to(heading_a, shape)[idx])
+    cb = circle_centres(np.broadcast_to(xy_b, shape + (2,))[idx], np.broadcast_to(heading_b, shape)[idx])
+    out[idx] = circle_collisions(ca, cb, margin_m)
+    return out

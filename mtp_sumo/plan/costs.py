@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtp_sumo.network import Movement
-from mtp_sumo.plan.circles import circle_centres, circle_collisions
+from mtp_sumo.plan.circles import footprints_collide
 
 
 @dataclass(frozen=True)
@@ -73,9 +73,8 @@ def collision(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray
     """Discounted count of steps at which any other agent's circles touch the ego's, per mode."""
     if others_xy.shape[1] == 0:
         return np.zeros(ego_xy.shape[0])
-    ego_c = circle_centres(ego_xy, ego_heading)[:, None]  # (M, 1, T, 3, 2)
-    oth_c = circle_centres(others_xy, others_heading)  # (M, K, T, 3, 2)
-    hit = circle_collisions(ego_c, oth_c, margin_m).any(axis=1)  # (M, T)
+    hit = footprints_collide(ego_xy[:, None], ego_heading[:, None], others_xy, others_heading,
+                             margin_m).any(axis=1)  # (M, K, T) -> (M, T)
     return (hit * discount ** np.arange(hit.shape[1])).sum(axis=1)
 
 
@@ -83,9 +82,8 @@ def _discounted_hits(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.
                      discount: float, margin_m: float) -> np.ndarray:
     """Discounted count of steps at which candidate c (``ego_xy`` (C, T, 2)) touches any agent of group g
     (``others_xy`` (G, K, T, 2): a mode's K others, or one hypothesis with K = 1): (C, G)."""
-    ego_c = circle_centres(ego_xy, ego_heading)[:, None, None]  # (C, 1, 1, T, 3, 2)
-    oth_c = circle_centres(others_xy, others_heading)[None]  # (1, G, K, T, 3, 2)
-    hit = circle_collisions(ego_c, oth_c, margin_m).any(axis=2)  # (C, G, T)
+    hit = footprints_collide(ego_xy[:, None, None], ego_heading[:, None, None], others_xy[None], others_heading[None],
+                             margin_m).any(axis=2)  # (C, G, K, T) -> (C, G, T)
     return (hit * discount ** np.arange(hit.shape[-1])).sum(axis=-1)
 
 
