@@ -163,16 +163,6 @@ def _cat(a, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _per_node(globals_, n):
-    """Global rows ``(B, D)`` repeated for each of the N nodes of their graph: ``(B * N, D)``."""
-    out = np.empty((globals_.shape[0] * n, globals_.shape[1]), DTYPE)
-    for b in range(globals_.shape[0]):
-        for i in range(n):
-            out[b * n + i] = globals_[b]
-    return out
-
-
-@njit(cache=True, error_model="numpy")
 def _mean_rows(x, per):
     """Mean over each graph's consecutive ``per`` rows: ``(B * per, D)`` -> ``(B, D)``."""
     nb = x.shape[0] // per
