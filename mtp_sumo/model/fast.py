@@ -497,6 +497,31 @@ def _classes(z, l1, ln, l2):
     return out
 
 
+@njit(cache=True, error_model="numpy")
+def _samples(mu, eps, scale):
+    """Latent samples ``mu + eps * scale`` in float32, the operations of the torch path in its order (no
+    fused multiply-add: this kernel is compiled without fastmath): ``mu (B, R, Z)``, ``eps (B, S, R, Z)``,
+    ``scale (B, R, Z)`` -> rows ``(B * S * R, Z)`` (float64 for the layers after)."""
+    nb, ns, nr, nz = eps.shape
+    out = np.empty((nb * ns * nr, nz), DTYPE)
+    row = 0
+    for b in range(nb):
+        for s in range(ns):
+            for r in range(nr):
+                for j in range(nz):
+                    out[row, j] = mu[b, r, j] + eps[b, s, r, j] * scale[b, r, j]
+                row += 1
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _sample_classes(mu_e, eps_e, scale_e, cn_e, mu_v, eps_v, scale_v, cn_v):
+    """The classes of the edge and node latent samples (:func:`_samples` then :func:`_classes`)."""
+    edge = _classes(_samples(mu_e, eps_e, scale_e), cn_e[0], cn_e[1], cn_e[2])
+    node = _classes(_samples(mu_v, eps_v, scale_v), cn_v[0], cn_v[1], cn_v[2])
+    return edge, node
+
+
 # ------------------------------------------------------------------------- weights from torch ---
 #
 # Fused weights. With (W, b) a layer computing ``x W + b`` (W = torch's weight transposed), a layer
@@ -683,12 +708,10 @@ class FastMTP:
         (edges, then nodes) the Gaussian ``(mu, logvar)`` ``(B, R, Z)``, unit normal draws ``(B, S, R, Z)``
         and the standard deviations used ``(B, R, Z)``; samples ``mu + eps * scale`` (float32, as torch).
         Returns winding classes ``(B, S, E)`` and destinations ``(B, S, N)``."""
-        out = []
-        for (mu, _), e, sc, (l1, ln, l2) in zip(params, eps, scales, (self.m_edge_cn, self.m_node_cn)):
-            z = mu[:, None] + e * sc[:, None]  # float32, the same arithmetic as the torch path
-            classes = _classes(np.ascontiguousarray(z.reshape(-1, z.shape[-1]), dtype=DTYPE), l1, ln, l2)
-            out.append(classes.reshape(z.shape[:-1]))
-        return out[0], out[1]
+        (mu_e, _), (mu_v, _) = params
+        f32 = [np.ascontiguousarray(a, dtype=np.float32) for a in (mu_e, eps[0], scales[0], mu_v, eps[1], scales[1])]
+        edge, node = _sample_classes(f32[0], f32[1], f32[2], self.m_edge_cn, f32[3], f32[4], f32[5], self.m_node_cn)
+        return edge.reshape(eps[0].shape[:-1]), node.reshape(eps[1].shape[:-1])
 
     def reconstruct(self, past_xy: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray,
                     future: int | None = None) -> np.ndarray:
