@@ -53,8 +53,10 @@ from mtp_sumo.model.graph import GraphDecoder, GraphEncoder, GraphNetBlock, Recu
 #   of the node update is split by input: ``v_in`` over (mean incoming edge, node), ``v_glob`` over the
 #   global (one row per graph instead of one per node); the mode's parts are in the Cond tables.
 Block = namedtuple("Block", "e_edge e_node e_glob e_ln e_out v_in v_glob v_ln v2 u1 u_ln u2")
-# Core: G_re (GRU cells as the updates); the node GRU's input layer split like Block's.
-Core = namedtuple("Core", "e_edge e_node e_glob e_hh v_in v_glob v_hh u_ih u_hh read_e read_v read_u")
+# Core: G_re (GRU cells as the updates). The node and global GRUs' input layers are split into the part
+#   that reads the new hidden edges / nodes (``v_agg``, ``u_in``: step by step) and the part that reads the
+#   latent graph (``v_node`` with ``v_glob``, ``u_glob``: over a whole history in one batch).
+Core = namedtuple("Core", "e_edge e_node e_glob e_hh v_agg v_node v_glob v_hh u_in u_glob u_hh read_e read_v read_u")
 # Encoder: G_en with its embeddings fused into the first layers (its global input is zero).
 Encoder = namedtuple("Encoder", "embed_e embed_v x_e x_v e_ln e_out v1 v_ln v2 u1 u_ln u2")
 # Decoder: G_de reduced to what its node head reads (its edge and global outputs are never used).
@@ -274,16 +276,33 @@ def _gru(gates_in, gates_h, h):
 
 
 @njit(cache=True, error_model="numpy")
-def _core(nodes, edges, globals_, hv, he, hu, c_edge, c_node, w, topo):
-    """:class:`~mtp_sumo.model.graph.RecurrentGraphBlock`: GRU cells as phi_e, phi_v, phi_u."""
-    n = topo[0]
+def _core_inputs(nodes, edges, globals_, c_edge, c_node, w, topo):
+    """The parts of G_re's GRU inputs that read the latent graph (and the mode) only, not the hidden graph:
+    the edge GRU's input gates ``(rows_e, 3R)``, the node GRU's ``(rows_v, 3R)`` and the global GRU's
+    ``(graphs, 3R)``, the latter two without their parts from the new hidden edges / nodes. Any number
+    of graphs at once (a whole history's steps in one batch)."""
     gi = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
+    gv = _add_per_node(_linear(nodes, w.v_node), _linear(globals_, w.v_glob), c_node, topo[0])
+    return gi, gv, _linear(globals_, w.u_glob)
+
+
+@njit(cache=True, error_model="numpy")
+def _core_step(gi, gv, gu, hv, he, hu, w, topo):
+    """One G_re step from :func:`_core_inputs`' parts: the edge GRU, then the node and global GRUs with
+    their parts from the new hidden edges (mean incoming per node) and nodes added."""
+    n = topo[0]
     he2 = _gru(gi, _linear(he, w.e_hh), he)
-    gv = _add_per_node(_linear(_cat(_aggregate(he2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
-    hv2 = _gru(gv, _linear(hv, w.v_hh), hv)
-    glob_in = _cat(_cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), globals_)
-    hu2 = _gru(_linear(glob_in, w.u_ih), _linear(hu, w.u_hh), hu)
+    hv2 = _gru(gv + _linear(_aggregate(he2, topo), w.v_agg), _linear(hv, w.v_hh), hv)
+    gu2 = gu + _linear(_cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), w.u_in)
+    hu2 = _gru(gu2, _linear(hu, w.u_hh), hu)
     return hv2, he2, hu2
+
+
+@njit(cache=True, error_model="numpy")
+def _core(nodes, edges, globals_, hv, he, hu, c_edge, c_node, w, topo):
+    """:class:`~mtp_sumo.model.graph.RecurrentGraphBlock`: GRU cells as phi_e, phi_v, phi_u (one step)."""
+    gi, gv, gu = _core_inputs(nodes, edges, globals_, c_edge, c_node, w, topo)
+    return _core_step(gi, gv, gu, hv, he, hu, w, topo)
 
 
 @njit(cache=True, error_model="numpy")
@@ -424,9 +443,12 @@ def _history(past_xy, cond_terms, enc, core, core_fc, recurrent, pos_scale, disp
     hv = np.zeros((nb * n, r), DTYPE)
     he = np.zeros((nb * e, r), DTYPE)
     hu = np.zeros((nb, r), DTYPE)
+    # what G_re reads of the latent graphs, for every step at once; only the GRU updates go step by step
+    gi_all, gv_all, gu_all = _core_inputs(v_all, e_all, u_all, _tile(ce_core, steps), _tile(cv_core, steps),
+                                          core, topo)
     for s in range(steps):
-        hv, he, hu = _core(v_all[s * nb * n:(s + 1) * nb * n], e_all[s * nb * e:(s + 1) * nb * e],
-                           u_all[s * nb:(s + 1) * nb], hv, he, hu, ce_core, cv_core, core, topo)
+        hv, he, hu = _core_step(gi_all[s * nb * e:(s + 1) * nb * e], gv_all[s * nb * n:(s + 1) * nb * n],
+                                gu_all[s * nb:(s + 1) * nb], hv, he, hu, core, topo)
     v, ee, u = _modify(last_v, last_e, last_u, hv, he, hu, core)
     return v, ee, u, hv, he, hu, last_attr
 
@@ -596,10 +618,11 @@ def _core_weights(c: RecurrentGraphBlock, d: int):
     ei, r = c.gru_e_in, c.recurrent
     e_edge = _lin(ei.edge)
     v_ih = _lin(None, c.gru_v.weight_ih, c.gru_v.bias_ih)
+    u_ih = _lin(None, c.gru_u.weight_ih, c.gru_u.bias_ih)  # over (mean hidden edge, mean hidden node, global)
     w = Core(_rows(e_edge, 0, d), _lin(ei.node), _lin(ei.glob), _lin(c.gru_e_hh),
-             _rows(v_ih, 0, r + d), _rows(v_ih, r + d, r + 2 * d, bias=False),
+             _rows(v_ih, 0, r, bias=False), _rows(v_ih, r, r + d), _rows(v_ih, r + d, r + 2 * d, bias=False),
              _lin(None, c.gru_v.weight_hh, c.gru_v.bias_hh),
-             _lin(None, c.gru_u.weight_ih, c.gru_u.bias_ih),
+             _rows(u_ih, 0, 2 * r, bias=False), _rows(u_ih, 2 * r, u_ih[0].shape[0]),
              _lin(None, c.gru_u.weight_hh, c.gru_u.bias_hh),
              _lin(c.read_e), _lin(c.read_v), _lin(c.read_u))
     return w, _rows(e_edge, d, e_edge[0].shape[0], bias=False), _rows(v_ih, r + 2 * d, v_ih[0].shape[0], bias=False)
@@ -642,7 +665,7 @@ def _decoder_weights(dec: GraphDecoder):
 _NO_LIN = (np.zeros((0, 0), DTYPE), np.zeros(0, DTYPE))
 _NO_LN = (np.zeros(0, DTYPE), np.zeros(0, DTYPE))
 #: zero-size stand-ins for the core a kind does not have, so that MTP and MTP-fc share one kernel signature
-_NO_CORE = Core(*([_NO_LIN] * 12))
+_NO_CORE = Core(*([_NO_LIN] * 14))
 _NO_BLOCK = Block(_NO_LIN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN, _NO_LIN, _NO_LIN, _NO_LN, _NO_LIN, _NO_LIN, _NO_LN,
                   _NO_LIN)
 
