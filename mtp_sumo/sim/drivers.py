@@ -68,6 +68,8 @@ ATTENTION_MARGIN_M = 10.0
 OBSERVED_ACCEL_MPS2 = 2.5
 OBSERVED_SPEED_MPS = 11.0
 _FAR_S = 1e9
+#: steps of perception-error normals drawn at once (an episode of 30 s at 0.1 s steps takes five blocks)
+_NORMALS_BLOCK = 64
 #: a decentralized driver extrapolates a moving car at its current speed (misjudging one that speeds up,
 #: a common cause of crashes at uncontrolled junctions), but expects a car slower than this to move off
 LAUNCH_SPEED_MPS = 3.0
@@ -289,6 +291,7 @@ class DecentralizedDrivers(_YieldingLayer):
         self.ids = sorted(params)  # a fixed order for the random draws
         self.rng = rng
         self.error = {vid: float(params[vid].perception_error * rng.standard_normal()) for vid in self.ids}
+        self._normals: list[list[float]] = []  #: the perception errors' next normals, one row per step
         # per driver, the Ornstein-Uhlenbeck step: error' = decay * error + kick * N(0, 1)
         self._ou: dict[str, tuple[float, float]] = {}
         for vid in self.ids:
@@ -317,11 +320,19 @@ class DecentralizedDrivers(_YieldingLayer):
 
     def _drift(self) -> None:
         """One step of every driver's Ornstein-Uhlenbeck perception error (drawn in a fixed order)."""
-        # one draw of len(ids) normals is the same stream as len(ids) single draws, in the same order
         error, ou = self.error, self._ou
-        for vid, z in zip(self.ids, self.rng.standard_normal(len(self.ids)).tolist()):
+        for vid, z in zip(self.ids, self._next_normals()):
             decay, kick = ou[vid]
             error[vid] = decay * error[vid] + kick * z
+
+    def _next_normals(self) -> list[float]:
+        """This step's len(ids) standard normals. They are drawn _NORMALS_BLOCK steps at a time: numpy
+        draws an array element by element in order, so the stream is the same as one draw per driver
+        per step (the generator is this layer's own)."""
+        if not self._normals:
+            k = len(self.ids)
+            self._normals = self.rng.standard_normal((_NORMALS_BLOCK, k)).tolist()[::-1]  # popped from the end
+        return self._normals.pop()
 
     def observed(self, vehicle_id: str) -> dict[str, VehicleState]:
         """What the driver sees: the others as they were its reaction time ago (cars that had not

@@ -310,6 +310,7 @@ class SumoSession:
         controlled_by = self._controlled_by
         lane_of = None if not self.id_prefix else self._lane
         cos, sin, radians, pi, two_pi = math.cos, math.sin, math.radians, math.pi, 2 * math.pi
+        new = tuple.__new__
         results = self._subscription_results()
         for vid, (sumo_id, start_s, half, movement) in fixed.items():  # insertion order, whatever the backend
             r = results.get(sumo_id)
@@ -318,8 +319,9 @@ class SumoSession:
             fx, fy = r[_POS]
             heading = (radians(90.0 - r[_ANGLE]) + pi) % two_pi - pi
             lane = r[_LANE] if lane_of is None else lane_of(r[_LANE])
-            out[vid] = VehicleState(vid, fx - half * cos(heading), fy - half * sin(heading), heading, r[_SPEED],
-                                    start_s + r[_DIST], lane, movement, controlled_by[vid])
+            # tuple.__new__: the NamedTuple without its Python-level constructor call (the hot loop)
+            out[vid] = new(VehicleState, (vid, fx - half * cos(heading), fy - half * sin(heading), heading,
+                                          r[_SPEED], start_s + r[_DIST], lane, movement, controlled_by[vid]))
         return out
 
     def collisions(self) -> list[SumoCollision]:
