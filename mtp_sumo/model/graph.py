@@ -260,8 +260,3 @@ def graph_sequence(xy: Tensor, graph: CompleteGraph, pos_scale: float, disp_scal
     nodes = node_features(xy, pos_scale, disp_scale)
     edges = graph.relative(xy.transpose(1, 2)) / pos_scale
     return nodes, edges
-
-
-def symmetric_windings(edge_classes: Tensor, graph: CompleteGraph) -> Tensor:
-    """True where ``w_ij == w_ji`` for every edge: ``(..., E)`` -> ``(...)`` bool."""
-    return (edge_classes == edge_classes.index_select(-1, graph.reverse)).all(-1)
