@@ -401,7 +401,6 @@ def _embed(classes, table):
     return out
 
 
-
 # ------------------------------------------------------------------------------- whole passes ---
 
 @njit(cache=True, error_model="numpy")
@@ -417,7 +416,8 @@ def _tile(x, times):
 def _history(past_xy, cond_terms, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo):
     """The steps over the history ``past_xy (B, N, P, 2)`` from the zero hidden graph, read out (g_l1) at the
     last one. G_en has no state, so it runs on every history graph in one batch (rows ordered step,
-    scene, element); only G_re runs step by step. MTP-fc has no state: only the last graph matters.
+    scene, element), and so does what G_re reads of the latent graphs; only the GRU updates run step by
+    step. MTP-fc has no state: only the last graph matters.
     ``cond_terms`` = the mode's terms (enc edge, enc node, core edge, core node), ``(B * E, .)`` /
     ``(B * N, .)``. Returns the last latent graph, the hidden graph and the last step's node attributes."""
     ce_enc, cv_enc, ce_core, cv_core = cond_terms
