@@ -50,12 +50,15 @@ def main(argv: list[str] | None = None) -> int:
         predictions.append(time.perf_counter() - t0)
         return out
 
-    mtpnav.MTPnav.compute_trajectory, mtpnav.MTPnav._predict = timed_plan, timed_predict
     from mtp_sumo.cli import main as cli
 
     load_before = os.getloadavg()[0]
-    with tempfile.TemporaryDirectory() as out:
-        rc = cli(["run", args.scenario, "--trials", str(args.trials), "--out", out, "--quiet"])
+    mtpnav.MTPnav.compute_trajectory, mtpnav.MTPnav._predict = timed_plan, timed_predict
+    try:
+        with tempfile.TemporaryDirectory() as out:
+            rc = cli(["run", args.scenario, "--trials", str(args.trials), "--out", out, "--quiet"])
+    finally:
+        mtpnav.MTPnav.compute_trajectory, mtpnav.MTPnav._predict = plan, predict
     if rc:
         return rc
     whole, pred = np.array(calls) * 1e3, np.array(predictions) * 1e3
