@@ -326,6 +326,7 @@ def test_compiled_sampling_gives_the_torch_decoders_classes(n):
     scales = [np.exp(np.float32(0.5) * lv) for _, lv in params]
     edge_classes, destinations = fast.sample_classes(params, eps, scales)
     with torch.inference_mode():
-        el, nl = mode.decode([torch.from_numpy(mu[:, None] + e * s[:, None]) for (mu, _), e, s in zip(params, eps, scales)])
+        zs = [torch.from_numpy(mu[:, None] + e * s[:, None]) for (mu, _), e, s in zip(params, eps, scales)]
+        el, nl = mode.decode(zs)
     assert np.array_equal(edge_classes, el.argmax(-1).numpy())
     assert np.array_equal(destinations, nl.argmax(-1).numpy())

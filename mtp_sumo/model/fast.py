@@ -58,7 +58,7 @@ Block = namedtuple("Block", "e_edge e_node e_glob e_ln e_out v_in v_glob v_ln v2
 #   latent graph (``v_node`` with ``v_glob``, ``u_glob``: over a whole history in one batch).
 Core = namedtuple("Core", "e_edge e_node e_glob e_hh v_agg v_node v_glob v_hh u_in u_glob u_hh read_e read_v read_u")
 # Encoder: G_en with its embeddings fused into the first layers (its global input is zero).
-Encoder = namedtuple("Encoder", "embed_e embed_v x_e x_v e_ln e_out v1 v_ln v2 u1 u_ln u2")
+Encoder = namedtuple("Encoder", "embed_e embed_v x_e x_v x_u e_ln e_out v1 v_ln v2 u1 u_ln u2")
 # Decoder: G_de reduced to what its node head reads (its edge and global outputs are never used).
 Decoder = namedtuple("Decoder", "x_e x_v x_u e_ln v_in v_glob v_ln head")
 # Cond: the mode's contribution to each update's first layer, per class: winding class (2, d) for
@@ -188,7 +188,6 @@ def _aggregate(edges, topo):
     return out * DTYPE(1.0 / (n - 1))
 
 
-
 @njit(cache=True, error_model="numpy")
 def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_layer, topo):
     """:class:`~mtp_sumo.model.graph.EdgeInput`: ``Linear(e) + P_s v_s + P_r v_r + P_u u`` plus the mode's
@@ -274,7 +273,6 @@ def _gru(gates_in, gates_h, h):
     return out
 
 
-
 @njit(cache=True, error_model="numpy")
 def _core_inputs(nodes, edges, globals_, c_edge, c_node, w, topo):
     """The parts of G_re's GRU inputs that read the latent graph (and the mode) only, not the hidden graph:
@@ -315,18 +313,11 @@ def _modify(nodes, edges, globals_, hv, he, hu, w):
 def _encode(node_attr, edge_attr, c_edge, c_node, w, topo):
     """G_en on raw attributes (``node_attr (B * N, 4)``, ``edge_attr (B * E, 2)``): the linear embeddings
     (v, e; the global is zero) fused into the block's first layers, then its residual updates."""
-    n, senders, receivers = topo
-    e = senders.shape[0]
+    n = topo[0]
+    e = topo[1].shape[0]
     nb = node_attr.shape[0] // n
-    x = _linear(edge_attr, w.x_e)  # Linear(embed_e(a)), as one map of a
-    pv = _linear(node_attr, w.x_v)  # P(embed_v(a))
-    d = x.shape[1]
-    for b in range(nb):
-        for k in range(e):
-            xr, cr = x[b * e + k], c_edge[b * e + k]
-            ps, pr = pv[b * n + senders[k]], pv[b * n + receivers[k]]
-            for j in range(d):
-                xr[j] += ps[j] + pr[d + j] + cr[j]
+    # Linear(embed_e(a)) + P(embed_v(a)) gathered, as maps of the raw attributes; the zero global adds 0
+    x = _edge_input(edge_attr, node_attr, np.zeros((nb, 0), DTYPE), c_edge, w.x_e, w.x_v, w.x_u, topo)
     edges = _linear(edge_attr, w.embed_e) + _linear(_ln_relu(x, w.e_ln), w.e_out)
     h = _linear(_cat(_aggregate(edges, topo), node_attr), w.v1)  # [mean incoming edge, embed_v(a)] -> phi_v
     for r in range(h.shape[0]):
@@ -602,7 +593,7 @@ def _split_block(b: GraphNetBlock, de: int, dv: int, du: int):
             _rows(v1, de + dv + du, v1[0].shape[0], bias=False))
 
 
-def _block_weights(b: GraphNetBlock, d: int) -> tuple[Block, np.ndarray | None, np.ndarray | None]:
+def _block_weights(b: GraphNetBlock, d: int) -> tuple[Block, tuple, tuple]:
     """A block on d-sized attributes, and the layers of its mode inputs (edge, node)."""
     e_edge, e_mode, v_in, v_glob, v_mode = _split_block(b, d, d, d)
     ei = b.phi_e_in
@@ -636,7 +627,8 @@ def _encoder_weights(e: GraphEncoder):
     v_agg, v_node = _rows(v_in, 0, d), _rows(v_in, d, 2 * d, bias=False)
     u1 = _rows(_lin(b.phi_u[0]), 0, 2 * d)  # over (mean edge, mean node); the zero global's rows unused
     node_p = _lin(b.phi_e_in.node)
-    w = Encoder(embed_e, embed_v, _then(embed_e, e_edge), _then(embed_v, node_p),
+    no_global = (np.zeros((0, d), DTYPE), np.zeros(d, DTYPE))  # the zero global's term: nothing
+    w = Encoder(embed_e, embed_v, _then(embed_e, e_edge), _then(embed_v, node_p), no_global,
                 _ln(b.phi_e_out[0]), _lin(b.phi_e_out[2]),
                 _stack(v_agg, _then(embed_v, v_node)), _ln(b.phi_v[1]), _lin(b.phi_v[3]),
                 u1, _ln(b.phi_u[1]), _lin(b.phi_u[3]))

@@ -95,12 +95,9 @@ def load_predictor(checkpoint: str | None, n_agents: int, samples: int):
     The planner runs on one CPU thread (:func:`one_thread`): trials run in parallel as processes (one
     SUMO each), and one thread per core in each makes them fight over the cores (measured: planning
     p50 60-90 ms instead of 16 ms beside one other busy process on 2 cores)."""
-    import torch
-
     from mtp_sumo.model.checkpoint import load_checkpoint
     from mtp_sumo.predict import Predictor
 
-    torch.set_num_threads(1)
     if checkpoint is None:
         predictor = Predictor.bundled(n_agents, samples=samples).warm_up()
     else:

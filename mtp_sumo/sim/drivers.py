@@ -207,7 +207,8 @@ class _YieldingLayer:
     def _update_waiting(self, states: dict[str, VehicleState], time_s: float) -> None:
         lines, waiting = self._lines, self.waiting_since
         for vid, st in states.items():
-            if st.speed_mps < WAITING_SPEED_MPS and -STOP_MARGIN_M <= lines[st.movement] - st.s_m < self._near_line_m(vid):
+            near_line = -STOP_MARGIN_M <= lines[st.movement] - st.s_m < self._near_line_m(vid)
+            if st.speed_mps < WAITING_SPEED_MPS and near_line:
                 waiting.setdefault(vid, time_s)
             else:
                 waiting.pop(vid, None)
