@@ -113,6 +113,15 @@ def _gemm_small(x, wt, b):
 
 
 @njit(cache=True, error_model="numpy")
+def _add_row(x, row):
+    """``x (R, D) += row (D)`` in place, element by element (``x[r] += row`` would build a temporary per row)."""
+    for r in range(x.shape[0]):
+        xr = x[r]
+        for j in range(x.shape[1]):
+            xr[j] += row[j]
+
+
+@njit(cache=True, error_model="numpy")
 def _linear(x, layer):
     """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: one BLAS gemm (numba's ``np.dot``, through
     SciPy's BLAS) for the larger layers, a compiled loop for the small ones (:data:`SMALL_GEMM_MACS`)."""
@@ -124,8 +133,7 @@ def _linear(x, layer):
     if x.shape[1] <= SMALL_GEMM_INPUTS or x.shape[0] * x.shape[1] * wt.shape[1] <= SMALL_GEMM_MACS:
         return _gemm_small(x, wt, b)
     out = np.dot(x, wt)
-    for r in range(out.shape[0]):
-        out[r] += b
+    _add_row(out, b)
     return out
 
 
@@ -165,14 +173,23 @@ def _cat(a, b):
 
 
 @njit(cache=True, error_model="numpy")
+def _scale(x, factor):
+    """``x *= factor`` in place."""
+    for r in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            x[r, j] *= factor
+
+
+@njit(cache=True, error_model="numpy")
 def _mean_rows(x, per):
     """Mean over each graph's consecutive ``per`` rows: ``(B * per, D)`` -> ``(B, D)``."""
     nb = x.shape[0] // per
     out = np.zeros((nb, x.shape[1]), DTYPE)
     for b in range(nb):
         for k in range(per):
-            out[b] += x[b * per + k]
-    return out * DTYPE(1.0 / per)
+            _add_row(out[b:b + 1], x[b * per + k])
+    _scale(out, 1.0 / per)
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -184,8 +201,10 @@ def _aggregate(edges, topo):
     out = np.zeros((nb * n, edges.shape[1]), DTYPE)
     for b in range(nb):
         for k in range(e):
-            out[b * n + receivers[k]] += edges[b * e + k]
-    return out * DTYPE(1.0 / (n - 1))
+            r = b * n + receivers[k]
+            _add_row(out[r:r + 1], edges[b * e + k])
+    _scale(out, 1.0 / (n - 1))
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -321,7 +340,8 @@ def _encode(node_attr, edge_attr, c_edge, c_node, w, topo):
     edges = _linear(edge_attr, w.embed_e) + _linear(_ln_relu(x, w.e_ln), w.e_out)
     h = _linear(_cat(_aggregate(edges, topo), node_attr), w.v1)  # [mean incoming edge, embed_v(a)] -> phi_v
     for r in range(h.shape[0]):
-        h[r] += c_node[r]
+        for j in range(h.shape[1]):
+            h[r, j] += c_node[r, j]
     nodes = _linear(node_attr, w.embed_v) + _linear(_ln_relu(h, w.v_ln), w.v2)
     glob = _mlp(_cat(_mean_rows(edges, e), _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
     return nodes, edges, glob
