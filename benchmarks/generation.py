@@ -17,6 +17,11 @@ The episodes: the first ``--episodes`` ids of the dataset's ``--limit`` selectio
   then ``simulationStep()`` as many times as the generator recorded steps for that episode, and
   nothing else (no drivers: the agents do not yield, which SUMO does not care about).
 * ``bare_2p``: the same split over two processes (what the machine itself scales to).
+* ``inside_sumo``: the generator's worker code (``--copies`` side by side) in this process with every
+  libsumo call timed: the time inside SUMO is the floor under the generator's (what a Python layer
+  that cost nothing would leave). ``ratio_ceiling`` = bare / that floor per episode; ``grid_h_2w`` is
+  the full grid's time at the measured 2-worker rate, ``grid_h_2w_floor`` at the floor (on 2 processes
+  scaling as bare SUMO does).
 
 Rates are episodes/s; "per worker" divides by the workers. ``ratio`` = generator (1 worker) / bare;
 ``copies_gain`` = generator (1 worker, ``--copies``) / generator (1 worker, one copy);
@@ -47,7 +52,7 @@ sys.path.insert(0, str(ROOT))
 from mtp_sumo.data.config import dataset_intersection, load_dataset_config  # noqa: E402
 from mtp_sumo.data.episode import vehicle_specs  # noqa: E402
 from mtp_sumo.data.generate import generate  # noqa: E402
-from mtp_sumo.data.grid import episode_spec, select_ids  # noqa: E402
+from mtp_sumo.data.grid import episode_spec, grid_size, select_ids  # noqa: E402
 from mtp_sumo.data.store import open_dataset  # noqa: E402
 from mtp_sumo.network.copies import DEFAULT_COPIES  # noqa: E402
 
@@ -89,6 +94,46 @@ def _bare_2p(path: Path, items) -> float:
         return time.perf_counter() - t0
 
 
+def _inside_sumo(config, ids, copies: int) -> dict:
+    """The generator's worker code (:func:`~mtp_sumo.data.generate.run_chunk`, ``copies`` side by side) on
+    the episodes in this process, with every libsumo call timed: (wall s, s inside libsumo). The time
+    inside SUMO is the floor under the generator's: what is left with a Python layer that costs nothing."""
+    import libsumo
+
+    from mtp_sumo import parallel
+    from mtp_sumo.data.generate import ChunkTask, run_chunk, warm_worker
+
+    spent = [0.0]
+
+    def timed(f):
+        def call(*a, **k):
+            t = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[0] += time.perf_counter() - t
+        return call
+
+    patched = [(libsumo, "simulationStep", libsumo.simulationStep)]
+    for domain in (libsumo.simulation, libsumo.vehicle, libsumo.vehicletype):
+        patched += [(domain, name, value) for name, value in vars(domain).items()
+                    if isinstance(value, staticmethod) and not name.startswith("_")]
+    try:
+        for owner, name, value in patched:
+            setattr(owner, name, staticmethod(timed(value.__func__)) if isinstance(value, staticmethod)
+                    else timed(value))
+        warm_worker((config, copies))
+        run_chunk(ChunkTask(config, 0, 0, tuple(ids[:copies]), copies=copies))  # first batch: caches, code paths
+        spent[0] = 0.0
+        t0 = time.perf_counter()
+        run_chunk(ChunkTask(config, 0, 0, tuple(ids), copies=copies))
+        return {"wall": time.perf_counter() - t0, "sumo": spent[0]}
+    finally:
+        for owner, name, value in patched:
+            setattr(owner, name, value)
+        parallel.close_process_locals()  # this process's SUMO, so that bare can start its own
+
+
 def _generator(config, limit: int, workers: int, copies: int) -> dict:
     out = Path(tempfile.mkdtemp(prefix="mtp_gen_bench_"))
     try:
@@ -125,10 +170,10 @@ def main(argv: list[str] | None = None) -> int:
     load_start = os.getloadavg()[0]
 
     runs: dict[str, list] = {"generator_1w": [], "generator_2w": [], "generator_1w_1copy": [], "bare": [],
-                             "bare_2p": []}
+                             "bare_2p": [], "inside_sumo": []}
     lengths: dict[int, int] = {}
     for r in range(args.rounds):
-        order = ["generator_1w", "bare", "generator_2w", "generator_1w_1copy", "bare_2p"]
+        order = ["generator_1w", "bare", "generator_2w", "generator_1w_1copy", "bare_2p", "inside_sumo"]
         if r % 2:
             order = order[::-1]
         if not lengths:  # bare needs the generator's episode lengths
@@ -145,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
             elif variant == "generator_1w_1copy":
                 res = _generator(config, args.episodes, 1, 1)
                 res.pop("lengths", None)
+            elif variant == "inside_sumo":
+                res = _inside_sumo(config, ids, args.copies)
             elif variant == "bare":
                 items = [(eid, lengths.get(eid, 0)) for eid in ids]
                 wall, cpu = _bare(config, items)
@@ -153,13 +200,17 @@ def main(argv: list[str] | None = None) -> int:
                 items = [(eid, lengths.get(eid, 0)) for eid in ids]
                 res = {"wall": _bare_2p(Path(args.dataset), items)}
             runs[variant].append(res)
-            print(f"round {r} {variant:18s} {res['wall']:7.2f} s  {args.episodes / res['wall']:7.1f} episodes/s",
+            inside = f"  ({res['sumo']:.2f} s inside libsumo)" if "sumo" in res else ""
+            print(f"round {r} {variant:18s} {res['wall']:7.2f} s  {args.episodes / res['wall']:7.1f} episodes/s{inside}",
                   flush=True)
 
     n = args.episodes
     best = {k: min(v, key=lambda x: x["wall"]) for k, v in runs.items()}
     g1, g2, bare, bare2 = best["generator_1w"], best["generator_2w"], best["bare"], best["bare_2p"]
     g1_1copy = best["generator_1w_1copy"]
+    inside = best["inside_sumo"]
+    sumo_ms = 1e3 * inside["sumo"] / n
+    grid = grid_size(config)
     steps = sum(lengths.get(e, 0) for e in ids)
     figures = {
         "dataset": Path(args.dataset).name, "n_agents": config.n_agents, "episodes": n,
@@ -184,6 +235,15 @@ def main(argv: list[str] | None = None) -> int:
         "generator_worker_cpu_ms_per_episode": 1e3 * g1["worker_cpu"] / n,
         "ratio_generator_vs_bare_cpu": bare["cpu"] / g1["worker_cpu"],
         "parent_cpu_ms_per_episode": 1e3 * g1["parent_cpu"] / n,
+        # the floor: the generator's own calls into libsumo (in this process, --copies side by side)
+        "inside_sumo_ms_per_episode": sumo_ms,
+        "python_ms_per_episode": 1e3 * (inside["wall"] - inside["sumo"]) / n,
+        "sumo_share": inside["sumo"] / inside["wall"],
+        "ratio_ceiling": 1e3 * bare["wall"] / n / sumo_ms,
+        "grid_episodes": grid,
+        "grid_h_2w": grid / (n / g2["wall"]) / 3600,
+        # SUMO's part alone, on 2 processes scaling as bare SUMO does
+        "grid_h_2w_floor": grid * sumo_ms / 1e3 / (bare["wall"] / bare2["wall"]) / 3600,
         "loadavg_start": load_start, "loadavg_end": os.getloadavg()[0],
     }
     print()
@@ -203,6 +263,10 @@ def main(argv: list[str] | None = None) -> int:
           f"({figures['generator_2w_eps_per_s_per_worker']:.1f} per worker)")
     print(f"  generator / bare   {figures['ratio_generator_vs_bare']:.2f} (CPU {figures['ratio_generator_vs_bare_cpu']:.2f}); "
           f"scaling 1 -> 2 workers x{figures['scaling_1_to_2_workers']:.2f}")
+    print(f"  inside libsumo     {sumo_ms:.2f} ms of the generator's {1e3 * inside['wall'] / n:.2f} ms per episode "
+          f"({100 * figures['sumo_share']:.0f}%): ratio ceiling {figures['ratio_ceiling']:.2f}")
+    print(f"  full grid          {grid:,} episodes: {figures['grid_h_2w']:.2f} h on 2 workers; "
+          f"{figures['grid_h_2w_floor']:.2f} h with the Python layer free (SUMO's calls alone)")
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in figures.items()}))
     return 0
 

@@ -35,3 +35,20 @@ def test_planning_latency_script_splits_prediction_from_the_rest(capsys):
     assert figures["calls"] > 10
     assert 0 < figures["predict_p50_ms"] < figures["plan_p50_ms"] and figures["rest_p50_ms"] > 0
     assert mtpnav.MTPnav.compute_trajectory is before  # the timing wrappers are gone again
+
+
+def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(capsys):
+    import libsumo
+
+    from benchmarks import generation
+
+    step, results = libsumo.simulationStep, libsumo.vehicle.getAllSubscriptionResults
+    assert generation.main(["--episodes", "8", "--rounds", "1", "--copies", "4"]) == 0
+    figures = _last_json(capsys)
+    assert figures["episodes"] == 8 and figures["kept"] + figures["pruned"] + figures["failed"] == 8
+    # the floor: some but not all of the generator's time is SUMO's; the ceiling follows from it
+    assert 0 < figures["inside_sumo_ms_per_episode"] and 0 < figures["sumo_share"] < 1
+    assert figures["python_ms_per_episode"] > 0
+    assert figures["ratio_ceiling"] > 0 and figures["grid_episodes"] == 1_296_000
+    assert figures["grid_h_2w_floor"] > 0 and figures["grid_h_2w"] > 0
+    assert libsumo.simulationStep is step and libsumo.vehicle.getAllSubscriptionResults is results
