@@ -34,6 +34,29 @@ def test_collision_term_counts_only_the_colliding_mode():
     assert c[0] > 0 and c[1] == 0
 
 
+def test_compiled_headings_and_positions_match_their_numpy_definitions():
+    """The planner's compiled ``headings_from_positions`` and ``Movement.position`` against their numpy
+    definitions: held headings over standstills (exactly the previous value), any leading shape, an empty
+    batch; positions at the knots, between them and clamped beyond both ends (the same bits)."""
+    from mtp_sumo.plan.costs import headings_from_positions_numpy
+
+    rng = np.random.default_rng(3)
+    for shape in ((12, 25, 2), (3, 4, 25, 2), (25, 2), (0, 25, 2)):
+        xy = np.cumsum(rng.normal(0.3, 0.4, shape), axis=-2)
+        xy[..., 5:9, :] = xy[..., 4:5, :]  # standing still for four steps
+        init = rng.uniform(-3, 3, shape[:-2]) if len(shape) > 2 else 0.7
+        got, want = headings_from_positions(xy, init), headings_from_positions_numpy(xy, init)
+        assert got.shape == want.shape == shape[:-1]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)  # libm's atan2 either way
+        assert (got[..., 5:9] == got[..., 4:5]).all()
+    inter = resolve_intersection(None, "C")
+    for m in inter.movements.values():
+        s = np.concatenate([rng.uniform(-20, m.length_m + 20, 500), m.s])
+        for arr in (s, s[:400].reshape(20, 20), float(s[0])):
+            got, want = m.position(arr), m.position_numpy(arr)
+            assert got.shape == want.shape and np.array_equal(got, want)
+
+
 def test_mode_costs_prefer_the_safe_likely_mode():
     """J picks the collision-free mode even when the colliding one is more probable."""
     path = resolve_intersection(None, "C").movement("south", "north")

@@ -251,6 +251,21 @@ def test_bundled_paths_are_continuous_with_internal_lengths(intersection):
         assert m.length_m == pytest.approx(m.exit_s + 88.8, abs=0.05)
 
 
+def test_compiled_projection_gives_the_numpy_definitions_bits(intersection, tmp_path):
+    """``Movement.project`` (a compiled loop) returns exactly ``project_numpy``'s arc lengths: near the paths,
+    far off them, on segment ends (ties), for any input shape, on the bundled cross and on a turned net of
+    split edges (many segments)."""
+    rng = np.random.default_rng(11)
+    nets = [intersection, resolve_intersection(write_split_cross(tmp_path), "X")]
+    for inter in nets:
+        for m in inter.movements.values():
+            near = m.xy[rng.integers(0, len(m.xy), 400)] + rng.normal(0.0, 2.0, (400, 2))
+            for xy in (near, rng.uniform(-150, 150, (400, 2)), m.xy, near.reshape(20, 20, 2), near[0]):
+                got, want = m.project(xy), m.project_numpy(xy)
+                assert got.shape == want.shape and np.array_equal(got, want)
+    assert max(len(m.xy) for m in nets[1].movements.values()) > 6
+
+
 def test_bundled_conflict_zones(intersection):
     conflicts = intersection.conflicts
     for (a, b), zone in conflicts.items():

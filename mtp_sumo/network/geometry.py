@@ -42,6 +42,7 @@ from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from mtp_sumo.errors import UserError
 
@@ -87,6 +88,38 @@ def arm_index(name_or_index: str | int) -> int:
         return name_or_index
     return ARM_NAMES.index(name_or_index)
 
+
+
+@njit(cache=True)
+def _project_points(xy, a, d, seg_len2, seg_len, s):
+    """:meth:`Movement.project` for points ``xy (P, 2)``: per point, the segment whose nearest point is
+    nearest (the first on a tie) and the arc length there. The same operations in the same order as
+    :meth:`Movement.project_numpy` (no fused multiply-adds), so the same bits, without its (P, S)
+    temporaries: the planner projects a few points at a time, where numpy's per-call cost dominated."""
+    out = np.empty(xy.shape[0])
+    for p in range(xy.shape[0]):
+        x, y = xy[p, 0], xy[p, 1]
+        best, best_k, best_u = np.inf, 0, 0.0
+        for k in range(a.shape[0]):
+            u = ((x - a[k, 0]) * d[k, 0] + (y - a[k, 1]) * d[k, 1]) / seg_len2[k]
+            u = min(max(u, 0.0), 1.0)
+            ex = x - (a[k, 0] + u * d[k, 0])
+            ey = y - (a[k, 1] + u * d[k, 1])
+            dist2 = ex * ex + ey * ey
+            if dist2 < best:
+                best, best_k, best_u = dist2, k, u
+        out[p] = s[best_k] + best_u * seg_len[best_k]
+    return out
+
+
+@njit(cache=True)
+def _positions(s, path_s, x, y):
+    """:meth:`Movement.position` for arc lengths ``s (P,)``: numba's ``np.interp``, numpy's algorithm and
+    results, on both coordinates in one call."""
+    out = np.empty((s.shape[0], 2))
+    out[:, 0] = np.interp(s, path_s, x)
+    out[:, 1] = np.interp(s, path_s, y)
+    return out
 
 @dataclass(frozen=True)
 class Arm:
@@ -201,7 +234,20 @@ class Movement:
     def position(self, s: np.ndarray | float) -> np.ndarray:
         """Points at arc length ``s`` (any shape) -> shape ``s.shape + (2,)``; clamped to the path."""
         s = np.asarray(s, dtype=float)
+        return _positions(np.ascontiguousarray(s.reshape(-1)), self.s, self._x, self._y).reshape(s.shape + (2,))
+
+    def position_numpy(self, s: np.ndarray | float) -> np.ndarray:
+        """:meth:`position` in numpy (``np.interp`` per coordinate): the definition it is tested against."""
+        s = np.asarray(s, dtype=float)
         return np.stack([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])], axis=-1)
+
+    @cached_property
+    def _x(self) -> np.ndarray:
+        return np.ascontiguousarray(self.xy[:, 0])
+
+    @cached_property
+    def _y(self) -> np.ndarray:
+        return np.ascontiguousarray(self.xy[:, 1])
 
     def heading(self, s: np.ndarray | float) -> np.ndarray:
         """Heading (rad, counterclockwise from +x) of the segment containing ``s``."""
@@ -223,6 +269,13 @@ class Movement:
         """Arc length (m) of the nearest point on the path for each point of ``xy`` (..., 2) -> (...)."""
         xy = np.asarray(xy, dtype=float)
         a, d, seg_len2, seg_len = self._segments  # (S, 2) segment starts and vectors
+        flat = np.ascontiguousarray(xy.reshape(-1, 2))
+        return _project_points(flat, a, d, seg_len2, seg_len, self.s).reshape(xy.shape[:-1])
+
+    def project_numpy(self, xy: np.ndarray) -> np.ndarray:
+        """:meth:`project` in numpy array operations: the definition its compiled loop is tested against."""
+        xy = np.asarray(xy, dtype=float)
+        a, d, seg_len2, seg_len = self._segments
         rel = xy[..., None, :] - a  # (..., S, 2)
         u = np.clip((rel * d).sum(axis=-1) / seg_len2, 0.0, 1.0)  # (..., S)
         nearest = a + u[..., None] * d

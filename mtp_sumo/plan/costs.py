@@ -15,9 +15,11 @@ Shapes: ``ego_xy`` (M, T, 2) (or C candidates, each following one mode), ``other
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from mtp_sumo.network import Movement
 from mtp_sumo.plan.circles import footprints_collide
@@ -40,8 +42,37 @@ def headings_from_positions(xy: np.ndarray, initial_heading: np.ndarray | float,
     """(..., T, 2) positions -> (..., T) headings of the step into each point.
 
     The first point (and any step shorter than ``min_step_m``, where the direction is noise)
-    keeps the previous heading, starting from ``initial_heading`` (...,).
+    keeps the previous heading, starting from ``initial_heading`` (...,). A compiled loop; its
+    definition in array operations is :func:`headings_from_positions_numpy`.
     """
+    xy = np.asarray(xy, dtype=float)
+    lead = xy.shape[:-2]
+    init = np.broadcast_to(np.asarray(initial_heading, dtype=float), lead)
+    rows = np.ascontiguousarray(xy.reshape((-1,) + xy.shape[-2:]))
+    return _headings(rows, np.ascontiguousarray(init.reshape(-1)), float(min_step_m)).reshape(xy.shape[:-1])
+
+
+@njit(cache=True)
+def _headings(xy, init, min_step_m):
+    """Per row of ``xy (R, T, 2)``: the heading of each step that is at least ``min_step_m`` long, held over
+    the shorter ones, from ``init (R,)``."""
+    rows, steps = xy.shape[0], xy.shape[1]
+    out = np.empty((rows, steps))
+    for r in range(rows):
+        last = init[r]
+        if steps > 0:
+            out[r, 0] = last
+        for t in range(1, steps):
+            dx, dy = xy[r, t, 0] - xy[r, t - 1, 0], xy[r, t, 1] - xy[r, t - 1, 1]
+            if math.hypot(dx, dy) >= min_step_m:
+                last = math.atan2(dy, dx)
+            out[r, t] = last
+    return out
+
+
+def headings_from_positions_numpy(xy: np.ndarray, initial_heading: np.ndarray | float, min_step_m: float = 0.05
+                                  ) -> np.ndarray:
+    """:func:`headings_from_positions` in numpy array operations (the definition it is tested against)."""
     d = np.diff(xy, axis=-2)
     h = np.arctan2(d[..., 1], d[..., 0])
     moving = np.hypot(d[..., 0], d[..., 1]) >= min_step_m
