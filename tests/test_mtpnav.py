@@ -299,3 +299,9 @@ def test_footprints_collide_gives_the_full_nine_pair_test():
     assert np.array_equal(fast, full)
     assert full.any() and not full.all()
     assert full[0, 0, 0].any() and not full[0, 0, 0].all()  # some end-to-end cars touch, some do not
+    # the planner's compiled loop over candidates x groups (any car of a group) gives the same booleans
+    from mtp_sumo.plan.circles import group_hits
+
+    hits = group_hits(a[:, 0, 0], ha[:, 0, 0], b[0], hb[0], 0.3)
+    assert hits.shape == (10, 6, 25) and np.array_equal(hits, full.any(axis=2))
+    assert not group_hits(a[:, 0, 0], ha[:, 0, 0], b[0, :0], hb[0, :0], 0.3).any()  # no groups: (10, 0, 25)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M
 
@@ -62,3 +63,50 @@ def footprints_collide(xy_a: np.ndarray, heading_a: np.ndarray, xy_b: np.ndarray
     cb = circle_centres(np.broadcast_to(xy_b, shape + (2,))[idx], np.broadcast_to(heading_b, shape)[idx])
     out[idx] = circle_collisions(ca, cb, margin_m)
     return out
+
+
+def group_hits(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarray, others_heading: np.ndarray,
+               margin_m: float = 0.0) -> np.ndarray:
+    """Candidates' ego cars (``ego_xy`` (C, T, 2), headings (C, T)) against groups of other cars (``others_xy``
+    (G, K, T, 2), headings (G, K, T)): (C, G, T) True where the ego touches any car of the group at that
+    step. The booleans of ``footprints_collide(ego[:, None, None], ..., others[None], ...).any(axis=2)``, as
+    one compiled loop (the same operations in the same order; the trigonometry only for cars near enough)."""
+    reach = 2.0 * CIRCLE_RADIUS_M + margin_m + _CENTRE_REACH_M
+    limit2 = (2.0 * CIRCLE_RADIUS_M + margin_m) ** 2
+    return _group_hits(np.ascontiguousarray(ego_xy, dtype=float), np.ascontiguousarray(ego_heading, dtype=float),
+                       np.ascontiguousarray(others_xy, dtype=float), np.ascontiguousarray(others_heading, dtype=float),
+                       reach * reach, limit2, CIRCLE_OFFSETS_M)
+
+
+@njit(cache=True)
+def _group_hits(ego_xy, ego_h, others_xy, others_h, reach2, limit2, offsets):
+    n_c, steps = ego_h.shape
+    n_g, n_k = others_h.shape[0], others_h.shape[1]
+    out = np.zeros((n_c, n_g, steps), np.bool_)
+    for c in range(n_c):
+        for t in range(steps):
+            ex, ey = ego_xy[c, t, 0], ego_xy[c, t, 1]
+            for g in range(n_g):
+                for k in range(n_k):
+                    ox, oy = others_xy[g, k, t, 0], others_xy[g, k, t, 1]
+                    dx, dy = ex - ox, ey - oy
+                    if not dx * dx + dy * dy < reach2:
+                        continue
+                    if _cars_touch(ex, ey, ego_h[c, t], ox, oy, others_h[g, k, t], limit2, offsets):
+                        out[c, g, t] = True
+                        break
+    return out
+
+
+@njit(cache=True)
+def _cars_touch(ax, ay, ah, bx, by, bh, limit2, offsets):
+    """Any of the nine circle pairs of two cars closer than ``sqrt(limit2)`` (as :func:`circle_collisions`)."""
+    ca, sa, cb, sb = math.cos(ah), math.sin(ah), math.cos(bh), math.sin(bh)
+    for i in range(3):
+        px, py = ax + offsets[i] * ca, ay + offsets[i] * sa
+        for j in range(3):
+            dx = px - (bx + offsets[j] * cb)
+            dy = py - (by + offsets[j] * sb)
+            if dx * dx + dy * dy < limit2:
+                return True
+    return False

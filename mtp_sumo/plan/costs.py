@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from mtp_sumo.network import Movement
-from mtp_sumo.plan.circles import footprints_collide
+from mtp_sumo.plan.circles import footprints_collide, group_hits
 
 
 @dataclass(frozen=True)
@@ -113,8 +113,7 @@ def _discounted_hits(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.
                      discount: float, margin_m: float) -> np.ndarray:
     """Discounted count of steps at which candidate c (``ego_xy`` (C, T, 2)) touches any agent of group g
     (``others_xy`` (G, K, T, 2): a mode's K others, or one hypothesis with K = 1): (C, G)."""
-    hit = footprints_collide(ego_xy[:, None, None], ego_heading[:, None, None], others_xy[None], others_heading[None],
-                             margin_m).any(axis=2)  # (C, G, K, T) -> (C, G, T)
+    hit = group_hits(ego_xy, ego_heading, others_xy, others_heading, margin_m)  # (C, G, T): any of the K
     return (hit * discount ** np.arange(hit.shape[-1])).sum(axis=-1)
 
 
