@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
-from mtp_sumo.plan.circles import circle_collisions, circle_centres
+from mtp_sumo.plan.circles import group_hits
 from mtp_sumo.state import CAR_LENGTH_M
 
 
@@ -68,10 +68,10 @@ class ReactiveMPC(Planner):
             ovel = np.array([o.velocity for o in obs.others])  # (M, 2)
             oh = np.array([o.heading_rad for o in obs.others])  # (M,)
             other_xy = oxy[None, :, :] + times[:, None, None] * ovel[None, :, :]  # (n, M, 2)
-            other_c = circle_centres(other_xy, np.broadcast_to(oh, other_xy.shape[:2]))  # (n, M, 3, 2)
-            ego_c = circle_centres(ego_xy, ego_h)  # (K, n, 3, 2)
-            hit = circle_collisions(ego_c[:, :, None], other_c[None], cfg.safety_margin_m)  # (K, n, M)
-            col = (hit.any(axis=2) * cfg.discount ** np.arange(n)[None, :]).sum(axis=1)
+            # every profile's ego against the M obstacles as one group: (K, 1, n), True where any circles touch
+            hit = group_hits(ego_xy, ego_h, other_xy.transpose(1, 0, 2)[None],
+                             np.broadcast_to(oh[None, :, None], (1, len(oh), n)), cfg.safety_margin_m)[:, 0]
+            col = (hit * cfg.discount ** np.arange(n)[None, :]).sum(axis=1)
         else:
             col = np.zeros(a.shape[0])
         progress = s[:, -1] - obs.ego.s_m
