@@ -284,10 +284,21 @@ class Movement:
         u_k = np.take_along_axis(u, k[..., None], axis=-1)[..., 0]
         return self.s[k] + u_k * seg_len[k]
 
+    @cached_property
+    def _approach_profile(self) -> tuple[np.ndarray, np.ndarray]:
+        """2000 arc lengths from the start to the centre and the path's distance (m) from the centre there."""
+        ss = np.linspace(0.0, self.centre_s, 2000)
+        return ss, np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
+
+    @cached_property
+    def _exit_profile(self) -> tuple[np.ndarray, np.ndarray]:
+        """2000 arc lengths from the centre to the end and the path's distance (m) from the centre there."""
+        ss = np.linspace(self.centre_s, self.length_m, 2000)
+        return ss, np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
+
     def s_at_distance_before_centre(self, distance_m: float) -> float:
         """Arc length on the approach at which the path is ``distance_m`` from the centre."""
-        ss = np.linspace(0.0, self.centre_s, 2000)
-        d = np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
+        ss, d = self._approach_profile
         if distance_m > d[0]:
             end = f"; {self.approach_end}" if self.approach_end else ""
             raise GeometryError(
@@ -297,8 +308,7 @@ class Movement:
 
     def s_at_distance_after_centre(self, distance_m: float) -> float:
         """Arc length on the exit at which the path is ``distance_m`` from the centre."""
-        ss = np.linspace(self.centre_s, self.length_m, 2000)
-        d = np.linalg.norm(self.position(ss) - np.asarray(self.centre), axis=1)
+        ss, d = self._exit_profile
         if distance_m > d[-1]:
             end = f"; {self.exit_end}" if self.exit_end else ""
             raise GeometryError(

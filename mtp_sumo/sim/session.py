@@ -626,6 +626,8 @@ class CopySession(SumoSession):
         return copied_id(edge_id, self.id_prefix)
 
     def collisions(self) -> list[SumoCollision]:
+        if not self.owner._colliding:  # no vehicle of any copy collided this step (the usual case)
+            return []
         prefix = self.id_prefix
         n = len(prefix)
         return [SumoCollision(c.collider[n:], c.victim[n:], c.kind) for c in self.owner.all_collisions()
