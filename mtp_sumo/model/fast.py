@@ -86,39 +86,51 @@ def _gemm_small(x, wt, b):
     out = np.empty((rows, d_out), DTYPE)
     i = 0
     while i + 4 <= rows:
-        o0, o1, o2, o3 = out[i], out[i + 1], out[i + 2], out[i + 3]
         for j in range(d_out):
-            o0[j] = b[j]
-            o1[j] = b[j]
-            o2[j] = b[j]
-            o3[j] = b[j]
+            out[i, j] = b[j]
+            out[i + 1, j] = b[j]
+            out[i + 2, j] = b[j]
+            out[i + 3, j] = b[j]
         for k in range(d_in):
-            a0, a1, a2, a3, w = x[i, k], x[i + 1, k], x[i + 2, k], x[i + 3, k], wt[k]
+            a0, a1, a2, a3 = x[i, k], x[i + 1, k], x[i + 2, k], x[i + 3, k]
             for j in range(d_out):
-                o0[j] += a0 * w[j]
-                o1[j] += a1 * w[j]
-                o2[j] += a2 * w[j]
-                o3[j] += a3 * w[j]
+                w = wt[k, j]
+                out[i, j] += a0 * w
+                out[i + 1, j] += a1 * w
+                out[i + 2, j] += a2 * w
+                out[i + 3, j] += a3 * w
         i += 4
     while i < rows:
-        o = out[i]
         for j in range(d_out):
-            o[j] = b[j]
+            out[i, j] = b[j]
         for k in range(d_in):
-            a, w = x[i, k], wt[k]
+            a = x[i, k]
             for j in range(d_out):
-                o[j] += a * w[j]
+                out[i, j] += a * wt[k, j]
         i += 1
     return out
 
 
+# The element-wise helpers below index 2-D arrays directly: numba builds a temporary array for an
+# in-place row operation (``x[r] += row``) and a view per row taken, and its slice assignments and
+# array expressions cost several times a plain loop at these sizes.
+
 @njit(cache=True, error_model="numpy")
 def _add_row(x, row):
-    """``x (R, D) += row (D)`` in place, element by element (``x[r] += row`` would build a temporary per row)."""
+    """``x (R, D) += row (D)`` in place."""
     for r in range(x.shape[0]):
-        xr = x[r]
         for j in range(x.shape[1]):
-            xr[j] += row[j]
+            x[r, j] += row[j]
+
+
+@njit(cache=True, error_model="numpy")
+def _add(a, b):
+    """``a + b`` for two arrays of the same shape (R, D), as a new array."""
+    out = np.empty((a.shape[0], a.shape[1]), DTYPE)
+    for r in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[r, j] = a[r, j] + b[r, j]
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -166,9 +178,14 @@ def _mlp(x, l1, ln, l2):
 
 @njit(cache=True, error_model="numpy")
 def _cat(a, b):
-    out = np.empty((a.shape[0], a.shape[1] + b.shape[1]), DTYPE)
-    out[:, :a.shape[1]] = a
-    out[:, a.shape[1]:] = b
+    """``[a | b]``: the columns of a then those of b, row by row."""
+    da, db = a.shape[1], b.shape[1]
+    out = np.empty((a.shape[0], da + db), DTYPE)
+    for r in range(a.shape[0]):
+        for j in range(da):
+            out[r, j] = a[r, j]
+        for j in range(db):
+            out[r, da + j] = b[r, j]
     return out
 
 
@@ -184,10 +201,13 @@ def _scale(x, factor):
 def _mean_rows(x, per):
     """Mean over each graph's consecutive ``per`` rows: ``(B * per, D)`` -> ``(B, D)``."""
     nb = x.shape[0] // per
-    out = np.zeros((nb, x.shape[1]), DTYPE)
+    d = x.shape[1]
+    out = np.zeros((nb, d), DTYPE)
     for b in range(nb):
         for k in range(per):
-            _add_row(out[b:b + 1], x[b * per + k])
+            src = b * per + k
+            for j in range(d):
+                out[b, j] += x[src, j]
     _scale(out, 1.0 / per)
     return out
 
@@ -198,11 +218,13 @@ def _aggregate(edges, topo):
     n, _, receivers = topo
     e = receivers.shape[0]
     nb = edges.shape[0] // e
-    out = np.zeros((nb * n, edges.shape[1]), DTYPE)
+    d = edges.shape[1]
+    out = np.zeros((nb * n, d), DTYPE)
     for b in range(nb):
         for k in range(e):
-            r = b * n + receivers[k]
-            _add_row(out[r:r + 1], edges[b * e + k])
+            r, src = b * n + receivers[k], b * e + k
+            for j in range(d):
+                out[r, j] += edges[src, j]
     _scale(out, 1.0 / (n - 1))
     return out
 
@@ -219,10 +241,9 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
     pu = _linear(globals_, glob_layer)
     for b in range(globals_.shape[0]):
         for k in range(e):
-            xr, cr = x[b * e + k], c_edge[b * e + k]
-            ps, pr, pg = pv[b * n + senders[k]], pv[b * n + receivers[k]], pu[b]
+            row, s_row, r_row = b * e + k, b * n + senders[k], b * n + receivers[k]
             for j in range(d):
-                xr[j] += ps[j] + pr[d + j] + pg[j] + cr[j]
+                x[row, j] += pv[s_row, j] + pv[r_row, d + j] + pu[b, j] + c_edge[row, j]
     return x
 
 
@@ -230,9 +251,9 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
 def _add_per_node(x, per_graph, c_node, n):
     """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)``, in place."""
     for r in range(x.shape[0]):
-        g, xr, cr = per_graph[r // n], x[r], c_node[r]
+        g = r // n
         for j in range(x.shape[1]):
-            xr[j] += g[j] + cr[j]
+            x[r, j] += per_graph[g, j] + c_node[r, j]
     return x
 
 
@@ -242,11 +263,11 @@ def _block(nodes, edges, globals_, c_edge, c_node, w, topo):
     terms ``c_edge``, ``c_node`` precomputed."""
     n = topo[0]
     x = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
-    edges2 = edges + _linear(_ln_relu(x, w.e_ln), w.e_out)
+    edges2 = _add(edges, _linear(_ln_relu(x, w.e_ln), w.e_out))
     h = _add_per_node(_linear(_cat(_aggregate(edges2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
-    nodes2 = nodes + _linear(_ln_relu(h, w.v_ln), w.v2)
+    nodes2 = _add(nodes, _linear(_ln_relu(h, w.v_ln), w.v2))
     glob_in = _cat(_cat(_mean_rows(edges2, topo[1].shape[0]), _mean_rows(nodes2, n)), globals_)
-    globals2 = globals_ + _mlp(glob_in, w.u1, w.u_ln, w.u2)
+    globals2 = _add(globals_, _mlp(glob_in, w.u1, w.u_ln, w.u2))
     return nodes2, edges2, globals2
 
 
@@ -283,12 +304,11 @@ def _gru(gates_in, gates_h, h):
     rows, size = h.shape
     out = np.empty_like(h)
     for r in range(rows):
-        gi, gh, hr, o = gates_in[r], gates_h[r], h[r], out[r]
         for j in range(size):
-            rg = _sigmoid(gi[j] + gh[j])
-            zg = _sigmoid(gi[size + j] + gh[size + j])
-            cand = _tanh(gi[2 * size + j] + rg * gh[2 * size + j])
-            o[j] = cand + zg * (hr[j] - cand)
+            rg = _sigmoid(gates_in[r, j] + gates_h[r, j])
+            zg = _sigmoid(gates_in[r, size + j] + gates_h[r, size + j])
+            cand = _tanh(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j])
+            out[r, j] = cand + zg * (h[r, j] - cand)
     return out
 
 
@@ -309,8 +329,8 @@ def _core_step(gi, gv, gu, hv, he, hu, w, topo):
     their parts from the new hidden edges (mean incoming per node) and nodes added."""
     n = topo[0]
     he2 = _gru(gi, _linear(he, w.e_hh), he)
-    hv2 = _gru(gv + _linear(_aggregate(he2, topo), w.v_agg), _linear(hv, w.v_hh), hv)
-    gu2 = gu + _linear(_cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), w.u_in)
+    hv2 = _gru(_add(gv, _linear(_aggregate(he2, topo), w.v_agg)), _linear(hv, w.v_hh), hv)
+    gu2 = _add(gu, _linear(_cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), w.u_in))
     hu2 = _gru(gu2, _linear(hu, w.u_hh), hu)
     return hv2, he2, hu2
 
@@ -325,7 +345,8 @@ def _core(nodes, edges, globals_, hv, he, hu, c_edge, c_node, w, topo):
 @njit(cache=True, error_model="numpy")
 def _modify(nodes, edges, globals_, hv, he, hu, w):
     """g_l1 = g_l0 + Linear(g_h) per element."""
-    return nodes + _linear(hv, w.read_v), edges + _linear(he, w.read_e), globals_ + _linear(hu, w.read_u)
+    return (_add(nodes, _linear(hv, w.read_v)), _add(edges, _linear(he, w.read_e)),
+            _add(globals_, _linear(hu, w.read_u)))
 
 
 @njit(cache=True, error_model="numpy")
@@ -337,12 +358,12 @@ def _encode(node_attr, edge_attr, c_edge, c_node, w, topo):
     nb = node_attr.shape[0] // n
     # Linear(embed_e(a)) + P(embed_v(a)) gathered, as maps of the raw attributes; the zero global adds 0
     x = _edge_input(edge_attr, node_attr, np.zeros((nb, 0), DTYPE), c_edge, w.x_e, w.x_v, w.x_u, topo)
-    edges = _linear(edge_attr, w.embed_e) + _linear(_ln_relu(x, w.e_ln), w.e_out)
+    edges = _add(_linear(edge_attr, w.embed_e), _linear(_ln_relu(x, w.e_ln), w.e_out))
     h = _linear(_cat(_aggregate(edges, topo), node_attr), w.v1)  # [mean incoming edge, embed_v(a)] -> phi_v
     for r in range(h.shape[0]):
         for j in range(h.shape[1]):
             h[r, j] += c_node[r, j]
-    nodes = _linear(node_attr, w.embed_v) + _linear(_ln_relu(h, w.v_ln), w.v2)
+    nodes = _add(_linear(node_attr, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
     glob = _mlp(_cat(_mean_rows(edges, e), _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
     return nodes, edges, glob
 
@@ -492,11 +513,14 @@ def _reconstruct(past_xy, edge_classes, destinations, cond, enc, core, core_fc, 
                 v, ee, u = _modify(v, ee, u, hv, he, hu, core)
             else:
                 v, ee, u = _block(v, ee, u, ce_core, cv_core, core_fc, topo)
-            disp = disp + _decode(v, ee, u, ce_dec, cv_dec, dec, topo)
-        pos = pos + disp * disp_scale
+            disp = _add(disp, _decode(v, ee, u, ce_dec, cv_dec, dec, topo))
+        for r in range(nb * n):  # pos += disp * disp_scale
+            for c in range(2):
+                pos[r, c] = pos[r, c] + disp[r, c] * disp_scale
         for b in range(nb):
             for i in range(n):
-                out[b, i, f] = pos[b * n + i]
+                for c in range(2):
+                    out[b, i, f, c] = pos[b * n + i, c]
     return out
 
 
