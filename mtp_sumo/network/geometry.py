@@ -89,7 +89,6 @@ def arm_index(name_or_index: str | int) -> int:
     return ARM_NAMES.index(name_or_index)
 
 
-
 @njit(cache=True)
 def _project_points(xy, a, d, seg_len2, seg_len, s):
     """:meth:`Movement.project` for points ``xy (P, 2)``: per point, the segment whose nearest point is
@@ -120,6 +119,7 @@ def _positions(s, path_s, x, y):
     out[:, 0] = np.interp(s, path_s, x)
     out[:, 1] = np.interp(s, path_s, y)
     return out
+
 
 @dataclass(frozen=True)
 class Arm:

@@ -1,4 +1,7 @@
-"""The paper's three-circle car footprint, vectorised: shared by MPC and (later) MTPnav's J_col."""
+"""The paper's three-circle car footprint, shared by MPC and MTPnav's J_col: vectorised in numpy
+(:func:`circle_collisions`, :func:`footprints_collide`: the definitions) and as one compiled loop over
+candidates and groups of cars (:func:`group_hits`, what both planners call; tested to give the same
+booleans)."""
 
 from __future__ import annotations
 
@@ -80,6 +83,8 @@ def group_hits(ego_xy: np.ndarray, ego_heading: np.ndarray, others_xy: np.ndarra
 
 @njit(cache=True)
 def _group_hits(ego_xy, ego_h, others_xy, others_h, reach2, limit2, offsets):
+    """:func:`group_hits` on contiguous float arrays; ``reach2`` the squared centre distance beyond which two
+    cars cannot touch, ``limit2`` the squared circle distance under which they do."""
     n_c, steps = ego_h.shape
     n_g, n_k = others_h.shape[0], others_h.shape[1]
     out = np.zeros((n_c, n_g, steps), np.bool_)
