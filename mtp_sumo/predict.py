@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from numba import njit
 from torch import Tensor
 
 from mtp_sumo.model.baselines import ConstantVelocity
@@ -104,7 +105,97 @@ def _pair_edges(n: int) -> np.ndarray:
 def distinct_classes(edge_classes: np.ndarray, destinations: np.ndarray, origins: np.ndarray,
                      ego_destination: np.ndarray, reverse: np.ndarray, ego_index: int = 0
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Distinct, filtered modes of S sampled modes per scene, batched over scenes (numpy).
+    """:func:`distinct_classes_numpy` as one compiled loop (the same arrays out; tested): at a few hundred
+    samples numpy's per-call costs were most of its time."""
+    ec = np.ascontiguousarray(edge_classes, dtype=np.int64)
+    dn = np.ascontiguousarray(destinations, dtype=np.int64)
+    return _distinct_classes(ec, dn, np.ascontiguousarray(origins, dtype=np.int64),
+                             np.ascontiguousarray(ego_destination, dtype=np.int64),
+                             np.ascontiguousarray(reverse, dtype=np.int64), int(ego_index))
+
+
+@njit(cache=True)
+def _distinct_classes(ec, dn, origins, ego, reverse, ego_index):
+    nb, ns, e = ec.shape
+    n = dn.shape[2]
+    node_weight = 2 ** e
+    base = 2 ** (e + 2 * n)
+    kept = np.zeros(nb, np.int64)
+    keys = np.empty(nb * ns, np.int64)
+    m = 0
+    for b in range(nb):
+        for s in range(ns):
+            ok = True
+            for k in range(e):
+                if ec[b, s, k] != ec[b, s, reverse[k]]:
+                    ok = False
+                    break
+            for a in range(n):
+                if ok and dn[b, s, a] == origins[b, a]:
+                    ok = False
+            if ok and ego[b] >= 0 and dn[b, s, ego_index] != ego[b]:
+                ok = False
+            if not ok:
+                continue
+            code = 0
+            for k in range(e):
+                code += ec[b, s, k] * 2 ** k
+            for a in range(n):
+                code += dn[b, s, a] * 4 ** a * node_weight
+            keys[m] = b * base + code
+            m += 1
+            kept[b] += 1
+    keys = np.sort(keys[:m])
+    uniq = np.empty(m, np.int64)
+    counts = np.empty(m, np.int64)
+    u = 0
+    for t in range(m):
+        if u > 0 and keys[t] == uniq[u - 1]:
+            counts[u - 1] += 1
+        else:
+            uniq[u] = keys[t]
+            counts[u] = 1
+            u += 1
+    window = uniq[:u] // base
+    code = uniq[:u] % base
+    prob = np.empty(u)
+    for t in range(u):
+        prob[t] = np.float64(counts[t]) / np.float64(kept[window[t]])
+    # per scene (the keys are sorted by scene, then code), most probable first; ties keep the code order
+    order = np.arange(u)
+    start = 0
+    while start < u:
+        end = start
+        while end < u and window[end] == window[start]:
+            end += 1
+        for t in range(start + 1, end):  # a stable insertion sort by descending probability
+            cur = order[t]
+            q = t - 1
+            while q >= start and prob[order[q]] < prob[cur]:
+                order[q + 1] = order[q]
+                q -= 1
+            order[q + 1] = cur
+        start = end
+    w_out = np.empty(u, np.int64)
+    p_out = np.empty(u)
+    ec_out = np.empty((u, e), np.int64)
+    dn_out = np.empty((u, n), np.int64)
+    for t in range(u):
+        c = code[order[t]]
+        w_out[t] = window[order[t]]
+        p_out[t] = prob[order[t]]
+        for k in range(e):
+            ec_out[t, k] = (c // 2 ** k) % 2
+        for a in range(n):
+            dn_out[t, a] = (c // (4 ** a * node_weight)) % 4
+    return w_out, ec_out, dn_out, p_out, kept
+
+
+def distinct_classes_numpy(edge_classes: np.ndarray, destinations: np.ndarray, origins: np.ndarray,
+                           ego_destination: np.ndarray, reverse: np.ndarray, ego_index: int = 0
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Distinct, filtered modes of S sampled modes per scene, batched over scenes (numpy; the definition
+    :func:`distinct_classes` is tested against).
 
     Args:
         edge_classes ``(B, S, E)`` winding classes, destinations ``(B, S, N)`` arms (the argmax of each

@@ -70,6 +70,29 @@ def test_distinct_modes_batched_over_scenes():
         assert torch.equal(ec1, ec[rows]) and torch.equal(dn1, dn[rows]) and torch.allclose(prob1, prob[rows])
 
 
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_compiled_distinct_classes_give_the_numpy_definitions_arrays(n):
+    """``distinct_classes`` (one compiled loop) returns exactly what ``distinct_classes_numpy`` does: the same
+    scenes, classes, destinations, probabilities (ties in code order) and kept counts, with and without an
+    ego destination, including scenes where no sample survives."""
+    from mtp_sumo.predict import distinct_classes, distinct_classes_numpy
+
+    graph = CompleteGraph(n)
+    reverse = np.asarray(graph.reverse)
+    rng = np.random.default_rng(n)
+    for _ in range(60):
+        b, s = int(rng.integers(1, 4)), int(rng.integers(1, 120))
+        ec = rng.integers(0, 2, (b, s, len(reverse)))
+        symmetric = rng.random((b, s)) < 0.8  # most samples consistent, the rest filtered out
+        ec = np.where(symmetric[..., None], np.minimum(ec, ec[..., reverse]), ec)
+        dn = rng.integers(0, 4, (b, s, n))
+        origins, ego = rng.integers(0, 4, (b, n)), rng.integers(-1, 4, b)
+        got = distinct_classes(ec, dn, origins, ego, reverse)
+        want = distinct_classes_numpy(ec, dn, origins, ego, reverse)
+        for g, w in zip(got, want):
+            assert g.shape == w.shape and np.array_equal(g, w)
+
+
 def test_fallback_mode_respects_the_constraints():
     graph = CompleteGraph(2)
     el = torch.tensor([[[0.0, 3.0], [2.0, 0.0]]])  # (0,1) says +, (1,0) says - but weaker
