@@ -359,10 +359,8 @@ def _encode(node_attr, edge_attr, c_edge, c_node, w, topo):
     # Linear(embed_e(a)) + P(embed_v(a)) gathered, as maps of the raw attributes; the zero global adds 0
     x = _edge_input(edge_attr, node_attr, np.zeros((nb, 0), DTYPE), c_edge, w.x_e, w.x_v, w.x_u, topo)
     edges = _add(_linear(edge_attr, w.embed_e), _linear(_ln_relu(x, w.e_ln), w.e_out))
-    h = _linear(_cat(_aggregate(edges, topo), node_attr), w.v1)  # [mean incoming edge, embed_v(a)] -> phi_v
-    for r in range(h.shape[0]):
-        for j in range(h.shape[1]):
-            h[r, j] += c_node[r, j]
+    # [mean incoming edge, embed_v(a)] -> phi_v, plus the mode's term
+    h = _add(_linear(_cat(_aggregate(edges, topo), node_attr), w.v1), c_node)
     nodes = _add(_linear(node_attr, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
     glob = _mlp(_cat(_mean_rows(edges, e), _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
     return nodes, edges, glob
