@@ -409,7 +409,7 @@ class Predictor:
             prob = np.concatenate([prob, np.ones(len(empty))])
             order = np.lexsort((-prob, window))
             window, ec, dn, prob = window[order], ec[order], dn[order], prob[order]
-        traj = self.reconstruct(xy[torch.from_numpy(window)], torch.from_numpy(ec), torch.from_numpy(dn))
+        traj = self.reconstruct(xy, torch.from_numpy(ec), torch.from_numpy(dn), scene=window)
         return BatchPrediction(window, prob, traj.numpy(), ec, dn, kept)
 
     @property
@@ -446,13 +446,19 @@ class Predictor:
         return cache["fast"]
 
     @torch.inference_mode()
-    def reconstruct(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor) -> Tensor:
-        """The trajectory model on given modes: ``(M, n, P, 2)``, ``(M, E)``, ``(M, n)`` -> ``(M, n, F, 2)``."""
-        if past_xy.shape[0] == 0:
+    def reconstruct(self, past_xy: Tensor, edge_classes: Tensor, destinations: Tensor,
+                    scene: np.ndarray | None = None) -> Tensor:
+        """The trajectory model on given modes: ``(M, n, P, 2)``, ``(M, E)``, ``(M, n)`` -> ``(M, n, F, 2)``.
+        With ``scene (M,)``, ``past_xy (S, n, P, 2)`` holds the distinct scenes and mode m is of scene
+        ``scene[m]`` (the compiled path then shares the work on a history between its modes)."""
+        if edge_classes.shape[0] == 0:
             return past_xy.new_zeros((0, self.n_agents, self.config.future, 2))
         fast = self._fast()
         if fast is not None:
-            return torch.from_numpy(fast.reconstruct(past_xy.numpy(), edge_classes.numpy(), destinations.numpy()))
+            return torch.from_numpy(fast.reconstruct(past_xy.numpy(), edge_classes.numpy(), destinations.numpy(),
+                                                     scene=scene))
+        if scene is not None:
+            past_xy = past_xy[torch.from_numpy(np.asarray(scene, dtype=np.int64))]
         model = self.ckpt.modules["trajectory"]
         outs = [model(past_xy[i:i + self.chunk], edge_classes[i:i + self.chunk], destinations[i:i + self.chunk])
                 for i in range(0, past_xy.shape[0], self.chunk)]

@@ -249,11 +249,14 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
 
 @njit(cache=True, error_model="numpy")
 def _add_per_node(x, per_graph, c_node, n):
-    """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)``, in place."""
+    """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node``, in place; ``c_node``
+    has B * N rows, or fewer that repeat (one mode's terms on every step of a history)."""
+    rows_c = c_node.shape[0]
     for r in range(x.shape[0]):
         g = r // n
+        rc = r % rows_c
         for j in range(x.shape[1]):
-            x[r, j] += per_graph[g, j] + c_node[r, j]
+            x[r, j] += per_graph[g, j] + c_node[rc, j]
     return x
 
 
@@ -434,37 +437,138 @@ def _embed(classes, table):
 # ------------------------------------------------------------------------------- whole passes ---
 
 @njit(cache=True, error_model="numpy")
-def _tile(x, times):
-    """``(R, D)`` -> ``(times * R, D)``: the rows repeated ``times`` times, in blocks."""
-    out = np.empty((times * x.shape[0], x.shape[1]), DTYPE)
-    for t in range(times):
-        out[t * x.shape[0]:(t + 1) * x.shape[0]] = x
+def _edge_variants(scene, edge_classes, n_scenes, n_edges):
+    """The distinct (scene, edge, winding class) triples of a batch of modes: over a history, what G_en
+    computes for an edge depends on nothing else (the attributes are the scene's, the mode enters only
+    through the edge's class). Returns per variant its key ``scene * E + k`` and class, and per mode-edge
+    row ``b * E + k`` its variant."""
+    nb = edge_classes.shape[0]
+    n_cls = 1
+    for b in range(nb):
+        for k in range(n_edges):
+            n_cls = max(n_cls, edge_classes[b, k] + 1)
+    index = np.full((n_scenes * n_edges, n_cls), -1, np.int64)
+    keys = np.empty(nb * n_edges, np.int64)
+    classes = np.empty(nb * n_edges, np.int64)
+    row_variant = np.empty(nb * n_edges, np.int64)
+    nv = 0
+    for b in range(nb):
+        for k in range(n_edges):
+            key, c = scene[b] * n_edges + k, edge_classes[b, k]
+            if index[key, c] < 0:
+                index[key, c] = nv
+                keys[nv], classes[nv] = key, c
+                nv += 1
+            row_variant[b * n_edges + k] = index[key, c]
+    return keys[:nv], classes[:nv], row_variant
+
+
+@njit(cache=True, error_model="numpy")
+def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, cv_enc, w, topo):
+    """G_en (:func:`_encode`) on every history graph of a batch of modes. ``node_attr (T * S * N, 4)``,
+    ``edge_attr (T * S * E, 2)``: the raw attributes of the S scenes' T steps; ``scene (B,)``: each mode's
+    scene; ``variants`` from :func:`_edge_variants`; ``enc_e (classes, d)``: the winding classes' edge term;
+    ``cv_enc (B * N, d)``: the modes' node terms. The edge update runs once per variant and step (rows
+    ``t * V + v``), not once per mode: that is returned, with the nodes ``(T * B * N, d)``, globals
+    ``(T * B, d)`` and node attributes ``(T * B * N, 4)`` of every mode (rows step, mode, element)."""
+    n, senders, receivers = topo
+    e = senders.shape[0]
+    keys, classes, row_variant = variants
+    nv, nb = keys.shape[0], scene.shape[0]
+    n_scenes = edge_attr.shape[0] // (steps * e)
+    ea = np.empty((steps * nv, 2), DTYPE)
+    for t in range(steps):
+        for v in range(nv):
+            for c in range(2):
+                ea[t * nv + v, c] = edge_attr[t * n_scenes * e + keys[v], c]
+    # as _edge_input: Linear(e) + P_s v_s + P_r v_r + (zero global's term) + the class's term
+    x = _linear(ea, w.x_e)
+    d = x.shape[1]
+    pv = _linear(node_attr, w.x_v)
+    pu = _linear(np.zeros((1, 0), DTYPE), w.x_u)
+    for t in range(steps):
+        for v in range(nv):
+            s, k = keys[v] // e, keys[v] % e
+            row, s_row, r_row = t * nv + v, (t * n_scenes + s) * n + senders[k], (t * n_scenes + s) * n + receivers[k]
+            for j in range(d):
+                x[row, j] += pv[s_row, j] + pv[r_row, d + j] + pu[0, j] + enc_e[classes[v], j]
+    edges = _add(_linear(ea, w.embed_e), _linear(_ln_relu(x, w.e_ln), w.e_out))
+    # per mode: [mean incoming edge, embed_v(a)] -> phi_v, plus the mode's term; the means of edges, nodes
+    de = edges.shape[1]
+    agg = np.zeros((steps * nb * n, de), DTYPE)
+    mean_e = np.zeros((steps * nb, de), DTYPE)
+    na = np.empty((steps * nb * n, 4), DTYPE)
+    for t in range(steps):
+        for b in range(nb):
+            g = t * nb + b
+            for k in range(e):
+                src, r = t * nv + row_variant[b * e + k], g * n + receivers[k]
+                for j in range(de):
+                    agg[r, j] += edges[src, j]
+                for j in range(de):
+                    mean_e[g, j] += edges[src, j]
+            for i in range(n):
+                for c in range(4):
+                    na[g * n + i, c] = node_attr[(t * n_scenes + scene[b]) * n + i, c]
+    _scale(agg, 1.0 / (n - 1))
+    _scale(mean_e, 1.0 / e)
+    h = _linear(_cat(agg, na), w.v1)
+    rows_v = nb * n
+    for r in range(h.shape[0]):
+        for j in range(h.shape[1]):
+            h[r, j] = h[r, j] + cv_enc[r % rows_v, j]
+    nodes = _add(_linear(na, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
+    glob = _mlp(_cat(mean_e, _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
+    return edges, nodes, glob, na
+
+
+@njit(cache=True, error_model="numpy")
+def _mode_edges(edges, t, variants, rows):
+    """Step t's edges of every mode, ``(B * E, d)``, from the per-variant edges of :func:`_encode_history`."""
+    nv = variants[0].shape[0]
+    row_variant = variants[2]
+    out = np.empty((rows, edges.shape[1]), DTYPE)
+    for r in range(rows):
+        src = t * nv + row_variant[r]
+        for j in range(edges.shape[1]):
+            out[r, j] = edges[src, j]
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _history(past_xy, cond_terms, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo):
-    """The steps over the history ``past_xy (B, N, P, 2)`` from the zero hidden graph, read out (g_l1) at the
-    last one. G_en has no state, so it runs on every history graph in one batch (rows ordered step,
-    scene, element), and so does what G_re reads of the latent graphs; only the GRU updates run step by
-    step. MTP-fc has no state: only the last graph matters.
-    ``cond_terms`` = the mode's terms (enc edge, enc node, core edge, core node), ``(B * E, .)`` /
-    ``(B * N, .)``. Returns the last latent graph, the hidden graph and the last step's node attributes."""
-    ce_enc, cv_enc, ce_core, cv_core = cond_terms
+def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core_fc, recurrent, pos_scale,
+             disp_scale, topo):
+    """The steps over the history from the zero hidden graph, read out (g_l1) at the last one, for a batch
+    of modes: ``past_xy (S, N, P, 2)`` the distinct scenes' histories, ``scene (B,)`` each mode's scene,
+    ``edge_classes (B, E)``, ``destinations (B, N)``, ``tables`` the modes' terms per class (enc edge,
+    enc node, core edge, core node; ``(classes, d)``).
+
+    G_en has no state, so it runs on every history graph in one batch, and on each edge once per
+    (scene, edge, class) rather than once per mode (:func:`_encode_history`); what G_re reads of the
+    latent graphs also runs in one batch (its edge layer once per variant); only the GRU updates run step
+    by step, per mode. MTP-fc has no state: only the last graph matters. Returns the last latent graph, the
+    hidden graph and the last step's node attributes (per mode)."""
+    enc_e, enc_v, core_e, core_v = tables
     n = topo[0]
-    e = topo[1].shape[0]
-    nb, _, p, _ = past_xy.shape
+    senders, receivers = topo[1], topo[2]
+    e = senders.shape[0]
+    ns, _, p, _ = past_xy.shape
+    nb = scene.shape[0]
     first = 0 if recurrent else p - 1
     steps = p - first
-    node_attr = np.empty((steps * nb * n, 4), DTYPE)
-    edge_attr = np.empty((steps * nb * e, 2), DTYPE)
+    node_attr = np.empty((steps * ns * n, 4), DTYPE)
+    edge_attr = np.empty((steps * ns * e, 2), DTYPE)
     for s in range(steps):
         na, ea = _graph_at(past_xy, first + s, pos_scale, disp_scale, topo)
-        node_attr[s * nb * n:(s + 1) * nb * n] = na
-        edge_attr[s * nb * e:(s + 1) * nb * e] = ea
-    v_all, e_all, u_all = _encode(node_attr, edge_attr, _tile(ce_enc, steps), _tile(cv_enc, steps), enc, topo)
-    last_v, last_e, last_u = v_all[(steps - 1) * nb * n:], e_all[(steps - 1) * nb * e:], u_all[(steps - 1) * nb:]
-    last_attr = node_attr[(steps - 1) * nb * n:]
+        node_attr[s * ns * n:(s + 1) * ns * n] = na
+        edge_attr[s * ns * e:(s + 1) * ns * e] = ea
+    variants = _edge_variants(scene, edge_classes, ns, e)
+    cv_enc, ce_core, cv_core = _embed(destinations, enc_v), _embed(edge_classes, core_e), _embed(destinations, core_v)
+    e_var, v_all, u_all, attr = _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, cv_enc, enc,
+                                                topo)
+    last_v, last_u = v_all[(steps - 1) * nb * n:], u_all[(steps - 1) * nb:]
+    last_e = _mode_edges(e_var, steps - 1, variants, nb * e)
+    last_attr = attr[(steps - 1) * nb * n:]
     if not recurrent:
         v, ee, u = _block(last_v, last_e, last_u, ce_core, cv_core, core_fc, topo)
         z = np.zeros((0, 0), DTYPE)
@@ -473,9 +577,25 @@ def _history(past_xy, cond_terms, enc, core, core_fc, recurrent, pos_scale, disp
     hv = np.zeros((nb * n, r), DTYPE)
     he = np.zeros((nb * e, r), DTYPE)
     hu = np.zeros((nb, r), DTYPE)
-    # what G_re reads of the latent graphs, for every step at once; only the GRU updates go step by step
-    gi_all, gv_all, gu_all = _core_inputs(v_all, e_all, u_all, _tile(ce_core, steps), _tile(cv_core, steps),
-                                          core, topo)
+    # what G_re reads of the latent graphs, for every step at once (as _core_inputs; its edge layer on the
+    # variants); only the GRU updates go step by step
+    xv = _linear(e_var, core.e_edge)
+    d = xv.shape[1]
+    pv = _linear(v_all, core.e_node)
+    pu = _linear(u_all, core.e_glob)
+    nv = variants[0].shape[0]
+    row_variant = variants[2]
+    gi_all = np.empty((steps * nb * e, d), DTYPE)
+    for t in range(steps):
+        for b in range(nb):
+            g = t * nb + b
+            for k in range(e):
+                row, src = g * e + k, t * nv + row_variant[b * e + k]
+                s_row, r_row = g * n + senders[k], g * n + receivers[k]
+                for j in range(d):
+                    gi_all[row, j] = xv[src, j] + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j] + ce_core[b * e + k, j])
+    gv_all = _add_per_node(_linear(v_all, core.v_node), _linear(u_all, core.v_glob), cv_core, n)
+    gu_all = _linear(u_all, core.u_glob)
     for s in range(steps):
         hv, he, hu = _core_step(gi_all[s * nb * e:(s + 1) * nb * e], gv_all[s * nb * n:(s + 1) * nb * n],
                                 gu_all[s * nb:(s + 1) * nb], hv, he, hu, core, topo)
@@ -484,23 +604,25 @@ def _history(past_xy, cond_terms, enc, core, core_fc, recurrent, pos_scale, disp
 
 
 @njit(cache=True, error_model="numpy")
-def _reconstruct(past_xy, edge_classes, destinations, cond, enc, core, core_fc, dec, recurrent,
+def _reconstruct(past_xy, scene, edge_classes, destinations, cond, enc, core, core_fc, dec, recurrent,
                  future, pos_scale, disp_scale, topo):
-    """``MTPTrajectory.forward``: ``past_xy (B, N, P, 2)`` m (float64) and a mode per scene -> ``(B, N, F, 2)``
-    m."""
+    """``MTPTrajectory.forward``: the distinct scenes' histories ``past_xy (S, N, P, 2)`` m (float64), each mode's
+    scene ``scene (B,)`` and the modes -> ``(B, N, F, 2)`` m."""
     n = topo[0]
-    nb, _, p, _ = past_xy.shape
+    nb = scene.shape[0]
+    p = past_xy.shape[2]
     # the mode's terms in every update, looked up once for the whole pass
     ce_enc, cv_enc = _embed(edge_classes, cond.enc_e), _embed(destinations, cond.enc_v)
     ce_core, cv_core = _embed(edge_classes, cond.core_e), _embed(destinations, cond.core_v)
     ce_dec, cv_dec = _embed(edge_classes, cond.dec_e), _embed(destinations, cond.dec_v)
-    v, ee, u, hv, he, hu, node_attr = _history(past_xy, (ce_enc, cv_enc, ce_core, cv_core), enc, core, core_fc,
-                                               recurrent, pos_scale, disp_scale, topo)
+    v, ee, u, hv, he, hu, node_attr = _history(past_xy, scene, edge_classes, destinations,
+                                               (cond.enc_e, cond.enc_v, cond.core_e, cond.core_v), enc, core,
+                                               core_fc, recurrent, pos_scale, disp_scale, topo)
     disp = node_attr[:, 2:] + _decode(v, ee, u, ce_dec, cv_dec, dec, topo)  # the normalised per-step displacement
     pos = np.empty((nb * n, 2))
     for b in range(nb):
         for i in range(n):
-            pos[b * n + i] = past_xy[b, i, p - 1]
+            pos[b * n + i] = past_xy[scene[b], i, p - 1]
     out = np.empty((nb, n, future, 2))
     for f in range(future):
         if f > 0:
@@ -527,13 +649,14 @@ def _history_params(past_xy, enc, core, core_fc, gauss_e, gauss_v, recurrent, po
     """``MTPModePredictor.history_params``: the latent Gaussian at the last history step, as the outputs
     of the two Gaussian heads: edges ``(B * E, 2Z)`` and nodes ``(B * N, 2Z)`` (mu, then the log-variance)."""
     nb = past_xy.shape[0]
-    rows_e, rows_v = nb * topo[1].shape[0], nb * topo[0]
-    d_enc = enc.e_out[0].shape[1]  # no mode input: zero terms
+    d_enc = enc.e_out[0].shape[1]  # no mode input: zero terms, one class
     d_core = core.e_hh[0].shape[1] if recurrent else d_enc
     d_core_v = core.v_hh[0].shape[1] if recurrent else d_enc
-    terms = (np.zeros((rows_e, d_enc), DTYPE), np.zeros((rows_v, d_enc), DTYPE),
-             np.zeros((rows_e, d_core), DTYPE), np.zeros((rows_v, d_core_v), DTYPE))
-    v, ee, _, _, _, _, _ = _history(past_xy, terms, enc, core, core_fc, recurrent, pos_scale, disp_scale, topo)
+    tables = (np.zeros((1, d_enc), DTYPE), np.zeros((1, d_enc), DTYPE), np.zeros((1, d_core), DTYPE),
+              np.zeros((1, d_core_v), DTYPE))
+    v, ee, _, _, _, _, _ = _history(past_xy, np.arange(nb), np.zeros((nb, topo[1].shape[0]), np.int64),
+                                    np.zeros((nb, topo[0]), np.int64), tables, enc, core, core_fc, recurrent,
+                                    pos_scale, disp_scale, topo)
     return _linear(ee, gauss_e), _linear(v, gauss_v)
 
 
@@ -771,11 +894,16 @@ class FastMTP:
         return edge.reshape(eps[0].shape[:-1]), node.reshape(eps[1].shape[:-1])
 
     def reconstruct(self, past_xy: np.ndarray, edge_classes: np.ndarray, destinations: np.ndarray,
-                    future: int | None = None) -> np.ndarray:
-        """``past_xy (B, N, P, 2)`` m, mode ``(B, E)`` / ``(B, N)`` -> future positions ``(B, N, F, 2)`` m
-        (float32), as ``MTPTrajectory.forward``."""
+                    future: int | None = None, scene: np.ndarray | None = None) -> np.ndarray:
+        """Future positions ``(B, N, F, 2)`` m (float32) of B modes ``(B, E)`` / ``(B, N)``, as
+        ``MTPTrajectory.forward``: ``past_xy (B, N, P, 2)`` m, one history per mode, or with ``scene (B,)``
+        the distinct scenes' histories ``(S, N, P, 2)`` and each mode's scene (the modes of one scene then
+        share what G_en computes of its history's edges)."""
         xy = np.ascontiguousarray(past_xy, dtype=np.float64)
-        out = _reconstruct(xy, np.ascontiguousarray(edge_classes, dtype=np.int64),
+        scene = np.arange(len(xy)) if scene is None else np.ascontiguousarray(scene, dtype=np.int64)
+        if len(scene) and (scene.min() < 0 or scene.max() >= len(xy)):
+            raise IndexError(f"scene indices must lie in [0, {len(xy)}), got {scene.min()}..{scene.max()}")
+        out = _reconstruct(xy, scene, np.ascontiguousarray(edge_classes, dtype=np.int64),
                            np.ascontiguousarray(destinations, dtype=np.int64), self.cond,
                            self.t_enc, self.t_core, self.t_core_fc, self.t_dec, self.recurrent,
                            int(future or self.future), self.pos_scale, self.disp_scale, self.topo)
