@@ -249,14 +249,11 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
 
 @njit(cache=True, error_model="numpy")
 def _add_per_node(x, per_graph, c_node, n):
-    """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node``, in place; ``c_node``
-    has B * N rows, or fewer that repeat (one mode's terms on every step of a history)."""
-    rows_c = c_node.shape[0]
+    """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)``, in place."""
     for r in range(x.shape[0]):
         g = r // n
-        rc = r % rows_c
         for j in range(x.shape[1]):
-            x[r, j] += per_graph[g, j] + c_node[rc, j]
+            x[r, j] += per_graph[g, j] + c_node[r, j]
     return x
 
 
@@ -437,50 +434,81 @@ def _embed(classes, table):
 # ------------------------------------------------------------------------------- whole passes ---
 
 @njit(cache=True, error_model="numpy")
-def _edge_variants(scene, edge_classes, n_scenes, n_edges):
-    """The distinct (scene, edge, winding class) triples of a batch of modes: over a history, what G_en
-    computes for an edge depends on nothing else (the attributes are the scene's, the mode enters only
-    through the edge's class). Returns per variant its key ``scene * E + k`` and class, and per mode-edge
-    row ``b * E + k`` its variant."""
+def _variants(scene, edge_classes, destinations, n_scenes, topo):
+    """What of a batch of modes differs over their histories. G_en computes an edge from the scene's
+    attributes and the edge's winding class alone, and a node from those and its destination and the
+    classes of its incoming edges: the distinct (scene, edge, class) and (scene, node, destination,
+    incoming classes) are its *variants*, far fewer than the modes' rows (e.g. 13 edge variants for 101
+    edge rows with four agents). Returns, for edges and nodes: each variant's key ``scene * E + k`` /
+    ``scene * N + i``, and each mode row's variant (``b * E + k`` / ``b * N + i``); the edge variants'
+    classes; the node variants' destinations and incoming edges' variants ``(V_n, N - 1)``, in edge order."""
+    n, senders, receivers = topo
+    e = senders.shape[0]
     nb = edge_classes.shape[0]
-    n_cls = 1
+    n_cls, n_dest = 1, 1
     for b in range(nb):
-        for k in range(n_edges):
+        for k in range(e):
             n_cls = max(n_cls, edge_classes[b, k] + 1)
-    index = np.full((n_scenes * n_edges, n_cls), -1, np.int64)
-    keys = np.empty(nb * n_edges, np.int64)
-    classes = np.empty(nb * n_edges, np.int64)
-    row_variant = np.empty(nb * n_edges, np.int64)
+        for i in range(n):
+            n_dest = max(n_dest, destinations[b, i] + 1)
+    index = np.full((n_scenes * e, n_cls), -1, np.int64)
+    e_keys = np.empty(nb * e, np.int64)
+    e_classes = np.empty(nb * e, np.int64)
+    e_row = np.empty(nb * e, np.int64)
     nv = 0
     for b in range(nb):
-        for k in range(n_edges):
-            key, c = scene[b] * n_edges + k, edge_classes[b, k]
+        for k in range(e):
+            key, c = scene[b] * e + k, edge_classes[b, k]
             if index[key, c] < 0:
                 index[key, c] = nv
-                keys[nv], classes[nv] = key, c
+                e_keys[nv], e_classes[nv] = key, c
                 nv += 1
-            row_variant[b * n_edges + k] = index[key, c]
-    return keys[:nv], classes[:nv], row_variant
+            e_row[b * e + k] = index[key, c]
+    # a node's code: destination, then its incoming edges' classes (in edge order), as digits
+    codes = n_dest * n_cls ** (n - 1)
+    n_index = np.full((n_scenes * n, codes), -1, np.int64)
+    v_keys = np.empty(nb * n, np.int64)
+    v_dest = np.empty(nb * n, np.int64)
+    v_in = np.empty((nb * n, n - 1), np.int64)
+    v_row = np.empty(nb * n, np.int64)
+    nw = 0
+    for b in range(nb):
+        for i in range(n):
+            code = destinations[b, i]
+            for k in range(e):
+                if receivers[k] == i:
+                    code = code * n_cls + edge_classes[b, k]
+            key = scene[b] * n + i
+            if n_index[key, code] < 0:
+                n_index[key, code] = nw
+                v_keys[nw], v_dest[nw] = key, destinations[b, i]
+                q = 0
+                for k in range(e):
+                    if receivers[k] == i:
+                        v_in[nw, q] = e_row[b * e + k]
+                        q += 1
+                nw += 1
+            v_row[b * n + i] = n_index[key, code]
+    return e_keys[:nv], e_classes[:nv], e_row, v_keys[:nw], v_dest[:nw], v_in[:nw], v_row
 
 
 @njit(cache=True, error_model="numpy")
-def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, cv_enc, w, topo):
-    """G_en (:func:`_encode`) on every history graph of a batch of modes. ``node_attr (T * S * N, 4)``,
-    ``edge_attr (T * S * E, 2)``: the raw attributes of the S scenes' T steps; ``scene (B,)``: each mode's
-    scene; ``variants`` from :func:`_edge_variants`; ``enc_e (classes, d)``: the winding classes' edge term;
-    ``cv_enc (B * N, d)``: the modes' node terms. The edge update runs once per variant and step (rows
-    ``t * V + v``), not once per mode: that is returned, with the nodes ``(T * B * N, d)``, globals
-    ``(T * B, d)`` and node attributes ``(T * B * N, 4)`` of every mode (rows step, mode, element)."""
+def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, enc_v, w, topo):
+    """G_en (:func:`_encode`) on every history graph of a batch of modes, once per variant
+    (:func:`_variants`). ``node_attr (T * S * N, 4)``, ``edge_attr (T * S * E, 2)``: the raw attributes of the
+    S scenes' T steps; ``scene (B,)``: each mode's scene; ``enc_e (classes, d)``, ``enc_v (destinations, d)``:
+    the mode's terms. Returns the edges ``(T * V_e, d)`` and nodes ``(T * V_n, d)`` per variant (rows
+    ``t * V + v``), the globals ``(T * B, d)`` per mode, and the node variants' attributes ``(T * V_n, 4)``."""
     n, senders, receivers = topo
     e = senders.shape[0]
-    keys, classes, row_variant = variants
-    nv, nb = keys.shape[0], scene.shape[0]
+    e_keys, e_classes, e_row, v_keys, v_dest, v_in, v_row = variants
+    nv, nw, nb = e_keys.shape[0], v_keys.shape[0], scene.shape[0]
     n_scenes = edge_attr.shape[0] // (steps * e)
     ea = np.empty((steps * nv, 2), DTYPE)
     for t in range(steps):
         for v in range(nv):
             for c in range(2):
-                ea[t * nv + v, c] = edge_attr[t * n_scenes * e + keys[v], c]
+                ea[t * nv + v, c] = edge_attr[t * n_scenes * e + e_keys[v], c]
     # as _edge_input: Linear(e) + P_s v_s + P_r v_r + (zero global's term) + the class's term
     x = _linear(ea, w.x_e)
     d = x.shape[1]
@@ -488,50 +516,59 @@ def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, cv_enc,
     pu = _linear(np.zeros((1, 0), DTYPE), w.x_u)
     for t in range(steps):
         for v in range(nv):
-            s, k = keys[v] // e, keys[v] % e
+            s, k = e_keys[v] // e, e_keys[v] % e
             row, s_row, r_row = t * nv + v, (t * n_scenes + s) * n + senders[k], (t * n_scenes + s) * n + receivers[k]
             for j in range(d):
-                x[row, j] += pv[s_row, j] + pv[r_row, d + j] + pu[0, j] + enc_e[classes[v], j]
+                x[row, j] += pv[s_row, j] + pv[r_row, d + j] + pu[0, j] + enc_e[e_classes[v], j]
     edges = _add(_linear(ea, w.embed_e), _linear(_ln_relu(x, w.e_ln), w.e_out))
-    # per mode: [mean incoming edge, embed_v(a)] -> phi_v, plus the mode's term; the means of edges, nodes
+    # per node variant: [mean incoming edge, embed_v(a)] -> phi_v, plus the destination's term
     de = edges.shape[1]
-    agg = np.zeros((steps * nb * n, de), DTYPE)
+    agg = np.zeros((steps * nw, de), DTYPE)
+    na = np.empty((steps * nw, 4), DTYPE)
+    for t in range(steps):
+        for v in range(nw):
+            row = t * nw + v
+            for q in range(n - 1):
+                src = t * nv + v_in[v, q]
+                for j in range(de):
+                    agg[row, j] += edges[src, j]
+            for c in range(4):
+                na[row, c] = node_attr[t * n_scenes * n + v_keys[v], c]
+    _scale(agg, 1.0 / (n - 1))
+    h = _linear(_cat(agg, na), w.v1)
+    for t in range(steps):
+        for v in range(nw):
+            for j in range(h.shape[1]):
+                h[t * nw + v, j] = h[t * nw + v, j] + enc_v[v_dest[v], j]
+    nodes = _add(_linear(na, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
+    # per mode: the means of its edges and nodes -> phi_u (the global input is zero)
     mean_e = np.zeros((steps * nb, de), DTYPE)
-    na = np.empty((steps * nb * n, 4), DTYPE)
+    mean_v = np.zeros((steps * nb, nodes.shape[1]), DTYPE)
     for t in range(steps):
         for b in range(nb):
             g = t * nb + b
             for k in range(e):
-                src, r = t * nv + row_variant[b * e + k], g * n + receivers[k]
-                for j in range(de):
-                    agg[r, j] += edges[src, j]
+                src = t * nv + e_row[b * e + k]
                 for j in range(de):
                     mean_e[g, j] += edges[src, j]
             for i in range(n):
-                for c in range(4):
-                    na[g * n + i, c] = node_attr[(t * n_scenes + scene[b]) * n + i, c]
-    _scale(agg, 1.0 / (n - 1))
+                src = t * nw + v_row[b * n + i]
+                for j in range(nodes.shape[1]):
+                    mean_v[g, j] += nodes[src, j]
     _scale(mean_e, 1.0 / e)
-    h = _linear(_cat(agg, na), w.v1)
-    rows_v = nb * n
-    for r in range(h.shape[0]):
-        for j in range(h.shape[1]):
-            h[r, j] = h[r, j] + cv_enc[r % rows_v, j]
-    nodes = _add(_linear(na, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
-    glob = _mlp(_cat(mean_e, _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
+    _scale(mean_v, 1.0 / n)
+    glob = _mlp(_cat(mean_e, mean_v), w.u1, w.u_ln, w.u2)
     return edges, nodes, glob, na
 
 
 @njit(cache=True, error_model="numpy")
-def _mode_edges(edges, t, variants, rows):
-    """Step t's edges of every mode, ``(B * E, d)``, from the per-variant edges of :func:`_encode_history`."""
-    nv = variants[0].shape[0]
-    row_variant = variants[2]
-    out = np.empty((rows, edges.shape[1]), DTYPE)
-    for r in range(rows):
-        src = t * nv + row_variant[r]
-        for j in range(edges.shape[1]):
-            out[r, j] = edges[src, j]
+def _of_modes(per_variant, t, n_variants, row_variant):
+    """Step t's rows of every mode from per-variant rows ``(T * V, d)`` (``row_variant`` from :func:`_variants`)."""
+    out = np.empty((row_variant.shape[0], per_variant.shape[1]), DTYPE)
+    for r in range(row_variant.shape[0]):
+        src = t * n_variants + row_variant[r]
+        for j in range(per_variant.shape[1]):
+            out[r, j] = per_variant[src, j]
     return out
 
 
@@ -543,11 +580,11 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
     ``edge_classes (B, E)``, ``destinations (B, N)``, ``tables`` the modes' terms per class (enc edge,
     enc node, core edge, core node; ``(classes, d)``).
 
-    G_en has no state, so it runs on every history graph in one batch, and on each edge once per
-    (scene, edge, class) rather than once per mode (:func:`_encode_history`); what G_re reads of the
-    latent graphs also runs in one batch (its edge layer once per variant); only the GRU updates run step
-    by step, per mode. MTP-fc has no state: only the last graph matters. Returns the last latent graph, the
-    hidden graph and the last step's node attributes (per mode)."""
+    G_en has no state, so it runs on every history graph in one batch, and once per variant
+    (:func:`_variants`) rather than once per mode (:func:`_encode_history`); what G_re reads of the
+    latent graphs also runs in one batch (its edge and node layers once per variant); only the GRU
+    updates run step by step, per mode. MTP-fc has no state: only the last graph matters. Returns the last
+    latent graph, the hidden graph and the last step's node attributes (per mode)."""
     enc_e, enc_v, core_e, core_v = tables
     n = topo[0]
     senders, receivers = topo[1], topo[2]
@@ -562,13 +599,15 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
         na, ea = _graph_at(past_xy, first + s, pos_scale, disp_scale, topo)
         node_attr[s * ns * n:(s + 1) * ns * n] = na
         edge_attr[s * ns * e:(s + 1) * ns * e] = ea
-    variants = _edge_variants(scene, edge_classes, ns, e)
-    cv_enc, ce_core, cv_core = _embed(destinations, enc_v), _embed(edge_classes, core_e), _embed(destinations, core_v)
-    e_var, v_all, u_all, attr = _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, cv_enc, enc,
+    variants = _variants(scene, edge_classes, destinations, ns, topo)
+    e_row, v_row = variants[2], variants[6]
+    nv, nw = variants[0].shape[0], variants[3].shape[0]
+    ce_core, cv_core = _embed(edge_classes, core_e), _embed(destinations, core_v)
+    e_var, v_var, u_all, attr = _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, enc_v, enc,
                                                 topo)
-    last_v, last_u = v_all[(steps - 1) * nb * n:], u_all[(steps - 1) * nb:]
-    last_e = _mode_edges(e_var, steps - 1, variants, nb * e)
-    last_attr = attr[(steps - 1) * nb * n:]
+    last = steps - 1
+    last_e, last_v = _of_modes(e_var, last, nv, e_row), _of_modes(v_var, last, nw, v_row)
+    last_u, last_attr = u_all[last * nb:], _of_modes(attr, last, nw, v_row)
     if not recurrent:
         v, ee, u = _block(last_v, last_e, last_u, ce_core, cv_core, core_fc, topo)
         z = np.zeros((0, 0), DTYPE)
@@ -577,24 +616,31 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
     hv = np.zeros((nb * n, r), DTYPE)
     he = np.zeros((nb * e, r), DTYPE)
     hu = np.zeros((nb, r), DTYPE)
-    # what G_re reads of the latent graphs, for every step at once (as _core_inputs; its edge layer on the
-    # variants); only the GRU updates go step by step
-    xv = _linear(e_var, core.e_edge)
-    d = xv.shape[1]
-    pv = _linear(v_all, core.e_node)
+    # what G_re reads of the latent graphs, for every step at once (as _core_inputs; its edge and node
+    # layers on the variants); only the GRU updates go step by step
+    xe = _linear(e_var, core.e_edge)
+    d = xe.shape[1]
+    pv = _linear(v_var, core.e_node)
     pu = _linear(u_all, core.e_glob)
-    nv = variants[0].shape[0]
-    row_variant = variants[2]
     gi_all = np.empty((steps * nb * e, d), DTYPE)
     for t in range(steps):
         for b in range(nb):
             g = t * nb + b
             for k in range(e):
-                row, src = g * e + k, t * nv + row_variant[b * e + k]
-                s_row, r_row = g * n + senders[k], g * n + receivers[k]
+                row, src = g * e + k, t * nv + e_row[b * e + k]
+                s_row, r_row = t * nw + v_row[b * n + senders[k]], t * nw + v_row[b * n + receivers[k]]
                 for j in range(d):
-                    gi_all[row, j] = xv[src, j] + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j] + ce_core[b * e + k, j])
-    gv_all = _add_per_node(_linear(v_all, core.v_node), _linear(u_all, core.v_glob), cv_core, n)
+                    gi_all[row, j] = xe[src, j] + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j] + ce_core[b * e + k, j])
+    xv = _linear(v_var, core.v_node)
+    pg = _linear(u_all, core.v_glob)
+    gv_all = np.empty((steps * nb * n, xv.shape[1]), DTYPE)
+    for t in range(steps):
+        for b in range(nb):
+            g = t * nb + b
+            for i in range(n):
+                row, src = g * n + i, t * nw + v_row[b * n + i]
+                for j in range(xv.shape[1]):
+                    gv_all[row, j] = xv[src, j] + (pg[g, j] + cv_core[b * n + i, j])
     gu_all = _linear(u_all, core.u_glob)
     for s in range(steps):
         hv, he, hu = _core_step(gi_all[s * nb * e:(s + 1) * nb * e], gv_all[s * nb * n:(s + 1) * nb * n],
