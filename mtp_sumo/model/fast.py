@@ -149,6 +149,28 @@ def _linear(x, layer):
     return out
 
 
+@njit(cache=True, error_model="numpy")
+def _product(x, layer):
+    """:func:`_linear` with its bias pass left to the caller: ``(y, pending)`` such that ``y + pending``
+    (row-wise, as one addition per element) is ``_linear(x, layer)`` bit for bit. A BLAS layer returns its
+    product and its bias; a compiled loop, which starts from the bias, returns its result and zeros.
+    Callers add ``pending`` in the loop that reads ``y`` anyway, saving a pass over the output."""
+    wt, b = layer
+    if x.shape[1] == 0 or x.shape[1] <= SMALL_GEMM_INPUTS or x.shape[0] * x.shape[1] * wt.shape[1] <= SMALL_GEMM_MACS:
+        return _linear(x, layer), np.zeros(wt.shape[1], DTYPE)
+    return np.dot(x, wt), b
+
+
+@njit(cache=True, error_model="numpy")
+def _add_linear(a, x, layer):
+    """``a + _linear(x, layer)`` with the bias added in the same pass (the same bits)."""
+    y, pending = _product(x, layer)
+    for r in range(y.shape[0]):
+        for j in range(y.shape[1]):
+            y[r, j] = a[r, j] + (y[r, j] + pending[j])
+    return y
+
+
 @njit(cache=True, error_model="numpy", fastmath=True)
 def _ln_relu(x, ln):
     """LayerNorm (biased variance, eps 1e-5) then ReLU, per row."""
@@ -235,7 +257,7 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
     term ``c_edge (B * E, d)`` (its part of the linear layer, precomputed per call)."""
     n, senders, receivers = topo
     e = senders.shape[0]
-    x = _linear(edges, edge_layer)
+    x, pending = _product(edges, edge_layer)
     d = x.shape[1]
     pv = _linear(nodes, node_layer)  # (B * N, 2d): sender part, receiver part
     pu = _linear(globals_, glob_layer)
@@ -243,17 +265,19 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
         for k in range(e):
             row, s_row, r_row = b * e + k, b * n + senders[k], b * n + receivers[k]
             for j in range(d):
-                x[row, j] += pv[s_row, j] + pv[r_row, d + j] + pu[b, j] + c_edge[row, j]
+                x[row, j] = (x[row, j] + pending[j]) + (pv[s_row, j] + pv[r_row, d + j] + pu[b, j] + c_edge[row, j])
     return x
 
 
 @njit(cache=True, error_model="numpy")
-def _add_per_node(x, per_graph, c_node, n):
-    """``x (B * N, d) += per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)``, in place."""
+def _add_per_node(product, per_graph, c_node, n):
+    """``x (B * N, d) + per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)`` for
+    ``product = _product(...)`` = (x less its bias, the bias), in place of the product."""
+    x, pending = product
     for r in range(x.shape[0]):
         g = r // n
         for j in range(x.shape[1]):
-            x[r, j] += per_graph[g, j] + c_node[r, j]
+            x[r, j] = (x[r, j] + pending[j]) + (per_graph[g, j] + c_node[r, j])
     return x
 
 
@@ -263,9 +287,9 @@ def _block(nodes, edges, globals_, c_edge, c_node, w, topo):
     terms ``c_edge``, ``c_node`` precomputed."""
     n = topo[0]
     x = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
-    edges2 = _add(edges, _linear(_ln_relu(x, w.e_ln), w.e_out))
-    h = _add_per_node(_linear(_cat(_aggregate(edges2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
-    nodes2 = _add(nodes, _linear(_ln_relu(h, w.v_ln), w.v2))
+    edges2 = _add_linear(edges, _ln_relu(x, w.e_ln), w.e_out)
+    h = _add_per_node(_product(_cat(_aggregate(edges2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
+    nodes2 = _add_linear(nodes, _ln_relu(h, w.v_ln), w.v2)
     glob_in = _cat(_cat(_mean_rows(edges2, topo[1].shape[0]), _mean_rows(nodes2, n)), globals_)
     globals2 = _add(globals_, _mlp(glob_in, w.u1, w.u_ln, w.u2))
     return nodes2, edges2, globals2
@@ -299,15 +323,17 @@ def _tanh(x):
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
-def _gru(gates_in, gates_h, h):
-    """GRU update from input and hidden gates ``(rows, 3R)`` in r, z, n order (torch's GRUCell)."""
+def _gru(gates_in, hidden_product, h):
+    """GRU update from input gates ``(rows, 3R)`` and the hidden gates as ``_product(h, W_hh)`` (product,
+    pending bias), in r, z, n order (torch's GRUCell)."""
+    gates_h, pending = hidden_product
     rows, size = h.shape
     out = np.empty_like(h)
     for r in range(rows):
         for j in range(size):
-            rg = _sigmoid(gates_in[r, j] + gates_h[r, j])
-            zg = _sigmoid(gates_in[r, size + j] + gates_h[r, size + j])
-            cand = _tanh(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j])
+            rg = _sigmoid(gates_in[r, j] + (gates_h[r, j] + pending[j]))
+            zg = _sigmoid(gates_in[r, size + j] + (gates_h[r, size + j] + pending[size + j]))
+            cand = _tanh(gates_in[r, 2 * size + j] + rg * (gates_h[r, 2 * size + j] + pending[2 * size + j]))
             out[r, j] = cand + zg * (h[r, j] - cand)
     return out
 
@@ -319,7 +345,7 @@ def _core_inputs(nodes, edges, globals_, c_edge, c_node, w, topo):
     ``(graphs, 3R)``, the latter two without their parts from the new hidden edges / nodes. Any number
     of graphs at once (a whole history's steps in one batch)."""
     gi = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
-    gv = _add_per_node(_linear(nodes, w.v_node), _linear(globals_, w.v_glob), c_node, topo[0])
+    gv = _add_per_node(_product(nodes, w.v_node), _linear(globals_, w.v_glob), c_node, topo[0])
     return gi, gv, _linear(globals_, w.u_glob)
 
 
@@ -328,10 +354,10 @@ def _core_step(gi, gv, gu, hv, he, hu, w, topo):
     """One G_re step from :func:`_core_inputs`' parts: the edge GRU, then the node and global GRUs with
     their parts from the new hidden edges (mean incoming per node) and nodes added."""
     n = topo[0]
-    he2 = _gru(gi, _linear(he, w.e_hh), he)
-    hv2 = _gru(_add(gv, _linear(_aggregate(he2, topo), w.v_agg)), _linear(hv, w.v_hh), hv)
-    gu2 = _add(gu, _linear(_cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), w.u_in))
-    hu2 = _gru(gu2, _linear(hu, w.u_hh), hu)
+    he2 = _gru(gi, _product(he, w.e_hh), he)
+    hv2 = _gru(_add_linear(gv, _aggregate(he2, topo), w.v_agg), _product(hv, w.v_hh), hv)
+    gu2 = _add_linear(gu, _cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), w.u_in)
+    hu2 = _gru(gu2, _product(hu, w.u_hh), hu)
     return hv2, he2, hu2
 
 
@@ -345,8 +371,8 @@ def _core(nodes, edges, globals_, hv, he, hu, c_edge, c_node, w, topo):
 @njit(cache=True, error_model="numpy")
 def _modify(nodes, edges, globals_, hv, he, hu, w):
     """g_l1 = g_l0 + Linear(g_h) per element."""
-    return (_add(nodes, _linear(hv, w.read_v)), _add(edges, _linear(he, w.read_e)),
-            _add(globals_, _linear(hu, w.read_u)))
+    return (_add_linear(nodes, hv, w.read_v), _add_linear(edges, he, w.read_e),
+            _add_linear(globals_, hu, w.read_u))
 
 
 @njit(cache=True, error_model="numpy")
@@ -358,10 +384,10 @@ def _encode(node_attr, edge_attr, c_edge, c_node, w, topo):
     nb = node_attr.shape[0] // n
     # Linear(embed_e(a)) + P(embed_v(a)) gathered, as maps of the raw attributes; the zero global adds 0
     x = _edge_input(edge_attr, node_attr, np.zeros((nb, 0), DTYPE), c_edge, w.x_e, w.x_v, w.x_u, topo)
-    edges = _add(_linear(edge_attr, w.embed_e), _linear(_ln_relu(x, w.e_ln), w.e_out))
+    edges = _add_linear(_linear(edge_attr, w.embed_e), _ln_relu(x, w.e_ln), w.e_out)
     # [mean incoming edge, embed_v(a)] -> phi_v, plus the mode's term
-    h = _add(_linear(_cat(_aggregate(edges, topo), node_attr), w.v1), c_node)
-    nodes = _add(_linear(node_attr, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
+    h = _add_linear(c_node, _cat(_aggregate(edges, topo), node_attr), w.v1)  # (IEEE addition commutes)
+    nodes = _add_linear(_linear(node_attr, w.embed_v), _ln_relu(h, w.v_ln), w.v2)
     glob = _mlp(_cat(_mean_rows(edges, e), _mean_rows(nodes, n)), w.u1, w.u_ln, w.u2)  # zero global in
     return nodes, edges, glob
 
@@ -375,7 +401,7 @@ def _decode(nodes, edges, globals_, c_edge, c_node, w, topo):
     n = topo[0]
     x = _edge_input(edges, nodes, globals_, c_edge, w.x_e, w.x_v, w.x_u, topo)
     r = _ln_relu(x, w.e_ln)
-    h = _linear(_cat(_cat(_aggregate(edges, topo), _aggregate(r, topo)), nodes), w.v_in)
+    h = _product(_cat(_cat(_aggregate(edges, topo), _aggregate(r, topo)), nodes), w.v_in)
     h = _add_per_node(h, _linear(globals_, w.v_glob), c_node, n)
     return _linear(_cat(nodes, _ln_relu(h, w.v_ln)), w.head)
 
@@ -520,7 +546,7 @@ def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, enc_v, 
             row, s_row, r_row = t * nv + v, (t * n_scenes + s) * n + senders[k], (t * n_scenes + s) * n + receivers[k]
             for j in range(d):
                 x[row, j] += pv[s_row, j] + pv[r_row, d + j] + pu[0, j] + enc_e[e_classes[v], j]
-    edges = _add(_linear(ea, w.embed_e), _linear(_ln_relu(x, w.e_ln), w.e_out))
+    edges = _add_linear(_linear(ea, w.embed_e), _ln_relu(x, w.e_ln), w.e_out)
     # per node variant: [mean incoming edge, embed_v(a)] -> phi_v, plus the destination's term
     de = edges.shape[1]
     agg = np.zeros((steps * nw, de), DTYPE)
@@ -535,12 +561,12 @@ def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, enc_v, 
             for c in range(4):
                 na[row, c] = node_attr[t * n_scenes * n + v_keys[v], c]
     _scale(agg, 1.0 / (n - 1))
-    h = _linear(_cat(agg, na), w.v1)
+    h, pending = _product(_cat(agg, na), w.v1)
     for t in range(steps):
         for v in range(nw):
             for j in range(h.shape[1]):
-                h[t * nw + v, j] = h[t * nw + v, j] + enc_v[v_dest[v], j]
-    nodes = _add(_linear(na, w.embed_v), _linear(_ln_relu(h, w.v_ln), w.v2))
+                h[t * nw + v, j] = (h[t * nw + v, j] + pending[j]) + enc_v[v_dest[v], j]
+    nodes = _add_linear(_linear(na, w.embed_v), _ln_relu(h, w.v_ln), w.v2)
     # per mode: the means of its edges and nodes -> phi_u (the global input is zero)
     mean_e = np.zeros((steps * nb, de), DTYPE)
     mean_v = np.zeros((steps * nb, nodes.shape[1]), DTYPE)
@@ -618,7 +644,7 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
     hu = np.zeros((nb, r), DTYPE)
     # what G_re reads of the latent graphs, for every step at once (as _core_inputs; its edge and node
     # layers on the variants); only the GRU updates go step by step
-    xe = _linear(e_var, core.e_edge)
+    xe, pe = _product(e_var, core.e_edge)
     d = xe.shape[1]
     pv = _linear(v_var, core.e_node)
     pu = _linear(u_all, core.e_glob)
@@ -630,8 +656,9 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
                 row, src = g * e + k, t * nv + e_row[b * e + k]
                 s_row, r_row = t * nw + v_row[b * n + senders[k]], t * nw + v_row[b * n + receivers[k]]
                 for j in range(d):
-                    gi_all[row, j] = xe[src, j] + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j] + ce_core[b * e + k, j])
-    xv = _linear(v_var, core.v_node)
+                    gi_all[row, j] = (xe[src, j] + pe[j]) + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j]
+                                                             + ce_core[b * e + k, j])
+    xv, pxv = _product(v_var, core.v_node)
     pg = _linear(u_all, core.v_glob)
     gv_all = np.empty((steps * nb * n, xv.shape[1]), DTYPE)
     for t in range(steps):
@@ -640,7 +667,7 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
             for i in range(n):
                 row, src = g * n + i, t * nw + v_row[b * n + i]
                 for j in range(xv.shape[1]):
-                    gv_all[row, j] = xv[src, j] + (pg[g, j] + cv_core[b * n + i, j])
+                    gv_all[row, j] = (xv[src, j] + pxv[j]) + (pg[g, j] + cv_core[b * n + i, j])
     gu_all = _linear(u_all, core.u_glob)
     for s in range(steps):
         hv, he, hu = _core_step(gi_all[s * nb * e:(s + 1) * nb * e], gv_all[s * nb * n:(s + 1) * nb * n],
