@@ -298,11 +298,17 @@ def _block(nodes, edges, globals_, c_edge, c_node, w, topo):
 @njit(cache=True, error_model="numpy", fastmath=True, inline="always")
 def _exp(x):
     """exp(x) for |x| <= 20 as (Taylor series of degree 12 at x/32)^32: only multiplications and additions,
-    so that loops over it vectorise (libm's exp does not); relative error about 1e-11 (tested)."""
+    so that loops over it vectorise (libm's exp does not); relative error about 1e-11 (tested). The
+    polynomial is evaluated in Estrin's scheme (pairs, then pairs of pairs) rather than Horner's: four
+    dependent steps instead of twelve, which is what bounds a GRU's time."""
     y = x * (1.0 / 32.0)
-    p = 1.0 + y * (1.0 + y * (1.0 / 2.0 + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (
-        1.0 / 720.0 + y * (1.0 / 5040.0 + y * (1.0 / 40320.0 + y * (1.0 / 362880.0 + y * (
-            1.0 / 3628800.0 + y * (1.0 / 39916800.0 + y * (1.0 / 479001600.0))))))))))))
+    y2 = y * y
+    y4 = y2 * y2
+    y8 = y4 * y4
+    b0 = (1.0 + y) + y2 * (1.0 / 2.0 + y * (1.0 / 6.0))
+    b1 = (1.0 / 24.0 + y * (1.0 / 120.0)) + y2 * (1.0 / 720.0 + y * (1.0 / 5040.0))
+    b2 = (1.0 / 40320.0 + y * (1.0 / 362880.0)) + y2 * (1.0 / 3628800.0 + y * (1.0 / 39916800.0))
+    p = (b0 + y4 * b1) + y8 * (b2 + y4 * (1.0 / 479001600.0))
     p = p * p
     p = p * p
     p = p * p
