@@ -191,6 +191,48 @@ def test_bundled_models_take_the_compiled_path_with_the_same_numbers(kind, n):
         assert np.abs(mu - mu_x.numpy()).max() <= 1e-5 and np.abs(lv - lv_x.numpy()).max() <= 1e-5
 
 
+@pytest.mark.parametrize("kind", ["mtp", "mtp-fc"])
+@pytest.mark.parametrize("n", [3, 4])
+def test_modes_sharing_a_history_are_reconstructed_as_if_each_had_its_own(kind, n):
+    """``scene=``: the compiled path computes G_en over a history once per edge / node variant, not once
+    per mode. Two scenes, modes interleaved and repeated: the same trajectories as one history per mode
+    (to float32 rounding) and as the float64 torch model (1e-5 m)."""
+    ck = load_checkpoint(BUNDLED_DIR / f"{kind}-{n}agents.pt")
+    pred = Predictor(ck)
+    e = n * (n - 1)
+    g = torch.Generator().manual_seed(10 + n)
+    scenes = torch.randn(2, n, 1, 2, generator=g) * 30 + torch.linspace(0, 1.4, 15).view(1, 1, 15, 1) \
+        * torch.randn(2, n, 1, 2, generator=g) * 7
+    m = 9
+    scene = np.array([0, 1, 0, 0, 1, 1, 0, 1, 0])
+    ec = torch.randint(0, 2, (m, e), generator=g)
+    dn = torch.randint(0, 4, (m, n), generator=g)
+    ec[3], dn[3] = ec[0], dn[0]  # a repeated mode of scene 0
+    ec[2] = ec[0]
+    ec[2, 1] = 1 - ec[0, 1]  # differs from mode 0 in one edge's class only
+    dn[2] = dn[0]
+    shared = pred.reconstruct(scenes, ec, dn, scene=scene).numpy()
+    own = pred.reconstruct(scenes[torch.from_numpy(scene)], ec, dn).numpy()
+    assert np.abs(shared - own).max() <= 1e-6
+    np.testing.assert_array_equal(shared[0], shared[3])
+    traj = copy.deepcopy(ck.modules["trajectory"]).double()
+    with torch.inference_mode():
+        exact = traj(scenes[torch.from_numpy(scene)].double(), ec, dn).numpy()
+    assert np.abs(shared - exact).max() <= 1e-5
+    # what is shared: mode 2 adds one edge variant and one node variant (the receiver of edge 1) to mode 0's
+    from mtp_sumo.model.fast import _variants
+
+    fast = ck.inference["fast"]
+    e_keys, _, e_row, v_keys, _, _, v_row = _variants(np.zeros(3, np.int64), ec[[0, 2, 3]].numpy(),
+                                                       dn[[0, 2, 3]].numpy(), 1, fast.topo)
+    assert len(e_keys) == e + 1 and len(v_keys) == n + 1
+    receiver = int(fast.topo.receivers[1])
+    assert [int(r) for r in v_row[n:2 * n]] == [int(v_row[i]) if i != receiver else n for i in range(n)]
+    np.testing.assert_array_equal(e_row[:e], e_row[2 * e:])  # the repeated mode: the same variants
+    with pytest.raises(IndexError, match="scene indices"):
+        fast.reconstruct(scenes.numpy(), ec.numpy(), dn.numpy(), scene=np.full(m, 2))
+
+
 def test_a_failing_fast_path_is_logged_once_and_not_retried(monkeypatch, caplog):
     import mtp_sumo.model.fast as fast_module
 
