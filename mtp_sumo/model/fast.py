@@ -19,8 +19,9 @@ The functions are those of :mod:`mtp_sumo.model.graph` and :mod:`mtp_sumo.model.
 give the equations), computed with less work: linear maps that follow each other are multiplied out
 once when the weights are copied (an embedding into the first layer of the update after it), G_de
 computes only what its node head reads, the mode's part of every first layer is looked up per class
-once per call, G_en runs on all history steps in one batch, and small layers run as compiled loops
-instead of BLAS calls ("Fused weights" below). The only differences are float64 arithmetic and the
+once per call, G_en runs on all history steps in one batch and, for the modes of one scene, once per
+edge or node *variant* rather than once per mode (:func:`_variants`), and small layers run as compiled
+loops instead of BLAS calls ("Fused weights" below). The only differences are float64 arithmetic and the
 order of the sums, so outputs agree with the float32 torch modules to float32 rounding (tested: <= 1e-5 m
 from the float64 torch model; the same sampled classes as torch on 10,000 samples per bundled model).
 Training never uses this module; the torch modules stay the single definition of the model.
