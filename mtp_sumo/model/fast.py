@@ -134,16 +134,22 @@ def _add(a, b):
     return out
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _on_blas(x, wt):
+    """Whether ``x @ wt`` runs as a BLAS gemm rather than a compiled loop (:data:`SMALL_GEMM_MACS`)."""
+    return x.shape[1] > SMALL_GEMM_INPUTS and x.shape[0] * x.shape[1] * wt.shape[1] > SMALL_GEMM_MACS
+
+
 @njit(cache=True, error_model="numpy")
 def _linear(x, layer):
     """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: one BLAS gemm (numba's ``np.dot``, through
-    SciPy's BLAS) for the larger layers, a compiled loop for the small ones (:data:`SMALL_GEMM_MACS`)."""
+    SciPy's BLAS) for the larger layers, a compiled loop for the small ones (:func:`_on_blas`)."""
     wt, b = layer
     if x.shape[1] == 0:  # a zero-width input (no conditioning): the bias alone
         out = np.empty((x.shape[0], wt.shape[1]), DTYPE)
         out[:] = b
         return out
-    if x.shape[1] <= SMALL_GEMM_INPUTS or x.shape[0] * x.shape[1] * wt.shape[1] <= SMALL_GEMM_MACS:
+    if not _on_blas(x, wt):
         return _gemm_small(x, wt, b)
     out = np.dot(x, wt)
     _add_row(out, b)
@@ -157,7 +163,7 @@ def _product(x, layer):
     product and its bias; a compiled loop, which starts from the bias, returns its result and zeros.
     Callers add ``pending`` in the loop that reads ``y`` anyway, saving a pass over the output."""
     wt, b = layer
-    if x.shape[1] == 0 or x.shape[1] <= SMALL_GEMM_INPUTS or x.shape[0] * x.shape[1] * wt.shape[1] <= SMALL_GEMM_MACS:
+    if not _on_blas(x, wt):
         return _linear(x, layer), np.zeros(wt.shape[1], DTYPE)
     return np.dot(x, wt), b
 
