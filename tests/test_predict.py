@@ -214,6 +214,8 @@ def test_modes_sharing_a_history_are_reconstructed_as_if_each_had_its_own(kind, 
     shared = pred.reconstruct(scenes, ec, dn, scene=scene).numpy()
     own = pred.reconstruct(scenes[torch.from_numpy(scene)], ec, dn).numpy()
     assert np.abs(shared - own).max() <= 1e-6
+    eager = Predictor(ck, fast=False).reconstruct(scenes, ec, dn, scene=scene).numpy()  # torch: one row per mode
+    assert np.abs(shared - eager).max() <= 1e-4
     np.testing.assert_array_equal(shared[0], shared[3])
     traj = copy.deepcopy(ck.modules["trajectory"]).double()
     with torch.inference_mode():
