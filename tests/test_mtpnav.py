@@ -55,6 +55,26 @@ def test_compiled_headings_and_positions_match_their_numpy_definitions():
         for arr in (s, s[:400].reshape(20, 20), float(s[0])):
             got, want = m.position(arr), m.position_numpy(arr)
             assert got.shape == want.shape and np.array_equal(got, want)
+            got, want = m.heading(arr), m.heading_numpy(arr)
+            assert got.shape == want.shape and np.array_equal(got, want)
+
+
+def test_compiled_mpc_speeds_match_the_numpy_loop():
+    """MPC's speed integration, compiled: the numpy loop's values bit for bit (clamped at 0 and v_max)."""
+    from mtp_sumo.plan.mpc import integrate_speeds
+
+    rng = np.random.default_rng(5)
+    accel = rng.uniform(-6.0, 3.0, (121, 30))
+    accel[:20] = rng.uniform(0.5, 3.0, (20, 30))  # profiles that reach v_max
+    v0, dt, v_max = 4.3, 0.1, 8.5
+    want = np.empty_like(accel)
+    v = np.full(accel.shape[0], v0)
+    for t in range(accel.shape[1]):
+        v = np.clip(v + accel[:, t] * dt, 0.0, v_max)
+        want[:, t] = v
+    got = integrate_speeds(accel, v0, dt, v_max)
+    assert np.array_equal(got, want)
+    assert (got == 0.0).any() and (got == v_max).any()
 
 
 def test_mode_costs_prefer_the_safe_likely_mode():

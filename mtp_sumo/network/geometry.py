@@ -121,6 +121,18 @@ def _positions(s, path_s, x, y):
     return out
 
 
+@njit(cache=True)
+def _headings_at(s, path_s, segment_heading):
+    """:meth:`Movement.heading` for arc lengths ``s (P,)``: the heading of the segment containing each
+    (the last knot at or before it, clamped to the first and last segments), looked up."""
+    out = np.empty(s.shape[0])
+    last = path_s.shape[0] - 2
+    for p in range(s.shape[0]):
+        k = np.searchsorted(path_s, s[p], side="right") - 1
+        out[p] = segment_heading[min(max(k, 0), last)]
+    return out
+
+
 @dataclass(frozen=True)
 class Arm:
     index: int
@@ -250,11 +262,23 @@ class Movement:
         return np.ascontiguousarray(self.xy[:, 1])
 
     def heading(self, s: np.ndarray | float) -> np.ndarray:
-        """Heading (rad, counterclockwise from +x) of the segment containing ``s``."""
+        """Heading (rad, counterclockwise from +x) of the segment containing ``s``, any shape: each
+        segment's heading computed once (numpy's ``arctan2``, as :meth:`heading_numpy`), looked up in a
+        compiled loop (the MPC asks for thousands of points per call)."""
+        s = np.asarray(s, dtype=float)
+        return _headings_at(np.ascontiguousarray(s.reshape(-1)), self.s, self._segment_headings).reshape(s.shape)
+
+    def heading_numpy(self, s: np.ndarray | float) -> np.ndarray:
+        """:meth:`heading` in numpy: the definition it is tested against."""
         s = np.asarray(s, dtype=float)
         seg = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
         d = self.xy[seg + 1] - self.xy[seg]
         return np.arctan2(d[..., 1], d[..., 0])
+
+    @cached_property
+    def _segment_headings(self) -> np.ndarray:
+        d = self.xy[1:] - self.xy[:-1]
+        return np.arctan2(d[:, 1], d[:, 0])
 
     @cached_property
     def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

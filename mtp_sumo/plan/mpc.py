@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
 from mtp_sumo.plan.circles import group_hits
@@ -30,6 +31,20 @@ class MPCConfig:
     w_progress: float = 1.0
     w_speed: float = 0.5
     w_smooth: float = 0.2
+
+
+@njit(cache=True)
+def integrate_speeds(accel: np.ndarray, v0: float, dt: float, v_max: float) -> np.ndarray:
+    """Speeds ``(K, n)`` of K acceleration profiles ``accel (K, n)`` (m/s^2) from ``v0``, each step
+    ``v = clip(v + a dt, 0, v_max)``: the numpy loop's operations and results (no fused multiply-add),
+    element by element."""
+    out = np.empty_like(accel)
+    for k in range(accel.shape[0]):
+        v = v0
+        for t in range(accel.shape[1]):
+            v = min(max(v + accel[k, t] * dt, 0.0), v_max)
+            out[k, t] = v
+    return out
 
 
 class ReactiveMPC(Planner):
@@ -51,11 +66,7 @@ class ReactiveMPC(Planner):
         switch = int(round(cfg.switch_s / dt))
         a = np.where(np.arange(n)[None, :] < switch, a1[:, None], a2[:, None])  # (K, n)
         # integrate speed (clamped to [0, v_ref]) and arc length
-        v = np.empty_like(a)
-        v_prev = np.full(a.shape[0], obs.ego.speed_mps)
-        for t in range(n):  # n ~ 30 steps over K ~ 121 profiles at once
-            v_prev = np.clip(v_prev + a[:, t] * dt, 0.0, max(v_ref, obs.ego.speed_mps))
-            v[:, t] = v_prev
+        v = integrate_speeds(a, obs.ego.speed_mps, dt, max(v_ref, obs.ego.speed_mps))
         s = obs.ego.s_m + np.cumsum(v, axis=1) * dt  # front bumper (K, n)
         centre_s = s - 0.5 * CAR_LENGTH_M
         path = obs.ego_movement
