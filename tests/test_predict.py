@@ -233,6 +233,10 @@ def test_modes_sharing_a_history_are_reconstructed_as_if_each_had_its_own(kind, 
     np.testing.assert_array_equal(e_row[:e], e_row[2 * e:])  # the repeated mode: the same variants
     with pytest.raises(IndexError, match="scene indices"):
         fast.reconstruct(scenes.numpy(), ec.numpy(), dn.numpy(), scene=np.full(m, 2))
+    with pytest.raises(ValueError, match="modes of"):  # one scene index short
+        fast.reconstruct(scenes.numpy(), ec.numpy(), dn.numpy(), scene=scene[:-1])
+    with pytest.raises(ValueError, match="destinations in"):
+        fast.reconstruct(scenes.numpy(), ec.numpy(), np.full_like(dn.numpy(), 4), scene=scene)
 
 
 def test_a_failing_fast_path_is_logged_once_and_not_retried(monkeypatch, caplog):

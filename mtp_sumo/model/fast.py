@@ -987,10 +987,20 @@ class FastMTP:
         share what G_en computes of its history's edges)."""
         xy = np.ascontiguousarray(past_xy, dtype=np.float64)
         scene = np.arange(len(xy)) if scene is None else np.ascontiguousarray(scene, dtype=np.int64)
-        if len(scene) and (scene.min() < 0 or scene.max() >= len(xy)):
+        ec = np.ascontiguousarray(edge_classes, dtype=np.int64)
+        dn = np.ascontiguousarray(destinations, dtype=np.int64)
+        # the kernels do not check their indices: wrong shapes or classes would read past the arrays
+        b = len(scene)
+        if xy.ndim != 4 or xy.shape[1] != self.n_agents or ec.shape != (b, self.n_edges) or dn.shape != (b, self.n_agents):
+            raise ValueError(f"reconstruct: histories (S, {self.n_agents}, P, 2), {b} modes of ({self.n_edges},) "
+                             f"edge classes and ({self.n_agents},) destinations; got {xy.shape}, {ec.shape}, "
+                             f"{dn.shape}")
+        if b and (scene.min() < 0 or scene.max() >= len(xy)):
             raise IndexError(f"scene indices must lie in [0, {len(xy)}), got {scene.min()}..{scene.max()}")
-        out = _reconstruct(xy, scene, np.ascontiguousarray(edge_classes, dtype=np.int64),
-                           np.ascontiguousarray(destinations, dtype=np.int64), self.cond,
+        if b and (ec.min() < 0 or ec.max() >= len(self.cond.enc_e) or dn.min() < 0 or dn.max() >= len(self.cond.enc_v)):
+            raise ValueError(f"edge classes must lie in [0, {len(self.cond.enc_e)}) and destinations in "
+                             f"[0, {len(self.cond.enc_v)})")
+        out = _reconstruct(xy, scene, ec, dn, self.cond,
                            self.t_enc, self.t_core, self.t_core_fc, self.t_dec, self.recurrent,
                            int(future or self.future), self.pos_scale, self.disp_scale, self.topo)
         return out.astype(np.float32)
