@@ -612,19 +612,21 @@ def _of_modes(per_variant, t, n_variants, row_variant):
 
 
 @njit(cache=True, error_model="numpy")
-def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core_fc, recurrent, pos_scale,
-             disp_scale, topo):
+def _history(past_xy, scene, edge_classes, destinations, enc_tables, core_terms, enc, core, core_fc, recurrent,
+             pos_scale, disp_scale, topo):
     """The steps over the history from the zero hidden graph, read out (g_l1) at the last one, for a batch
     of modes: ``past_xy (S, N, P, 2)`` the distinct scenes' histories, ``scene (B,)`` each mode's scene,
-    ``edge_classes (B, E)``, ``destinations (B, N)``, ``tables`` the modes' terms per class (enc edge,
-    enc node, core edge, core node; ``(classes, d)``).
+    ``edge_classes (B, E)``, ``destinations (B, N)``; ``enc_tables`` G_en's mode terms per class (edge, node;
+    ``(classes, d)``), ``core_terms`` G_re's (or the MTP-fc block's) per mode row (edge ``(B * E, .)``, node
+    ``(B * N, .)``, as the future steps use them).
 
     G_en has no state, so it runs on every history graph in one batch, and once per variant
     (:func:`_variants`) rather than once per mode (:func:`_encode_history`); what G_re reads of the
     latent graphs also runs in one batch (its edge and node layers once per variant); only the GRU
     updates run step by step, per mode. MTP-fc has no state: only the last graph matters. Returns the last
     latent graph, the hidden graph and the last step's node attributes (per mode)."""
-    enc_e, enc_v, core_e, core_v = tables
+    enc_e, enc_v = enc_tables
+    ce_core, cv_core = core_terms
     n = topo[0]
     senders, receivers = topo[1], topo[2]
     e = senders.shape[0]
@@ -641,7 +643,6 @@ def _history(past_xy, scene, edge_classes, destinations, tables, enc, core, core
     variants = _variants(scene, edge_classes, destinations, ns, topo)
     e_row, v_row = variants[2], variants[6]
     nv, nw = variants[0].shape[0], variants[3].shape[0]
-    ce_core, cv_core = _embed(edge_classes, core_e), _embed(destinations, core_v)
     e_var, v_var, u_all, attr = _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, enc_v, enc,
                                                 topo)
     last = steps - 1
@@ -701,9 +702,9 @@ def _reconstruct(past_xy, scene, edge_classes, destinations, cond, enc, core, co
     ce_enc, cv_enc = _embed(edge_classes, cond.enc_e), _embed(destinations, cond.enc_v)
     ce_core, cv_core = _embed(edge_classes, cond.core_e), _embed(destinations, cond.core_v)
     ce_dec, cv_dec = _embed(edge_classes, cond.dec_e), _embed(destinations, cond.dec_v)
-    v, ee, u, hv, he, hu, node_attr = _history(past_xy, scene, edge_classes, destinations,
-                                               (cond.enc_e, cond.enc_v, cond.core_e, cond.core_v), enc, core,
-                                               core_fc, recurrent, pos_scale, disp_scale, topo)
+    v, ee, u, hv, he, hu, node_attr = _history(past_xy, scene, edge_classes, destinations, (cond.enc_e, cond.enc_v),
+                                               (ce_core, cv_core), enc, core, core_fc, recurrent, pos_scale,
+                                               disp_scale, topo)
     disp = node_attr[:, 2:] + _decode(v, ee, u, ce_dec, cv_dec, dec, topo)  # the normalised per-step displacement
     pos = np.empty((nb * n, 2))
     for b in range(nb):
@@ -735,14 +736,15 @@ def _history_params(past_xy, enc, core, core_fc, gauss_e, gauss_v, recurrent, po
     """``MTPModePredictor.history_params``: the latent Gaussian at the last history step, as the outputs
     of the two Gaussian heads: edges ``(B * E, 2Z)`` and nodes ``(B * N, 2Z)`` (mu, then the log-variance)."""
     nb = past_xy.shape[0]
+    n, e = topo[0], topo[1].shape[0]
     d_enc = enc.e_out[0].shape[1]  # no mode input: zero terms, one class
     d_core = core.e_hh[0].shape[1] if recurrent else d_enc
     d_core_v = core.v_hh[0].shape[1] if recurrent else d_enc
-    tables = (np.zeros((1, d_enc), DTYPE), np.zeros((1, d_enc), DTYPE), np.zeros((1, d_core), DTYPE),
-              np.zeros((1, d_core_v), DTYPE))
-    v, ee, _, _, _, _, _ = _history(past_xy, np.arange(nb), np.zeros((nb, topo[1].shape[0]), np.int64),
-                                    np.zeros((nb, topo[0]), np.int64), tables, enc, core, core_fc, recurrent,
-                                    pos_scale, disp_scale, topo)
+    enc_tables = (np.zeros((1, d_enc), DTYPE), np.zeros((1, d_enc), DTYPE))
+    core_terms = (np.zeros((nb * e, d_core), DTYPE), np.zeros((nb * n, d_core_v), DTYPE))
+    v, ee, _, _, _, _, _ = _history(past_xy, np.arange(nb), np.zeros((nb, e), np.int64), np.zeros((nb, n), np.int64),
+                                    enc_tables, core_terms, enc, core, core_fc, recurrent, pos_scale, disp_scale,
+                                    topo)
     return _linear(ee, gauss_e), _linear(v, gauss_v)
 
 

@@ -277,7 +277,8 @@ class Movement:
 
     @cached_property
     def _segment_headings(self) -> np.ndarray:
-        d = self.xy[1:] - self.xy[:-1]
+        """Each segment's heading (rad), from its vector in :attr:`_segments`."""
+        d = self._segments[1]
         return np.arctan2(d[:, 1], d[:, 0])
 
     @cached_property

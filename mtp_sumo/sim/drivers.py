@@ -207,8 +207,8 @@ class _YieldingLayer:
     def _update_waiting(self, states: dict[str, VehicleState], time_s: float) -> None:
         lines, waiting = self._lines, self.waiting_since
         for vid, st in states.items():
-            near_line = -STOP_MARGIN_M <= lines[st.movement] - st.s_m < self._near_line_m(vid)
-            if st.speed_mps < WAITING_SPEED_MPS and near_line:
+            if (st.speed_mps < WAITING_SPEED_MPS  # the line test (and its lookup) only for slow cars
+                    and -STOP_MARGIN_M <= lines[st.movement] - st.s_m < self._near_line_m(vid)):
                 waiting.setdefault(vid, time_s)
             else:
                 waiting.pop(vid, None)
