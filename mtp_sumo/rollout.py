@@ -117,6 +117,17 @@ def _min_distance_to_ego(states: dict[str, VehicleState]) -> float:
     return min(math.hypot(s.x_m - ego.x_m, s.y_m - ego.y_m) for vid, s in states.items() if vid != EGO_ID)
 
 
+def insert_vehicles(session: SumoSession, vehicles, seed: int,
+                    parking: dict[str, tuple[str, float, int]] | None = None) -> None:
+    """Reload SUMO with ``seed`` and insert ``vehicles``, each parked for good at ``parking[id]`` =
+    (edge, position, lane index) if given (:meth:`TrafficLoop.start`'s SUMO part)."""
+    session.reset(seed)
+    for vehicle in vehicles:
+        session.add_vehicle(vehicle)
+        if parking is not None:
+            session.park(vehicle.vehicle_id, *parking[vehicle.vehicle_id])
+
+
 class TrafficLoop:
     """The loop every episode shares, trials and dataset episodes alike: SUMO step -> states ->
     collisions (SUMO's and the project's own boxes) -> the drivers' constraints.
@@ -136,14 +147,9 @@ class TrafficLoop:
               parking: dict[str, tuple[str, float, int]] | None = None) -> None:
         """Reload SUMO with ``seed``, insert ``vehicles`` (each parked for good at ``parking[id]`` =
         (edge, position, lane index), if given) and make their drivers."""
-        session = self.session
-        session.reset(seed)
+        insert_vehicles(self.session, vehicles, seed, parking)
         #: vehicles not seen in the network yet, with their departure times (s)
         self.pending = {v.vehicle_id: v.depart_time_s for v in vehicles}
-        for vehicle in vehicles:
-            session.add_vehicle(vehicle)
-            if parking is not None:
-                session.park(vehicle.vehicle_id, *parking[vehicle.vehicle_id])
         self.drivers = make_drivers(regime, self.intersection, {v.vehicle_id: v.params for v in vehicles},
                                     self.step_s, seed)
 

@@ -46,6 +46,7 @@ reaction 1 s, which the session maps to SUMO's ``tau`` = 1 s, the bundled vType'
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,9 +55,10 @@ from mtp_sumo.data.config import DatasetConfig
 from mtp_sumo.data.grid import EpisodeSpec
 from mtp_sumo.network import Intersection
 from mtp_sumo.network.geometry import split_lane_id
-from mtp_sumo.rollout import TrafficLoop
-from mtp_sumo.sim.session import (CopiesSession, SnapshotSession, SumoError,  # noqa: F401 (re-exported)
-                                  SumoSession)
+from mtp_sumo.collisions import _REACH_M
+from mtp_sumo.rollout import TrafficLoop, insert_vehicles
+from mtp_sumo.sim.session import (_ANGLE, _DIST, _LANE, _POS, _SPEED, CopiesSession,  # noqa: F401 (re-exported)
+                                  SnapshotSession, SumoError, SumoSession)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
 from mtp_sumo.trial import DriverParams, VehicleSpec, cap_at_speed_limit, draw_params
 
@@ -135,8 +137,13 @@ def vehicle_specs(spec: EpisodeSpec, intersection: Intersection, config: Dataset
 class EpisodeRunner:
     """Runs episodes of one dataset config in one session (one per worker process)."""
 
-    def __init__(self, config: DatasetConfig, session: SumoSession):
+    def __init__(self, config: DatasetConfig, session: SumoSession, compiled: bool = True):
         self.config = config
+        #: batches of decentralized episodes run through the compiled step (:mod:`mtp_sumo.data.batch`);
+        #: False: every batch runs the Python path (what the kernel is tested against)
+        self.compiled = compiled
+        self._tables = None  #: the kernel's movement tables, built on the first compiled batch
+        self._lane_codes: dict[str, int] = {}  #: SUMO lane id (any copy's) -> the kernel's lane code
         self.session = session
         self.intersection = session.intersection
         self.regime = config.drivers.regime.value
@@ -180,6 +187,8 @@ class EpisodeRunner:
         owner = self.session
         if len(specs) > len(owner.copies):
             raise ValueError(f"{len(specs)} episodes for {len(owner.copies)} network copies")
+        if self.compiled and self.regime == "decentralized" and len({s.n_agents for s in specs}) == 1:
+            return self._run_batch_compiled(specs, inject)
         outcomes: list[EpisodeResult | BaseException | None] = [None] * len(specs)
         live: dict[int, object] = {}
         owner.reset(0)
@@ -221,10 +230,7 @@ class EpisodeRunner:
         config = self.config
         step_s = config.step_s
         n = spec.n_agents
-        vehicles = vehicle_specs(spec, self.intersection, config)
-        speeds = tuple(v.params.target_speed_mps for v in vehicles)
-        if speeds != spec.target_speeds_mps:  # capped at a lane speed limit: the record says what was driven
-            spec = dataclasses.replace(spec, target_speeds_mps=speeds)
+        spec, vehicles = self._vehicles(spec)
         ids = [v.vehicle_id for v in vehicles]
         end_s = [self._end_s[v.movement] for v in vehicles]
         # past this arc length (front bumper) an agent is inside or beyond the junction: the drivers
@@ -270,10 +276,7 @@ class EpisodeRunner:
                 return EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
             if done:
                 traj = np.asarray(samples, dtype=float).reshape(len(samples), n, 4).transpose(1, 0, 2)
-                if not self.intersection.frame_is_identity:  # a user's net: record in the intersection frame
-                    traj = traj.copy()
-                    traj[..., :2], traj[..., 2] = self.intersection.to_frame(traj[..., :2], traj[..., 2])
-                return self._label(spec, traj, np.asarray(times))
+                return self._recorded(spec, traj, np.asarray(times))
             if all_free:
                 continue
             loop.drive(states, t)
@@ -281,6 +284,174 @@ class EpisodeRunner:
         late = [vid for vid, s_end in zip(ids, end_s) if states[vid].s_m < s_end]
         return EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not {config.end_distance_m:g} m "
                                                    f"past the centre after {config.time_limit_s:g} s")
+
+    def _vehicles(self, spec: EpisodeSpec) -> tuple[EpisodeSpec, list[VehicleSpec]]:
+        """The episode's agents, and its spec with the target speeds they drive (a grid speed capped at a
+        lane speed limit: the record says what was driven)."""
+        vehicles = vehicle_specs(spec, self.intersection, self.config)
+        speeds = tuple(v.params.target_speed_mps for v in vehicles)
+        if speeds != spec.target_speeds_mps:
+            spec = dataclasses.replace(spec, target_speeds_mps=speeds)
+        return spec, vehicles
+
+    def _run_batch_compiled(self, specs: list[EpisodeSpec], inject: list[bool] | None
+                            ) -> list[EpisodeResult | BaseException]:
+        """:meth:`run_batch` for decentralized drivers with the step of every copy in one compiled kernel
+        (:func:`mtp_sumo.data.batch.batch_step`): the same episodes, outcomes and exceptions as the
+        Python path (:meth:`episode` per copy). Python reads SUMO's values, applies the constraints that
+        changed, and ends episodes."""
+        from mtp_sumo.data import batch as kernel
+        from mtp_sumo.sim.drivers import FREE, Constraint, make_drivers
+
+        owner, config, step_s = self.session, self.config, self.config.step_s
+        specs = list(specs)  # each one's spec with the speeds driven, as :meth:`episode` records it
+        if self._tables is None:
+            self._tables = kernel.movement_tables(self.intersection)
+        index, tables, lane_table = self._tables
+        k, n = len(specs), specs[0].n_agents
+        rows = k * n
+        n_steps = int(round(config.time_limit_s / step_s))
+        outcomes: list[EpisodeResult | BaseException | None] = [None] * k
+        start_s, half, end_s, free_s = (np.zeros(rows) for _ in range(4))
+        mov, delay = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
+        params = np.zeros((rows, kernel.N_PARAMS))
+        fstate = np.zeros((rows, kernel.N_FSTATE))
+        flags = np.zeros((rows, kernel.N_FLAGS), np.bool_)
+        normals = np.zeros((k, 64, n))
+        normal_row = np.zeros(k, np.int64)
+        drive = np.ones(k, np.bool_)
+        ids: list[list[str]] = [[] for _ in range(k)]
+        sumo_ids: list[list[str]] = [[] for _ in range(k)]
+        drivers: list = [None] * k
+        columns: list = [None] * k
+        live: list[int] = []
+        owner.reset(0)
+        for i, spec in enumerate(specs):
+            copy = owner.copies[i]
+            try:
+                if inject is not None and inject[i]:
+                    raise InjectedFailure("injected failure (attempt 1)")
+                spec, vehicles = self._vehicles(spec)
+                specs[i] = spec
+                insert_vehicles(copy, vehicles, spec.seed, {v.vehicle_id: self._park[v.movement] for v in vehicles})
+                layer = make_drivers(self.regime, self.intersection, {v.vehicle_id: v.params for v in vehicles},
+                                     step_s, spec.seed)
+            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
+                outcomes[i] = exc
+                copy.release()
+                continue
+            ids[i] = [v.vehicle_id for v in vehicles]
+            for a, v in enumerate(vehicles):
+                r = i * n + a
+                sumo_id, start_s[r], half[r], _ = copy.fixed_state(v.vehicle_id)
+                sumo_ids[i].append(sumo_id)
+                mov[r] = index[v.movement]
+                end_s[r] = self._end_s[v.movement]
+                free_s[r] = self.intersection.movements[v.movement].stop_line_s
+                params[r] = kernel.driver_params(v.params, layer._ou[v.vehicle_id])
+                delay[r] = layer.delay_steps[v.vehicle_id]
+                fstate[r] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
+            drivers[i] = layer
+            columns[i] = [layer.ids.index(vid) for vid in ids[i]]  # its normals' columns, in agent order
+            normal_row[i] = normals.shape[1]  # drawn at the first step that needs them
+            live.append(i)
+        history = int(delay.max()) + 1 if rows else 1
+        seen_s, seen_v = np.zeros((k, history, n)), np.zeros((k, history, n))
+        seen_lane = np.zeros((k, history, n), np.int64)
+        ring = np.zeros((k, 2), np.int64)
+        ring[:, 0] = -1
+        traj, times = np.zeros((k, n_steps, n, 4)), np.zeros((k, n_steps))
+        steps = np.zeros(k, np.int64)
+        s_now, stop, cap = np.zeros(rows), np.zeros(rows), np.zeros(rows)
+        status, pair, ran = np.zeros(k, np.int64), np.zeros((k, 2), np.int64), np.zeros(k, np.bool_)
+        sumo_hit = np.zeros(k, np.bool_)
+        requested = [FREE] * rows
+        lane_code = self._lane_codes
+        while live:
+            try:
+                owner.step()
+            except Exception as exc:  # noqa: BLE001 - SUMO itself failed: every episode still running fails
+                for i in live:
+                    outcomes[i] = exc
+                break
+            t = owner.time_s
+            results = owner.shared_results()
+            values: list[float] = []
+            lanes: list[int] = []
+            stepped: list[int] = []
+            ended: list[int] = []
+            for i in live:
+                got = [results.get(sid) for sid in sumo_ids[i]]
+                if any(r is None for r in got):
+                    missing = [vid for vid, r in zip(ids[i], got) if r is None]
+                    outcomes[i] = RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
+                    ended.append(i)
+                    continue
+                for r, sid in zip(got, sumo_ids[i]):
+                    fx, fy = r[_POS]
+                    values += (fx, fy, r[_ANGLE], r[_SPEED], r[_DIST])
+                    code = lane_code.get(r[_LANE])
+                    if code is None:
+                        code = lane_code[r[_LANE]] = lane_table.get(owner.copies[i].original_lane(r[_LANE]),
+                                                                   kernel.LANE_OTHER)
+                    lanes.append(code)
+                stepped.append(i)
+                sumo_hit[i] = False
+                if owner.colliding:
+                    hits = owner.copies[i].collisions()
+                    if hits:
+                        c = hits[0]
+                        sumo_hit[i] = True
+                        outcomes[i] = EpisodeResult(specs[i], STATUS_COLLISION, f"sumo {c.kind} collision "
+                                                    f"{c.collider}-{c.victim} at t={t:.1f} s")
+                if drive[i] and normal_row[i] == normals.shape[1]:
+                    normals[i] = drivers[i].normals_block()[:, columns[i]]
+                    normal_row[i] = 0
+            if stepped:
+                kernel.batch_step(np.array(stepped, np.int64), np.array(values).reshape(-1, 5),
+                                  np.array(lanes, np.int64), t, step_s, sumo_hit, start_s, half, end_s, free_s, mov,
+                                  params, delay, fstate, flags, seen_s, seen_v, seen_lane, ring, normals, normal_row,
+                                  drive, tables, _REACH_M, traj, times, steps, s_now, status, pair, ran, stop, cap)
+            for i in stepped:
+                spec = specs[i]
+                if sumo_hit[i]:
+                    pass  # its outcome is set
+                elif status[i] == kernel.GEOMETRIC_COLLISION:
+                    a, b = sorted((ids[i][pair[i, 0]], ids[i][pair[i, 1]]))
+                    outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
+                elif status[i] == kernel.DONE:
+                    outcomes[i] = self._recorded(spec, traj[i, :steps[i]].transpose(1, 0, 2), times[i, :steps[i]])
+                else:
+                    if ran[i]:
+                        copy = owner.copies[i]
+                        for a, vid in enumerate(ids[i]):
+                            r = i * n + a
+                            want = requested[r]
+                            stop_s = None if math.isnan(stop[r]) else float(stop[r])
+                            cap_mps = None if math.isnan(cap[r]) else float(cap[r])
+                            if want.stop_s == stop_s and want.max_speed_mps == cap_mps and copy.applied(vid) is want:
+                                continue  # what constrain would find unchanged
+                            want = requested[r] = (FREE if stop_s is None and cap_mps is None
+                                                   else Constraint(stop_s=stop_s, max_speed_mps=cap_mps))
+                            copy.constrain(vid, want)
+                    if steps[i] < n_steps:
+                        continue
+                    late = [vid for a, vid in enumerate(ids[i]) if s_now[i * n + a] < end_s[i * n + a]]
+                    outcomes[i] = EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not "
+                                                f"{config.end_distance_m:g} m past the centre after "
+                                                f"{config.time_limit_s:g} s")
+                ended.append(i)
+            for i in ended:
+                live.remove(i)
+                owner.copies[i].release()
+        return outcomes  # type: ignore[return-value]
+
+    def _recorded(self, spec: EpisodeSpec, traj: np.ndarray, times: np.ndarray) -> EpisodeResult:
+        """A finished episode's result from its recording ``(n, T, 4)`` in the net's coordinates."""
+        if not self.intersection.frame_is_identity:  # a user's net: record in the intersection frame
+            traj = traj.copy()
+            traj[..., :2], traj[..., 2] = self.intersection.to_frame(traj[..., :2], traj[..., 2])
+        return self._label(spec, traj, np.asarray(times))
 
     def _label(self, spec: EpisodeSpec, traj: np.ndarray, times: np.ndarray) -> EpisodeResult:
         lam = pairwise_winding_numbers(traj[:, :, :2])

@@ -331,9 +331,13 @@ class DecentralizedDrivers(_YieldingLayer):
         draws an array element by element in order, so the stream is the same as one draw per driver
         per step (the generator is this layer's own)."""
         if not self._normals:
-            k = len(self.ids)
-            self._normals = self.rng.standard_normal((_NORMALS_BLOCK, k)).tolist()[::-1]  # popped from the end
+            self._normals = self.normals_block().tolist()[::-1]  # popped from the end
         return self._normals.pop()
+
+    def normals_block(self) -> np.ndarray:
+        """The next _NORMALS_BLOCK steps' normals ``(steps, len(ids))``, columns in the order of ``ids``
+        (also what :mod:`mtp_sumo.data.batch` draws its normals with)."""
+        return self.rng.standard_normal((_NORMALS_BLOCK, len(self.ids)))
 
     def observed(self, vehicle_id: str) -> dict[str, VehicleState]:
         """What the driver sees: the others as they were its reaction time ago (cars that had not

@@ -339,6 +339,24 @@ class SumoSession:
         self.sumo.vehicle.setSpeed(self.id_prefix + vehicle_id, value)
         self._speed_cmd[vehicle_id] = value
 
+    def fixed_state(self, vehicle_id: str) -> tuple[str, float, float, tuple[int, int]]:
+        """What :meth:`states` holds fixed per vehicle: SUMO's id for it, its start arc length (m), half its
+        length (m), its movement."""
+        return self._fixed[vehicle_id]
+
+    def original_lane(self, sumo_lane_id: str) -> str:
+        """A lane id of SUMO's as the intersection knows it (a copy's lanes map back to the original's)."""
+        return self._lane(sumo_lane_id)
+
+    @property
+    def colliding(self) -> bool:
+        """SUMO flagged colliding vehicles at the last step."""
+        return bool(self._colliding)
+
+    def applied(self, vehicle_id: str) -> "Constraint":
+        """The constraint in force for the vehicle (:meth:`constrain`'s last, less a stop SUMO refused)."""
+        return self._constraint.get(vehicle_id, _FREE)
+
     def constrain(self, vehicle_id: str, constraint: "Constraint") -> None:
         """Apply a driver's constraint (:class:`mtp_sumo.sim.drivers.Constraint`), changing only what
         differs from the last one: a SUMO stop at an arc length on the approach (added with a long
