@@ -52,7 +52,7 @@ B_YIELDING, B_LAST, B_CREEPING, B_ENGAGED, B_FULL_STOPPED, N_FLAGS = range(6)
 #: lane codes: >= 0 an internal lane of that movement; these for an exit lane and any other lane
 LANE_EXIT, LANE_OTHER = -2, -1
 #: per-copy outcome of a step
-GOING, DONE, GEOMETRIC_COLLISION = 0, 1, 2
+GOING, DONE, GEOMETRIC_COLLISION, SUMO_COLLISION, TIMEOUT = range(5)
 
 _L = CAR_LENGTH_M
 _HL, _HW = 0.5 * CAR_LENGTH_M, 0.5 * CAR_WIDTH_M
@@ -210,8 +210,8 @@ def _must_yield(r, o, s_o, v_o, lane_o, gap_s, s, v, mov, P, F, tables):
 @njit(cache=True)
 def _drivers_step(c, n, t, step_s, s, v, lane, mov, P, delay, F, B, seen_s, seen_v, seen_lane, ring, normals,
                   normal_row, tables, stop_out, cap_out):
-    """DecentralizedDrivers.commands for copy ``c`` (every agent present, none excluded): the constraints
-    into ``stop_out`` / ``cap_out`` (NaN: None)."""
+    """DecentralizedDrivers.commands for copy ``c`` (every agent present, none excluded): agent a's
+    constraint into ``stop_out[a]`` / ``cap_out[a]`` (NaN: None)."""
     base = c * n
     # the delay line: this step's states appended
     h = seen_s.shape[1]
@@ -275,8 +275,6 @@ def _drivers_step(c, n, t, step_s, s, v, lane, mov, P, delay, F, B, seen_s, seen
         line = tables.line[mov[r]]
         y = decisions[a] and not _committed(r, line, s, v, P, B, step_s)
         B[r, B_YIELDING] = y
-        stop_out[r] = np.nan
-        cap_out[r] = np.nan
         if not y:
             B[r, B_ENGAGED] = False
             B[r, B_FULL_STOPPED] = False
@@ -292,13 +290,13 @@ def _drivers_step(c, n, t, step_s, s, v, lane, mov, P, delay, F, B, seen_s, seen
         if not B[r, B_CREEPING] and not np.isnan(since) and t - since >= P[r, P_CREEP_AFTER]:
             B[r, B_CREEPING] = True
         if B[r, B_CREEPING]:
-            stop_out[r] = line
-            cap_out[r] = P[r, P_CREEP_V]
+            stop_out[a] = line
+            cap_out[a] = P[r, P_CREEP_V]
             continue
         short = line - P[r, P_CREEP_D]
         if short - s[r] < _braking_distance(v[r], P[r, P_DECEL], step_s):
             short = line
-        stop_out[r] = short
+        stop_out[a] = short
 
 
 # ------------------------------------------------------------------ collisions (collisions.py)
@@ -327,41 +325,51 @@ def _boxes_overlap(xa, ya, ha, xb, yb, hb):
 # ------------------------------------------------------------------ the step
 
 @njit(cache=True)
-def batch_step(live, raw, lane, t, step_s, sumo_hit, start_s, half, end_s, free_s, mov, P, delay, F, B,
-               seen_s, seen_v, seen_lane, ring, normals, normal_row, drive, tables, reach_m,
-               traj, times, steps, s_out, status, pair, ran, stop_out, cap_out):
-    """One SUMO step of every live copy ``live[q]`` (its n agents' SUMO values in ``raw`` rows
-    ``q * n + a``: front x, front y, angle (deg), speed, distance; ``lane`` their lane codes).
+def batch_step(live, pos, asd, lane, t, step_s, n_steps, sumo_hit, start_s, half, end_s, free_s, mov, P, delay, F,
+               B, seen_s, seen_v, seen_lane, ring, normals, normal_row, drive, tables, reach_m, traj, times, steps,
+               s_out, status, pair, stop_out, cap_out, refused, changed, need_normals, ended):
+    """One SUMO step of every live copy ``live[q]``: its n agents' SUMO values in rows ``q * n + a`` of
+    ``pos`` (front bumper x, y) and ``asd`` (angle (deg), speed, distance driven), their lane codes in
+    ``lane``.
 
-    Per copy (unless ``sumo_hit``: SUMO reported a collision, the episode ends): the states, recorded in
-    ``traj[c, steps[c]]`` and ``times``; then ``status[c]`` = GEOMETRIC_COLLISION (``pair[c]``), DONE,
-    or GOING, in which case, while ``drive[c]``, the drivers run (``ran[c]``; the constraints in
-    ``stop_out`` / ``cap_out``) and ``drive[c]`` turns off once every agent is past its line."""
+    Per copy: ``status[c]`` = SUMO_COLLISION where ``sumo_hit[c]`` (nothing else is done); otherwise the
+    states, recorded in ``traj[c, steps[c]]`` and ``times``, then GEOMETRIC_COLLISION (the pair in
+    ``pair[c]``), DONE, or, after the drivers ran (while ``drive[c]``, which turns off once every agent
+    is past its line), TIMEOUT at the last step or GOING. Rows whose constraint the caller must pass to
+    SUMO (changed, or ``refused`` by SUMO last time) are listed in ``changed``; the constraints are in
+    ``stop_out`` / ``cap_out`` (NaN: None). ``need_normals`` lists the copies whose drivers need a new block
+    of normals for their next step, ``ended`` those whose status is not GOING. Returns the three lists'
+    lengths."""
     n = start_s.shape[0] // traj.shape[0]
     two_pi = 2.0 * math.pi
     v = np.empty(start_s.shape[0])  # this step's speeds and lane codes, by agent row
     lanes = np.empty(start_s.shape[0], np.int64)
+    new_stop = np.empty(n)
+    new_cap = np.empty(n)
+    n_changed = n_need = n_ended = 0
     for q in range(live.shape[0]):
         c = live[q]
-        ran[c] = False
-        status[c] = GOING
-        if sumo_hit[c]:
-            continue
         base = c * n
+        if sumo_hit[c]:
+            status[c] = SUMO_COLLISION
+            ended[n_ended] = c
+            n_ended += 1
+            continue
+        status[c] = GOING
         k = steps[c]
         done = True
         free = True
         for a in range(n):
             r = base + a
             src = q * n + a
-            heading = ((90.0 - raw[src, 2]) * (math.pi / 180.0) + math.pi) % two_pi - math.pi
-            x = raw[src, 0] - half[r] * math.cos(heading)
-            y = raw[src, 1] - half[r] * math.sin(heading)
-            s_m = start_s[r] + raw[src, 4]
+            heading = ((90.0 - asd[src, 0]) * (math.pi / 180.0) + math.pi) % two_pi - math.pi
+            x = pos[src, 0] - half[r] * math.cos(heading)
+            y = pos[src, 1] - half[r] * math.sin(heading)
+            s_m = start_s[r] + asd[src, 2]
             traj[c, k, a, 0] = x
             traj[c, k, a, 1] = y
             traj[c, k, a, 2] = heading
-            traj[c, k, a, 3] = raw[src, 3]
+            traj[c, k, a, 3] = asd[src, 1]
             s_out[r] = s_m
             if s_m < end_s[r]:
                 done = False
@@ -384,18 +392,36 @@ def batch_step(live, raw, lane, t, step_s, sumo_hit, start_s, half, end_s, free_
                 break
         if hit:
             status[c] = GEOMETRIC_COLLISION
-            continue
-        if done:
+        elif done:
             status[c] = DONE
+        if status[c] != GOING:
+            ended[n_ended] = c
+            n_ended += 1
             continue
-        if not drive[c]:
-            continue
-        for a in range(n):
-            v[base + a] = traj[c, k, a, 3]
-            lanes[base + a] = lane[q * n + a]
-        _drivers_step(c, n, t, step_s, s_out, v, lanes, mov, P, delay, F, B, seen_s, seen_v, seen_lane, ring,
-                      normals, normal_row, tables, stop_out, cap_out)
-        ran[c] = True
-        if free:
-            drive[c] = False
-
+        if drive[c]:
+            for a in range(n):
+                v[base + a] = traj[c, k, a, 3]
+                lanes[base + a] = lane[q * n + a]
+                new_stop[a] = np.nan
+                new_cap[a] = np.nan
+            _drivers_step(c, n, t, step_s, s_out, v, lanes, mov, P, delay, F, B, seen_s, seen_v, seen_lane, ring,
+                          normals, normal_row, tables, new_stop, new_cap)
+            for a in range(n):  # what SumoSession.constrain would not find unchanged
+                r = base + a
+                same_stop = new_stop[a] == stop_out[r] or (np.isnan(new_stop[a]) and np.isnan(stop_out[r]))
+                same_cap = new_cap[a] == cap_out[r] or (np.isnan(new_cap[a]) and np.isnan(cap_out[r]))
+                if refused[r] or not (same_stop and same_cap):
+                    changed[n_changed] = r
+                    n_changed += 1
+                stop_out[r] = new_stop[a]
+                cap_out[r] = new_cap[a]
+            if free:
+                drive[c] = False
+            if drive[c] and normal_row[c] == normals.shape[1]:
+                need_normals[n_need] = c
+                n_need += 1
+        if k + 1 == n_steps:
+            status[c] = TIMEOUT
+            ended[n_ended] = c
+            n_ended += 1
+    return n_changed, n_need, n_ended

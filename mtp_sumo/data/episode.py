@@ -46,8 +46,9 @@ reaction 1 s, which the session maps to SUMO's ``tau`` = 1 s, the bundled vType'
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
+from itertools import chain
+from operator import itemgetter
 
 import numpy as np
 
@@ -301,6 +302,7 @@ class EpisodeRunner:
         Python path (:meth:`episode` per copy). Python reads SUMO's values, applies the constraints that
         changed, and ends episodes."""
         from mtp_sumo.data import batch as kernel
+        from mtp_sumo.sim.drivers import _NORMALS_BLOCK as NORMALS_BLOCK
         from mtp_sumo.sim.drivers import FREE, Constraint, make_drivers
 
         owner, config, step_s = self.session, self.config, self.config.step_s
@@ -317,8 +319,8 @@ class EpisodeRunner:
         params = np.zeros((rows, kernel.N_PARAMS))
         fstate = np.zeros((rows, kernel.N_FSTATE))
         flags = np.zeros((rows, kernel.N_FLAGS), np.bool_)
-        normals = np.zeros((k, 64, n))
-        normal_row = np.zeros(k, np.int64)
+        normals = np.zeros((k, NORMALS_BLOCK, n))
+        normal_row = np.zeros(k, np.int64)  # the next row of each copy's block of normals
         drive = np.ones(k, np.bool_)
         ids: list[list[str]] = [[] for _ in range(k)]
         sumo_ids: list[list[str]] = [[] for _ in range(k)]
@@ -353,7 +355,8 @@ class EpisodeRunner:
                 fstate[r] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
             drivers[i] = layer
             columns[i] = [layer.ids.index(vid) for vid in ids[i]]  # its normals' columns, in agent order
-            normal_row[i] = normals.shape[1]  # drawn at the first step that needs them
+            # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
+            normals[i] = layer.normals_block()[:, columns[i]]
             live.append(i)
         history = int(delay.max()) + 1 if rows else 1
         seen_s, seen_v = np.zeros((k, history, n)), np.zeros((k, history, n))
@@ -362,11 +365,17 @@ class EpisodeRunner:
         ring[:, 0] = -1
         traj, times = np.zeros((k, n_steps, n, 4)), np.zeros((k, n_steps))
         steps = np.zeros(k, np.int64)
-        s_now, stop, cap = np.zeros(rows), np.zeros(rows), np.zeros(rows)
-        status, pair, ran = np.zeros(k, np.int64), np.zeros((k, 2), np.int64), np.zeros(k, np.bool_)
-        sumo_hit = np.zeros(k, np.bool_)
-        requested = [FREE] * rows
+        s_now = np.zeros(rows)
+        stop, cap = np.full(rows, np.nan), np.full(rows, np.nan)  # the constraints asked for (NaN: None)
+        refused, changed = np.zeros(rows, np.bool_), np.zeros(rows, np.int64)
+        status, pair = np.zeros(k, np.int64), np.zeros((k, 2), np.int64)
+        sumo_hit, need_normals, ended = np.zeros(k, np.bool_), np.zeros(k, np.int64), np.zeros(k, np.int64)
+        sumo_reason: dict[int, str] = {}
         lane_code = self._lane_codes
+        position, moved, lane_of = itemgetter(_POS), itemgetter(_ANGLE, _SPEED, _DIST), itemgetter(_LANE)
+        flat = chain.from_iterable
+        live_sids = [sid for i in live for sid in sumo_ids[i]]
+        live_arr = np.array(live, np.int64)
         while live:
             try:
                 owner.step()
@@ -376,75 +385,83 @@ class EpisodeRunner:
                 break
             t = owner.time_s
             results = owner.shared_results()
-            values: list[float] = []
-            lanes: list[int] = []
-            stepped: list[int] = []
-            ended: list[int] = []
-            for i in live:
-                got = [results.get(sid) for sid in sumo_ids[i]]
-                if any(r is None for r in got):
-                    missing = [vid for vid, r in zip(ids[i], got) if r is None]
-                    outcomes[i] = RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
-                    ended.append(i)
-                    continue
-                for r, sid in zip(got, sumo_ids[i]):
-                    fx, fy = r[_POS]
-                    values += (fx, fy, r[_ANGLE], r[_SPEED], r[_DIST])
-                    code = lane_code.get(r[_LANE])
-                    if code is None:
-                        code = lane_code[r[_LANE]] = lane_table.get(owner.copies[i].original_lane(r[_LANE]),
-                                                                   kernel.LANE_OTHER)
-                    lanes.append(code)
-                stepped.append(i)
-                sumo_hit[i] = False
-                if owner.colliding:
+            got = list(map(results.get, live_sids))
+            if None in got:  # an agent is not in the network: its episode fails (as in :meth:`episode`)
+                failing = []
+                for q, i in enumerate(live):
+                    missing = [vid for vid, r in zip(ids[i], got[q * n:(q + 1) * n]) if r is None]
+                    if missing:
+                        outcomes[i] = RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
+                        failing.append(i)
+                self._end_batch_episodes(failing, live, owner)
+                live_sids = [sid for i in live for sid in sumo_ids[i]]
+                live_arr = np.array(live, np.int64)
+                if not live:
+                    break
+                got = list(map(results.get, live_sids))
+            lanes = list(map(lane_code.get, map(lane_of, got)))
+            if None in lanes:
+                for q, i in enumerate(live):
+                    for a in range(n):
+                        if lanes[q * n + a] is None:
+                            sumo_lane = got[q * n + a][_LANE]
+                            lanes[q * n + a] = lane_code[sumo_lane] = lane_table.get(
+                                owner.copies[i].original_lane(sumo_lane), kernel.LANE_OTHER)
+            if owner.colliding:
+                for i in live:
                     hits = owner.copies[i].collisions()
                     if hits:
                         c = hits[0]
                         sumo_hit[i] = True
-                        outcomes[i] = EpisodeResult(specs[i], STATUS_COLLISION, f"sumo {c.kind} collision "
-                                                    f"{c.collider}-{c.victim} at t={t:.1f} s")
-                if drive[i] and normal_row[i] == normals.shape[1]:
-                    normals[i] = drivers[i].normals_block()[:, columns[i]]
-                    normal_row[i] = 0
-            if stepped:
-                kernel.batch_step(np.array(stepped, np.int64), np.array(values).reshape(-1, 5),
-                                  np.array(lanes, np.int64), t, step_s, sumo_hit, start_s, half, end_s, free_s, mov,
-                                  params, delay, fstate, flags, seen_s, seen_v, seen_lane, ring, normals, normal_row,
-                                  drive, tables, _REACH_M, traj, times, steps, s_now, status, pair, ran, stop, cap)
-            for i in stepped:
-                spec = specs[i]
-                if sumo_hit[i]:
-                    pass  # its outcome is set
-                elif status[i] == kernel.GEOMETRIC_COLLISION:
+                        sumo_reason[i] = f"sumo {c.kind} collision {c.collider}-{c.victim} at t={t:.1f} s"
+            m = len(got)
+            n_changed, n_need, n_ended = kernel.batch_step(
+                live_arr, np.fromiter(flat(map(position, got)), float, 2 * m).reshape(m, 2),
+                np.fromiter(flat(map(moved, got)), float, 3 * m).reshape(m, 3), np.fromiter(lanes, np.int64, m),
+                t, step_s, n_steps, sumo_hit, start_s, half, end_s, free_s, mov, params, delay, fstate, flags, seen_s,
+                seen_v, seen_lane, ring, normals, normal_row, drive, tables, _REACH_M, traj, times, steps, s_now,
+                status, pair, stop, cap, refused, changed, need_normals, ended)
+            for r in changed[:n_changed].tolist():  # the constraints SUMO's models must be told
+                i, a = divmod(r, n)
+                vid, stop_s, cap_mps = ids[i][a], stop[r], cap[r]
+                stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
+                cap_mps = None if cap_mps != cap_mps else float(cap_mps)
+                want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
+                copy = owner.copies[i]
+                copy.constrain(vid, want)
+                refused[r] = copy.applied(vid) is not want  # SUMO refused the stop: asked again next step
+            for i in need_normals[:n_need].tolist():
+                normals[i] = drivers[i].normals_block()[:, columns[i]]
+                normal_row[i] = 0
+            if not n_ended:
+                continue
+            over = ended[:n_ended].tolist()
+            for i in over:
+                spec, code = specs[i], status[i]
+                if code == kernel.SUMO_COLLISION:
+                    outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, sumo_reason.pop(i))
+                    sumo_hit[i] = False
+                elif code == kernel.GEOMETRIC_COLLISION:
                     a, b = sorted((ids[i][pair[i, 0]], ids[i][pair[i, 1]]))
                     outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
-                elif status[i] == kernel.DONE:
+                elif code == kernel.DONE:
                     outcomes[i] = self._recorded(spec, traj[i, :steps[i]].transpose(1, 0, 2), times[i, :steps[i]])
                 else:
-                    if ran[i]:
-                        copy = owner.copies[i]
-                        for a, vid in enumerate(ids[i]):
-                            r = i * n + a
-                            want = requested[r]
-                            stop_s = None if math.isnan(stop[r]) else float(stop[r])
-                            cap_mps = None if math.isnan(cap[r]) else float(cap[r])
-                            if want.stop_s == stop_s and want.max_speed_mps == cap_mps and copy.applied(vid) is want:
-                                continue  # what constrain would find unchanged
-                            want = requested[r] = (FREE if stop_s is None and cap_mps is None
-                                                   else Constraint(stop_s=stop_s, max_speed_mps=cap_mps))
-                            copy.constrain(vid, want)
-                    if steps[i] < n_steps:
-                        continue
                     late = [vid for a, vid in enumerate(ids[i]) if s_now[i * n + a] < end_s[i * n + a]]
                     outcomes[i] = EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not "
                                                 f"{config.end_distance_m:g} m past the centre after "
                                                 f"{config.time_limit_s:g} s")
-                ended.append(i)
-            for i in ended:
-                live.remove(i)
-                owner.copies[i].release()
+            self._end_batch_episodes(over, live, owner)
+            live_sids = [sid for i in live for sid in sumo_ids[i]]
+            live_arr = np.array(live, np.int64)
         return outcomes  # type: ignore[return-value]
+
+    @staticmethod
+    def _end_batch_episodes(ended: list[int], live: list[int], owner: CopiesSession) -> None:
+        """Episodes ``ended`` are over: out of ``live``, and their copies' vehicles out of SUMO."""
+        for i in ended:
+            live.remove(i)
+            owner.copies[i].release()
 
     def _recorded(self, spec: EpisodeSpec, traj: np.ndarray, times: np.ndarray) -> EpisodeResult:
         """A finished episode's result from its recording ``(n, T, 4)`` in the net's coordinates."""
