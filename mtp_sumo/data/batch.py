@@ -4,8 +4,8 @@ Why: in :meth:`mtp_sumo.data.episode.EpisodeRunner.run_batch` on K network copie
 about half of an episode's time; the rest was Python, spread over each copy's states, the
 decentralized drivers' decisions, the collision checks and the recording, each a few microseconds
 per copy and step (``benchmarks/generation.py``). Here that work is one numba kernel over every copy
-per SUMO step; Python only reads SUMO's subscription results into one array and applies the
-constraints that changed.
+per SUMO step; Python only reads SUMO's subscription results into arrays, applies the constraints
+that changed, and ends episodes (:meth:`~mtp_sumo.data.episode.EpisodeRunner.run_batch`).
 
 What: the same computations, in the same order and the same float64 operations, as
 

@@ -350,7 +350,7 @@ class EpisodeRunner:
                 mov[r] = index[v.movement]
                 end_s[r] = self._end_s[v.movement]
                 free_s[r] = self.intersection.movements[v.movement].stop_line_s
-                params[r] = kernel.driver_params(v.params, layer._ou[v.vehicle_id])
+                params[r] = kernel.driver_params(v.params, layer.perception_step(v.vehicle_id))
                 delay[r] = layer.delay_steps[v.vehicle_id]
                 fstate[r] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
             drivers[i] = layer

@@ -334,6 +334,10 @@ class DecentralizedDrivers(_YieldingLayer):
             self._normals = self.normals_block().tolist()[::-1]  # popped from the end
         return self._normals.pop()
 
+    def perception_step(self, vehicle_id: str) -> tuple[float, float]:
+        """The driver's Ornstein-Uhlenbeck step (decay, kick): error' = decay * error + kick * N(0, 1)."""
+        return self._ou[vehicle_id]
+
     def normals_block(self) -> np.ndarray:
         """The next _NORMALS_BLOCK steps' normals ``(steps, len(ids))``, columns in the order of ``ids``
         (also what :mod:`mtp_sumo.data.batch` draws its normals with)."""
