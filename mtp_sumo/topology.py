@@ -155,10 +155,12 @@ class Mode:
 
 
 def episode_mode(
-    traj: np.ndarray, origins: Sequence[int], destinations: Sequence[int], eps: float = 1e-9
+    traj: np.ndarray, origins: Sequence[int], destinations: Sequence[int], eps: float = 1e-9,
+    lam: np.ndarray | None = None,
 ) -> Mode:
-    """Mode of a whole episode. ``traj``: ``(N, T, 2)`` metres; origins/destinations: N arms."""
-    lam = pairwise_winding_numbers(traj)
+    """Mode of a whole episode. ``traj``: ``(N, T, 2)`` metres; origins/destinations: N arms; ``lam``:
+    ``pairwise_winding_numbers(traj)`` where the caller has it already."""
+    lam = pairwise_winding_numbers(traj) if lam is None else lam
     n = lam.shape[0]
     if len(origins) != n or len(destinations) != n:
         raise ValueError("origins/destinations must have one entry per agent")

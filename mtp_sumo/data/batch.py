@@ -28,7 +28,6 @@ their ids (a0, a1, ...), which is also the drivers' and the states' order.
 from __future__ import annotations
 
 import math
-from collections import namedtuple
 
 import numpy as np
 from numba import njit
@@ -37,18 +36,23 @@ from mtp_sumo.network import Intersection
 from mtp_sumo.sim import drivers as D
 from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M
 
-#: the intersection's static tables: per movement index, the yielding stop line (m) and origin arm;
-#: ``conflict[m, o]`` = (a_in_s, a_out_s, b_in_s, b_out_s) of ``Intersection.conflict`` (NaN: none);
-#: ``by_origin[arm]`` the movements from that arm (-1 padded)
-Tables = namedtuple("Tables", "line origin conflict has_conflict by_origin")
-
-# columns of the per-agent parameter array
-(P_TARGET, P_ACCEL, P_DECEL, P_REACTION, P_GAP, P_GAP_MIN, P_GAP_SHRINK, P_IGNORES, P_FULL_STOP, P_CREEP_D,
- P_CREEP_AFTER, P_CREEP_V, P_NEAR_LINE, P_OU_DECAY, P_OU_KICK, N_PARAMS) = range(16)
-# columns of the per-agent float state (NaN: None)
-F_ERROR, F_WAITING, F_STOOD, F_NEXT_DECISION, N_FSTATE = range(5)
-# columns of the per-agent flags
-B_YIELDING, B_LAST, B_CREEPING, B_ENGAGED, B_FULL_STOPPED, N_FLAGS = range(6)
+# The kernel's state is a few packed arrays (numba's call costs about 0.1 us per array argument and more
+# for a tuple; a step of all copies is one call). Per agent row: floats ``A`` and integers ``B``; per copy:
+# integers ``C``; the columns are these constants.
+(A_START, A_HALF, A_END, A_FREE,  # fixed: start arc length, half length, end and free arc lengths (m)
+ P_TARGET, P_ACCEL, P_DECEL, P_REACTION, P_GAP, P_GAP_MIN, P_GAP_SHRINK, P_IGNORES, P_FULL_STOP, P_CREEP_D,
+ P_CREEP_AFTER, P_CREEP_V, P_NEAR_LINE, P_OU_DECAY, P_OU_KICK,  # the driver's parameters
+ F_ERROR, F_WAITING, F_STOOD, F_NEXT_DECISION,  # the driver's float state (NaN: None)
+ A_STOP, A_CAP,  # the constraint asked for (NaN: None)
+ A_S, A_V,  # this step's arc length and speed
+ N_A) = range(28)
+P_FIRST, P_LAST = P_TARGET, P_OU_KICK + 1
+(B_MOV, B_DELAY, B_REFUSED, B_LANE,  # movement index, reaction delay (steps), SUMO refused the stop, lane code
+ B_YIELDING, B_LAST, B_CREEPING, B_ENGAGED, B_FULL_STOPPED,  # the driver's flags (0 / 1)
+ N_B) = range(10)
+(C_NORMAL_ROW, C_DRIVE, C_STEPS, C_STATUS, C_PAIR_A, C_PAIR_B, C_HEAD, C_COUNT, C_SUMO_HIT, N_C) = range(10)
+#: rows of the kernel's output lists: constraints to pass on (agent rows), copies needing normals, ended copies
+L_CHANGED, L_NORMALS, L_ENDED = range(3)
 #: lane codes: >= 0 an internal lane of that movement; these for an exit lane and any other lane
 LANE_EXIT, LANE_OTHER = -2, -1
 #: per-copy outcome of a step
@@ -58,22 +62,23 @@ _L = CAR_LENGTH_M
 _HL, _HW = 0.5 * CAR_LENGTH_M, 0.5 * CAR_WIDTH_M
 
 
-def movement_tables(intersection: Intersection) -> tuple[dict, Tables, dict[str, int]]:
-    """(movement key -> index, :data:`Tables`, original lane id -> lane code)."""
+def movement_tables(intersection: Intersection) -> tuple[dict, tuple[np.ndarray, np.ndarray, np.ndarray],
+                                                          dict[str, int]]:
+    """(movement key -> index, the kernel's tables, original lane id -> lane code). The tables:
+    ``moves (M, 2)`` each movement's yielding stop line (m) and origin arm; ``conflict (M, M, 4)`` the
+    (a_in_s, a_out_s, b_in_s, b_out_s) of ``Intersection.conflict`` (NaN: no zone); ``by_origin`` the
+    movements from each arm (-1 padded)."""
     keys = list(intersection.movements)
     index = {k: i for i, k in enumerate(keys)}
     m = len(keys)
-    line = np.array([intersection.movements[k].stop_line_s - D.STOP_MARGIN_M for k in keys])
-    origin = np.array([k[0] for k in keys], np.int64)
+    moves = np.array([(intersection.movements[k].stop_line_s - D.STOP_MARGIN_M, float(k[0])) for k in keys])
     conflict = np.full((m, m, 4), np.nan)
-    has = np.zeros((m, m), np.bool_)
     for i, a in enumerate(keys):
         for j, b in enumerate(keys):
             zone = intersection.conflict(a, b)
             if zone is not None:
                 conflict[i, j] = (zone.a_in_s, zone.a_out_s, zone.b_in_s, zone.b_out_s)
-                has[i, j] = True
-    arms = int(origin.max()) + 1
+    arms = max(k[0] for k in keys) + 1
     per_arm = [[index[k] for k in keys if k[0] == arm] for arm in range(arms)]
     by_origin = np.full((arms, max(len(p) for p in per_arm)), -1, np.int64)
     for arm, p in enumerate(per_arm):
@@ -85,19 +90,17 @@ def movement_tables(intersection: Intersection) -> tuple[dict, Tables, dict[str,
     for key, mv in intersection.movements.items():  # as DecentralizedDrivers: an internal lane first
         for lane in mv.junction_lanes:
             lanes[lane] = index[key]
-    return index, Tables(line, origin, conflict, has, by_origin), lanes
+    return index, (moves, conflict, by_origin), lanes
 
 
 def driver_params(params, ou: tuple[float, float]) -> np.ndarray:
-    """One row of the parameter array (the columns ``P_*``) from a :class:`~mtp_sumo.trial.DriverParams`
+    """The parameter columns (``P_FIRST:P_LAST`` of ``A``) from a :class:`~mtp_sumo.trial.DriverParams`
     and the driver's Ornstein-Uhlenbeck step (decay, kick) as DecentralizedDrivers computed it."""
     decay, kick = ou
-    row = np.empty(N_PARAMS)
-    row[:] = (params.target_speed_mps, params.accel_mps2, params.decel_mps2, params.reaction_time_s,
-              params.gap_acceptance_s, params.gap_min_s, params.gap_shrink_per_s, float(params.ignores_conflicts),
-              float(params.full_stop), params.creep_distance_m, params.creep_after_s, params.creep_speed_mps,
-              3.0 + params.creep_distance_m, decay, kick)
-    return row
+    return np.array([params.target_speed_mps, params.accel_mps2, params.decel_mps2, params.reaction_time_s,
+                     params.gap_acceptance_s, params.gap_min_s, params.gap_shrink_per_s,
+                     float(params.ignores_conflicts), float(params.full_stop), params.creep_distance_m,
+                     params.creep_after_s, params.creep_speed_mps, 3.0 + params.creep_distance_m, decay, kick])
 
 
 # ------------------------------------------------------------------ the drivers' arithmetic (drivers.py)
@@ -130,14 +133,15 @@ def _braking_distance(speed_mps, decel_mps2, step_s):
 
 
 @njit(cache=True)
-def _committed(r, line, s, v, P, B, step_s):
-    d = line - s[r]
+def _committed(r, line, A, B, step_s):
+    """_YieldingLayer.committed of agent row r."""
+    d = line - A[r, A_S]
     if d < -D.STOP_MARGIN_M:
         return True
     if B[r, B_YIELDING]:
         return False
-    decel = P[r, P_DECEL]
-    return _stopping_speed(d, decel, step_s) < v[r] - decel * step_s - 1e-6
+    decel = A[r, P_DECEL]
+    return _stopping_speed(d, decel, step_s) < A[r, A_V] - decel * step_s - 1e-6
 
 
 @njit(cache=True)
@@ -156,28 +160,28 @@ def _observed_window(s_o, v_o, in_s, out_s, assume_accelerating, error):
 
 
 @njit(cache=True)
-def _must_yield(r, o, s_o, v_o, lane_o, gap_s, s, v, mov, P, F, tables):
+def _must_yield(r, o, s_o, v_o, lane_o, gap_s, A, B, moves, conflict, by_origin):
     """DecentralizedDrivers._must_yield of agent row ``r`` (now) toward row ``o`` as seen (s_o, v_o, lane_o)."""
-    my_wait = F[r, F_WAITING]
-    their_wait = F[o, F_WAITING]
-    error = F[r, F_ERROR]
-    me = mov[r]
+    my_wait = A[r, F_WAITING]
+    their_wait = A[o, F_WAITING]
+    error = A[r, F_ERROR]
+    me = B[r, B_MOV]
+    arm_me, arm_o = moves[me, 1], moves[B[o, B_MOV], 1]
     # _observed_movements: the internal lane's movement, the actual one on an exit lane, else its arm's
     if lane_o >= 0:
         first, count = lane_o, 1
     elif lane_o == LANE_EXIT:
-        first, count = mov[o], 1
+        first, count = B[o, B_MOV], 1
     else:
-        first, count = -1, tables.by_origin.shape[1]
-    arm_o = tables.origin[mov[o]]
+        first, count = -1, by_origin.shape[1]
     for q in range(count):
-        movement = first if first >= 0 else tables.by_origin[arm_o, q]
+        movement = first if first >= 0 else by_origin[int(arm_o), q]
         if movement < 0:
             continue
-        if not tables.has_conflict[me, movement]:
-            continue
-        a_in, a_out, b_in, b_out = (tables.conflict[me, movement, 0], tables.conflict[me, movement, 1],
-                                    tables.conflict[me, movement, 2], tables.conflict[me, movement, 3])
+        a_in, a_out, b_in, b_out = (conflict[me, movement, 0], conflict[me, movement, 1],
+                                    conflict[me, movement, 2], conflict[me, movement, 3])
+        if np.isnan(a_in):
+            continue  # no conflict zone
         if s_o - _L > b_out:
             continue
         if not np.isnan(their_wait):
@@ -185,16 +189,17 @@ def _must_yield(r, o, s_o, v_o, lane_o, gap_s, s, v, mov, P, F, tables):
                 continue
             # both wait: the longer waiter (in 0.5 s steps) goes first, then the lower arm index
             tw, mw = math.floor(their_wait / 0.5), math.floor(my_wait / 0.5)
-            if tw < mw or (tw == mw and arm_o < tables.origin[me]):
+            if tw < mw or (tw == mw and arm_o < arm_me):
                 return True
             continue
         # window(me, a_in, a_out, free=True)
-        rear = s[r] - _L
+        s, v = A[r, A_S], A[r, A_V]
+        rear = s - _L
         if rear > a_out:
             continue
-        target, accel = P[r, P_TARGET], P[r, P_ACCEL]
-        mine_in = _time_to_travel(a_in - s[r], v[r], target, accel)
-        mine_out = _time_to_travel(a_out - rear, v[r], target, accel)
+        target, accel = A[r, P_TARGET], A[r, P_ACCEL]
+        mine_in = _time_to_travel(a_in - s, v, target, accel)
+        mine_out = _time_to_travel(a_out - rear, v, target, accel)
         ok, soonest_in, _ = _observed_window(s_o, v_o, b_in, b_out, v_o < D.LAUNCH_SPEED_MPS, error)
         if not ok:
             continue
@@ -208,95 +213,92 @@ def _must_yield(r, o, s_o, v_o, lane_o, gap_s, s, v, mov, P, F, tables):
 
 
 @njit(cache=True)
-def _drivers_step(c, n, t, step_s, s, v, lane, mov, P, delay, F, B, seen_s, seen_v, seen_lane, ring, normals,
-                  normal_row, tables, stop_out, cap_out):
-    """DecentralizedDrivers.commands for copy ``c`` (every agent present, none excluded): agent a's
-    constraint into ``stop_out[a]`` / ``cap_out[a]`` (NaN: None)."""
+def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_origin, stop, cap):
+    """DecentralizedDrivers.commands for copy ``c`` (every agent present, none excluded; this step's
+    arc lengths, speeds and lane codes in ``A`` / ``B``): agent a's constraint into ``stop[a]`` /
+    ``cap[a]`` (NaN: None)."""
     base = c * n
     # the delay line: this step's states appended
-    h = seen_s.shape[1]
-    head = (ring[c, 0] + 1) % h
-    ring[c, 0] = head
-    ring[c, 1] = min(ring[c, 1] + 1, h)
-    for a in range(n):
-        seen_s[c, head, a] = s[base + a]
-        seen_v[c, head, a] = v[base + a]
-        seen_lane[c, head, a] = lane[base + a]
-    # the perception errors drift (this step's normals, in agent order)
-    k = normal_row[c]
+    h = seen.shape[1]
+    head = (C[c, C_HEAD] + 1) % h
+    C[c, C_HEAD] = head
+    C[c, C_COUNT] = min(C[c, C_COUNT] + 1, h)
     for a in range(n):
         r = base + a
-        F[r, F_ERROR] = P[r, P_OU_DECAY] * F[r, F_ERROR] + P[r, P_OU_KICK] * normals[c, k, a]
-    normal_row[c] = k + 1
+        seen[c, head, a, 0] = A[r, A_S]
+        seen[c, head, a, 1] = A[r, A_V]
+        seen[c, head, a, 2] = B[r, B_LANE]
+    # the perception errors drift (this step's normals, in agent order)
+    k = C[c, C_NORMAL_ROW]
+    for a in range(n):
+        r = base + a
+        A[r, F_ERROR] = A[r, P_OU_DECAY] * A[r, F_ERROR] + A[r, P_OU_KICK] * normals[c, k, a]
+    C[c, C_NORMAL_ROW] = k + 1
     # _update_waiting
     for a in range(n):
         r = base + a
-        d = tables.line[mov[r]] - s[r]
-        if v[r] < D.WAITING_SPEED_MPS and -D.STOP_MARGIN_M <= d < P[r, P_NEAR_LINE]:
-            if np.isnan(F[r, F_WAITING]):
-                F[r, F_WAITING] = t
+        d = moves[B[r, B_MOV], 0] - A[r, A_S]
+        if A[r, A_V] < D.WAITING_SPEED_MPS and -D.STOP_MARGIN_M <= d < A[r, P_NEAR_LINE]:
+            if np.isnan(A[r, F_WAITING]):
+                A[r, F_WAITING] = t
         else:
-            F[r, F_WAITING] = np.nan
+            A[r, F_WAITING] = np.nan
     # decide
-    decisions = np.zeros(n, np.bool_)
     for a in range(n):
         r = base + a
-        if v[r] < D.STANDSTILL_MPS:
-            if np.isnan(F[r, F_STOOD]):
-                F[r, F_STOOD] = t
-            if B[r, B_ENGAGED] and t - F[r, F_STOOD] >= D.FULL_STOP_S - 1e-9:
-                B[r, B_FULL_STOPPED] = True
+        if A[r, A_V] < D.STANDSTILL_MPS:
+            if np.isnan(A[r, F_STOOD]):
+                A[r, F_STOOD] = t
+            if B[r, B_ENGAGED] and t - A[r, F_STOOD] >= D.FULL_STOP_S - 1e-9:
+                B[r, B_FULL_STOPPED] = 1
         else:
-            F[r, F_STOOD] = np.nan
-        if t + 1e-9 < F[r, F_NEXT_DECISION]:
-            decisions[a] = B[r, B_LAST]
-            continue
-        F[r, F_NEXT_DECISION] = t + P[r, P_REACTION]
+            A[r, F_STOOD] = np.nan
+        if t + 1e-9 < A[r, F_NEXT_DECISION]:
+            continue  # keeps its last decision
+        A[r, F_NEXT_DECISION] = t + A[r, P_REACTION]
         decision = False
-        if P[r, P_IGNORES] == 0.0 and not _committed(r, tables.line[mov[r]], s, v, P, B, step_s):
-            back = min(delay[r], ring[c, 1] - 1)
+        if A[r, P_IGNORES] == 0.0 and not _committed(r, moves[B[r, B_MOV], 0], A, B, step_s):
+            back = min(B[r, B_DELAY], C[c, C_COUNT] - 1)
             slot = (head - back) % h
-            since = F[r, F_WAITING]
+            since = A[r, F_WAITING]
             waited = 0.0 if np.isnan(since) else t - since
-            gap = max(P[r, P_GAP_MIN], P[r, P_GAP] - P[r, P_GAP_SHRINK] * waited)
+            gap = max(A[r, P_GAP_MIN], A[r, P_GAP] - A[r, P_GAP_SHRINK] * waited)
             for b in range(n):
-                if b != a and _must_yield(r, base + b, seen_s[c, slot, b], seen_v[c, slot, b],
-                                          seen_lane[c, slot, b], gap, s, v, mov, P, F, tables):
+                if b != a and _must_yield(r, base + b, seen[c, slot, b, 0], seen[c, slot, b, 1],
+                                          int(seen[c, slot, b, 2]), gap, A, B, moves, conflict, by_origin):
                     decision = True
                     break
-            if (not decision and P[r, P_FULL_STOP] != 0.0 and B[r, B_ENGAGED]
-                    and not B[r, B_FULL_STOPPED]):
+            if not decision and A[r, P_FULL_STOP] != 0.0 and B[r, B_ENGAGED] and not B[r, B_FULL_STOPPED]:
                 decision = True
         B[r, B_LAST] = decision
-        decisions[a] = decision
     # the constraints
     for a in range(n):
         r = base + a
-        line = tables.line[mov[r]]
-        y = decisions[a] and not _committed(r, line, s, v, P, B, step_s)
+        line = moves[B[r, B_MOV], 0]
+        y = B[r, B_LAST] != 0 and not _committed(r, line, A, B, step_s)
         B[r, B_YIELDING] = y
         if not y:
-            B[r, B_ENGAGED] = False
-            B[r, B_FULL_STOPPED] = False
-            B[r, B_CREEPING] = False
+            B[r, B_ENGAGED] = 0
+            B[r, B_FULL_STOPPED] = 0
+            B[r, B_CREEPING] = 0
             continue
-        d = line - s[r]
+        d = line - A[r, A_S]
         if not B[r, B_ENGAGED]:
-            attention = _braking_distance(v[r], 0.5 * P[r, P_DECEL], step_s) + D.ATTENTION_MARGIN_M
+            attention = _braking_distance(A[r, A_V], 0.5 * A[r, P_DECEL], step_s) + D.ATTENTION_MARGIN_M
             if d > attention:
                 continue  # it has decided to yield but drives on until it is near the line
-            B[r, B_ENGAGED] = True
-        since = F[r, F_WAITING]
-        if not B[r, B_CREEPING] and not np.isnan(since) and t - since >= P[r, P_CREEP_AFTER]:
-            B[r, B_CREEPING] = True
+            B[r, B_ENGAGED] = 1
+        since = A[r, F_WAITING]
+        if not B[r, B_CREEPING] and not np.isnan(since) and t - since >= A[r, P_CREEP_AFTER]:
+            B[r, B_CREEPING] = 1
         if B[r, B_CREEPING]:
-            stop_out[a] = line
-            cap_out[a] = P[r, P_CREEP_V]
+            stop[a] = line
+            cap[a] = A[r, P_CREEP_V]
             continue
-        short = line - P[r, P_CREEP_D]
-        if short - s[r] < _braking_distance(v[r], P[r, P_DECEL], step_s):
+        short = line - A[r, P_CREEP_D]
+        if short - A[r, A_S] < _braking_distance(A[r, A_V], A[r, P_DECEL], step_s):
             short = line
-        stop_out[a] = short
+        stop[a] = short
 
 
 # ------------------------------------------------------------------ collisions (collisions.py)
@@ -325,58 +327,54 @@ def _boxes_overlap(xa, ya, ha, xb, yb, hb):
 # ------------------------------------------------------------------ the step
 
 @njit(cache=True)
-def batch_step(live, pos, asd, lane, t, step_s, n_steps, sumo_hit, start_s, half, end_s, free_s, mov, P, delay, F,
-               B, seen_s, seen_v, seen_lane, ring, normals, normal_row, drive, tables, reach_m, traj, times, steps,
-               s_out, status, pair, stop_out, cap_out, refused, changed, need_normals, ended):
+def batch_step(live, pos, asd, lane, t, step_s, n_steps, reach_m, A, B, C, lists, seen, normals, traj, times,
+               moves, conflict, by_origin):
     """One SUMO step of every live copy ``live[q]``: its n agents' SUMO values in rows ``q * n + a`` of
     ``pos`` (front bumper x, y) and ``asd`` (angle (deg), speed, distance driven), their lane codes in
     ``lane``.
 
-    Per copy: ``status[c]`` = SUMO_COLLISION where ``sumo_hit[c]`` (nothing else is done); otherwise the
-    states, recorded in ``traj[c, steps[c]]`` and ``times``, then GEOMETRIC_COLLISION (the pair in
-    ``pair[c]``), DONE, or, after the drivers ran (while ``drive[c]``, which turns off once every agent
-    is past its line), TIMEOUT at the last step or GOING. Rows whose constraint the caller must pass to
-    SUMO (changed, or ``refused`` by SUMO last time) are listed in ``changed``; the constraints are in
-    ``stop_out`` / ``cap_out`` (NaN: None). ``need_normals`` lists the copies whose drivers need a new block
-    of normals for their next step, ``ended`` those whose status is not GOING. Returns the three lists'
-    lengths."""
-    n = start_s.shape[0] // traj.shape[0]
+    Per copy: status SUMO_COLLISION where ``C[c, C_SUMO_HIT]`` (nothing else is done); otherwise the
+    states, recorded in ``traj[c, steps]`` and ``times``, then GEOMETRIC_COLLISION (the pair in
+    ``C_PAIR_A/B``), DONE, or, after the drivers ran (while ``C_DRIVE``, which turns off once every agent
+    is past its line), TIMEOUT at the last step or GOING. Lists, in ``lists``: the agent rows whose
+    constraint (``A_STOP`` / ``A_CAP``, NaN: None) the caller must pass to SUMO (changed, or refused by
+    SUMO last time), the copies whose drivers need a new block of normals for their next step, and the
+    copies that ended. Returns the three lists' lengths."""
+    n = A.shape[0] // traj.shape[0]
     two_pi = 2.0 * math.pi
-    v = np.empty(start_s.shape[0])  # this step's speeds and lane codes, by agent row
-    lanes = np.empty(start_s.shape[0], np.int64)
-    new_stop = np.empty(n)
-    new_cap = np.empty(n)
+    stop = np.empty(n)
+    cap = np.empty(n)
     n_changed = n_need = n_ended = 0
     for q in range(live.shape[0]):
         c = live[q]
         base = c * n
-        if sumo_hit[c]:
-            status[c] = SUMO_COLLISION
-            ended[n_ended] = c
+        if C[c, C_SUMO_HIT]:
+            C[c, C_STATUS] = SUMO_COLLISION
+            lists[L_ENDED, n_ended] = c
             n_ended += 1
             continue
-        status[c] = GOING
-        k = steps[c]
+        C[c, C_STATUS] = GOING
+        k = C[c, C_STEPS]
         done = True
         free = True
         for a in range(n):
             r = base + a
             src = q * n + a
             heading = ((90.0 - asd[src, 0]) * (math.pi / 180.0) + math.pi) % two_pi - math.pi
-            x = pos[src, 0] - half[r] * math.cos(heading)
-            y = pos[src, 1] - half[r] * math.sin(heading)
-            s_m = start_s[r] + asd[src, 2]
-            traj[c, k, a, 0] = x
-            traj[c, k, a, 1] = y
+            s_m = A[r, A_START] + asd[src, 2]
+            traj[c, k, a, 0] = pos[src, 0] - A[r, A_HALF] * math.cos(heading)
+            traj[c, k, a, 1] = pos[src, 1] - A[r, A_HALF] * math.sin(heading)
             traj[c, k, a, 2] = heading
             traj[c, k, a, 3] = asd[src, 1]
-            s_out[r] = s_m
-            if s_m < end_s[r]:
+            A[r, A_S] = s_m
+            A[r, A_V] = asd[src, 1]
+            B[r, B_LANE] = lane[src]
+            if s_m < A[r, A_END]:
                 done = False
-            if s_m <= free_s[r]:
+            if s_m <= A[r, A_FREE]:
                 free = False
         times[c, k] = t
-        steps[c] = k + 1
+        C[c, C_STEPS] = k + 1
         # colliding_pairs: the first pair, in the order of itertools.combinations
         hit = False
         for a in range(n):
@@ -385,43 +383,40 @@ def batch_step(live, pos, asd, lane, t, step_s, n_steps, sumo_hit, start_s, half
                 if abs(xa - xb) > reach_m or abs(ya - yb) > reach_m:
                     continue
                 if _boxes_overlap(xa, ya, traj[c, k, a, 2], xb, yb, traj[c, k, b, 2]):
-                    pair[c, 0], pair[c, 1] = a, b
+                    C[c, C_PAIR_A], C[c, C_PAIR_B] = a, b
                     hit = True
                     break
             if hit:
                 break
         if hit:
-            status[c] = GEOMETRIC_COLLISION
+            C[c, C_STATUS] = GEOMETRIC_COLLISION
         elif done:
-            status[c] = DONE
-        if status[c] != GOING:
-            ended[n_ended] = c
+            C[c, C_STATUS] = DONE
+        if C[c, C_STATUS] != GOING:
+            lists[L_ENDED, n_ended] = c
             n_ended += 1
             continue
-        if drive[c]:
-            for a in range(n):
-                v[base + a] = traj[c, k, a, 3]
-                lanes[base + a] = lane[q * n + a]
-                new_stop[a] = np.nan
-                new_cap[a] = np.nan
-            _drivers_step(c, n, t, step_s, s_out, v, lanes, mov, P, delay, F, B, seen_s, seen_v, seen_lane, ring,
-                          normals, normal_row, tables, new_stop, new_cap)
+        if C[c, C_DRIVE]:
+            stop[:] = np.nan
+            cap[:] = np.nan
+            _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_origin, stop, cap)
             for a in range(n):  # what SumoSession.constrain would not find unchanged
                 r = base + a
-                same_stop = new_stop[a] == stop_out[r] or (np.isnan(new_stop[a]) and np.isnan(stop_out[r]))
-                same_cap = new_cap[a] == cap_out[r] or (np.isnan(new_cap[a]) and np.isnan(cap_out[r]))
-                if refused[r] or not (same_stop and same_cap):
-                    changed[n_changed] = r
+                old_stop, old_cap = A[r, A_STOP], A[r, A_CAP]
+                same_stop = stop[a] == old_stop or (np.isnan(stop[a]) and np.isnan(old_stop))
+                same_cap = cap[a] == old_cap or (np.isnan(cap[a]) and np.isnan(old_cap))
+                if B[r, B_REFUSED] or not (same_stop and same_cap):
+                    lists[L_CHANGED, n_changed] = r
                     n_changed += 1
-                stop_out[r] = new_stop[a]
-                cap_out[r] = new_cap[a]
+                A[r, A_STOP] = stop[a]
+                A[r, A_CAP] = cap[a]
             if free:
-                drive[c] = False
-            if drive[c] and normal_row[c] == normals.shape[1]:
-                need_normals[n_need] = c
+                C[c, C_DRIVE] = 0
+            if C[c, C_DRIVE] and C[c, C_NORMAL_ROW] == normals.shape[1]:
+                lists[L_NORMALS, n_need] = c
                 n_need += 1
         if k + 1 == n_steps:
-            status[c] = TIMEOUT
-            ended[n_ended] = c
+            C[c, C_STATUS] = TIMEOUT
+            lists[L_ENDED, n_ended] = c
             n_ended += 1
     return n_changed, n_need, n_ended

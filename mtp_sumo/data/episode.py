@@ -301,27 +301,26 @@ class EpisodeRunner:
         (:func:`mtp_sumo.data.batch.batch_step`): the same episodes, outcomes and exceptions as the
         Python path (:meth:`episode` per copy). Python reads SUMO's values, applies the constraints that
         changed, and ends episodes."""
-        from mtp_sumo.data import batch as kernel
+        from mtp_sumo.data import batch as K
         from mtp_sumo.sim.drivers import _NORMALS_BLOCK as NORMALS_BLOCK
         from mtp_sumo.sim.drivers import FREE, Constraint, make_drivers
 
         owner, config, step_s = self.session, self.config, self.config.step_s
         specs = list(specs)  # each one's spec with the speeds driven, as :meth:`episode` records it
         if self._tables is None:
-            self._tables = kernel.movement_tables(self.intersection)
-        index, tables, lane_table = self._tables
+            self._tables = K.movement_tables(self.intersection)
+        index, (moves, conflict, by_origin), lane_table = self._tables
         k, n = len(specs), specs[0].n_agents
-        rows = k * n
         n_steps = int(round(config.time_limit_s / step_s))
         outcomes: list[EpisodeResult | BaseException | None] = [None] * k
-        start_s, half, end_s, free_s = (np.zeros(rows) for _ in range(4))
-        mov, delay = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
-        params = np.zeros((rows, kernel.N_PARAMS))
-        fstate = np.zeros((rows, kernel.N_FSTATE))
-        flags = np.zeros((rows, kernel.N_FLAGS), np.bool_)
+        A = np.zeros((k * n, K.N_A))  # the kernel's state: per agent row, per copy (mtp_sumo.data.batch)
+        A[:, K.A_STOP:K.A_CAP + 1] = np.nan
+        B = np.zeros((k * n, K.N_B), np.int64)
+        C = np.zeros((k, K.N_C), np.int64)
+        C[:, K.C_DRIVE] = 1
+        C[:, K.C_HEAD] = -1
+        lists = np.zeros((3, k * n), np.int64)
         normals = np.zeros((k, NORMALS_BLOCK, n))
-        normal_row = np.zeros(k, np.int64)  # the next row of each copy's block of normals
-        drive = np.ones(k, np.bool_)
         ids: list[list[str]] = [[] for _ in range(k)]
         sumo_ids: list[list[str]] = [[] for _ in range(k)]
         drivers: list = [None] * k
@@ -345,31 +344,21 @@ class EpisodeRunner:
             ids[i] = [v.vehicle_id for v in vehicles]
             for a, v in enumerate(vehicles):
                 r = i * n + a
-                sumo_id, start_s[r], half[r], _ = copy.fixed_state(v.vehicle_id)
+                sumo_id, A[r, K.A_START], A[r, K.A_HALF], _ = copy.fixed_state(v.vehicle_id)
                 sumo_ids[i].append(sumo_id)
-                mov[r] = index[v.movement]
-                end_s[r] = self._end_s[v.movement]
-                free_s[r] = self.intersection.movements[v.movement].stop_line_s
-                params[r] = kernel.driver_params(v.params, layer.perception_step(v.vehicle_id))
-                delay[r] = layer.delay_steps[v.vehicle_id]
-                fstate[r] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
+                A[r, K.A_END] = self._end_s[v.movement]
+                A[r, K.A_FREE] = self.intersection.movements[v.movement].stop_line_s
+                A[r, K.P_FIRST:K.P_LAST] = K.driver_params(v.params, layer.perception_step(v.vehicle_id))
+                A[r, K.F_ERROR:K.F_NEXT_DECISION + 1] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
+                B[r, K.B_MOV] = index[v.movement]
+                B[r, K.B_DELAY] = layer.delay_steps[v.vehicle_id]
             drivers[i] = layer
             columns[i] = [layer.ids.index(vid) for vid in ids[i]]  # its normals' columns, in agent order
             # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
             normals[i] = layer.normals_block()[:, columns[i]]
             live.append(i)
-        history = int(delay.max()) + 1 if rows else 1
-        seen_s, seen_v = np.zeros((k, history, n)), np.zeros((k, history, n))
-        seen_lane = np.zeros((k, history, n), np.int64)
-        ring = np.zeros((k, 2), np.int64)
-        ring[:, 0] = -1
+        seen = np.zeros((k, int(B[:, K.B_DELAY].max(initial=0)) + 1, n, 3))  # the delay line: s, speed, lane
         traj, times = np.zeros((k, n_steps, n, 4)), np.zeros((k, n_steps))
-        steps = np.zeros(k, np.int64)
-        s_now = np.zeros(rows)
-        stop, cap = np.full(rows, np.nan), np.full(rows, np.nan)  # the constraints asked for (NaN: None)
-        refused, changed = np.zeros(rows, np.bool_), np.zeros(rows, np.int64)
-        status, pair = np.zeros(k, np.int64), np.zeros((k, 2), np.int64)
-        sumo_hit, need_normals, ended = np.zeros(k, np.bool_), np.zeros(k, np.int64), np.zeros(k, np.int64)
         sumo_reason: dict[int, str] = {}
         lane_code = self._lane_codes
         position, moved, lane_of = itemgetter(_POS), itemgetter(_ANGLE, _SPEED, _DIST), itemgetter(_LANE)
@@ -406,48 +395,45 @@ class EpisodeRunner:
                         if lanes[q * n + a] is None:
                             sumo_lane = got[q * n + a][_LANE]
                             lanes[q * n + a] = lane_code[sumo_lane] = lane_table.get(
-                                owner.copies[i].original_lane(sumo_lane), kernel.LANE_OTHER)
+                                owner.copies[i].original_lane(sumo_lane), K.LANE_OTHER)
             if owner.colliding:
                 for i in live:
                     hits = owner.copies[i].collisions()
                     if hits:
                         c = hits[0]
-                        sumo_hit[i] = True
+                        C[i, K.C_SUMO_HIT] = 1
                         sumo_reason[i] = f"sumo {c.kind} collision {c.collider}-{c.victim} at t={t:.1f} s"
             m = len(got)
-            n_changed, n_need, n_ended = kernel.batch_step(
+            n_changed, n_need, n_ended = K.batch_step(
                 live_arr, np.fromiter(flat(map(position, got)), float, 2 * m).reshape(m, 2),
                 np.fromiter(flat(map(moved, got)), float, 3 * m).reshape(m, 3), np.fromiter(lanes, np.int64, m),
-                t, step_s, n_steps, sumo_hit, start_s, half, end_s, free_s, mov, params, delay, fstate, flags, seen_s,
-                seen_v, seen_lane, ring, normals, normal_row, drive, tables, _REACH_M, traj, times, steps, s_now,
-                status, pair, stop, cap, refused, changed, need_normals, ended)
-            for r in changed[:n_changed].tolist():  # the constraints SUMO's models must be told
+                t, step_s, n_steps, _REACH_M, A, B, C, lists, seen, normals, traj, times, moves, conflict, by_origin)
+            for r in lists[K.L_CHANGED, :n_changed].tolist():  # the constraints SUMO's models must be told
                 i, a = divmod(r, n)
-                vid, stop_s, cap_mps = ids[i][a], stop[r], cap[r]
+                vid, stop_s, cap_mps = ids[i][a], A[r, K.A_STOP], A[r, K.A_CAP]
                 stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
                 cap_mps = None if cap_mps != cap_mps else float(cap_mps)
                 want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
                 copy = owner.copies[i]
                 copy.constrain(vid, want)
-                refused[r] = copy.applied(vid) is not want  # SUMO refused the stop: asked again next step
-            for i in need_normals[:n_need].tolist():
+                B[r, K.B_REFUSED] = copy.applied(vid) is not want  # SUMO refused the stop: asked again next step
+            for i in lists[K.L_NORMALS, :n_need].tolist():
                 normals[i] = drivers[i].normals_block()[:, columns[i]]
-                normal_row[i] = 0
+                C[i, K.C_NORMAL_ROW] = 0
             if not n_ended:
                 continue
-            over = ended[:n_ended].tolist()
+            over = lists[K.L_ENDED, :n_ended].tolist()
             for i in over:
-                spec, code = specs[i], status[i]
-                if code == kernel.SUMO_COLLISION:
+                spec, code, steps = specs[i], C[i, K.C_STATUS], C[i, K.C_STEPS]
+                if code == K.SUMO_COLLISION:
                     outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, sumo_reason.pop(i))
-                    sumo_hit[i] = False
-                elif code == kernel.GEOMETRIC_COLLISION:
-                    a, b = sorted((ids[i][pair[i, 0]], ids[i][pair[i, 1]]))
+                elif code == K.GEOMETRIC_COLLISION:
+                    a, b = sorted((ids[i][C[i, K.C_PAIR_A]], ids[i][C[i, K.C_PAIR_B]]))
                     outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
-                elif code == kernel.DONE:
-                    outcomes[i] = self._recorded(spec, traj[i, :steps[i]].transpose(1, 0, 2), times[i, :steps[i]])
+                elif code == K.DONE:
+                    outcomes[i] = self._recorded(spec, traj[i, :steps].transpose(1, 0, 2), times[i, :steps])
                 else:
-                    late = [vid for a, vid in enumerate(ids[i]) if s_now[i * n + a] < end_s[i * n + a]]
+                    late = [vid for a, vid in enumerate(ids[i]) if A[i * n + a, K.A_S] < A[i * n + a, K.A_END]]
                     outcomes[i] = EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not "
                                                 f"{config.end_distance_m:g} m past the centre after "
                                                 f"{config.time_limit_s:g} s")
@@ -472,7 +458,7 @@ class EpisodeRunner:
 
     def _label(self, spec: EpisodeSpec, traj: np.ndarray, times: np.ndarray) -> EpisodeResult:
         lam = pairwise_winding_numbers(traj[:, :, :2])
-        mode = episode_mode(traj[:, :, :2], spec.origins, spec.destinations)
+        mode = episode_mode(traj[:, :, :2], spec.origins, spec.destinations, lam=lam)
         pairs = unordered_pairs(spec.n_agents)
         return EpisodeResult(spec, STATUS_OK, traj=np.ascontiguousarray(traj), time_s=times.copy(),
                              windings=tuple(float(lam[i, j]) for i, j in pairs), winding_signs=mode.windings,
