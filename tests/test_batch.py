@@ -131,3 +131,31 @@ def test_a_failing_episode_in_a_compiled_batch_fails_alone(monkeypatch):
             assert f.status == "failed" and "injected failure (attempt 2)" in f.reason
         else:
             assert c.status == f.status and np.array_equal(c.traj, f.traj)
+
+
+def test_an_agent_missing_from_sumo_fails_its_episode_alone(monkeypatch):
+    """An agent absent from SUMO's results (as if SUMO had not inserted it) fails its own episode with the
+    Python path's message; the episodes beside it run on unchanged."""
+    config = parse_dataset(CROSS)
+    intersection = dataset_intersection(config)
+    specs = [episode_spec(config, int(i)) for i in select_ids(config, 4)]
+    runner = EpisodeRunner(config, CopiesSession(intersection, config.step_s, n_copies=4, snapshot_seed=config.seed))
+    try:
+        clean = run_episodes(runner, specs)
+        shared = CopiesSession.shared_results
+        calls = [0]
+
+        def without_copy_2_a1(self):
+            results = shared(self)
+            calls[0] += 1
+            if calls[0] >= 30:  # from the 30th step on
+                results = {sid: r for sid, r in results.items() if sid != "k2.a1"}
+            return results
+
+        monkeypatch.setattr(CopiesSession, "shared_results", without_copy_2_a1)
+        outcomes = runner.run_batch(specs)
+    finally:
+        runner.close()
+    assert isinstance(outcomes[2], RuntimeError) and "agents a1 not in the network at t=3.0 s" in str(outcomes[2])
+    for i in (0, 1, 3):
+        assert outcomes[i].status == clean[i].status and np.array_equal(outcomes[i].traj, clean[i].traj)

@@ -540,8 +540,8 @@ def test_coordinated_regime_episode_runs_and_nobody_collides(runner):
 
 
 def test_episodes_side_by_side_give_identical_content(clean_run, tmp_path):
-    """The default runs 8 episodes side by side per SUMO instance; 1 (the network itself) and 3 copies
-    with 2 workers give the same bytes."""
+    """The default runs 12 episodes side by side per SUMO instance; 1 (the network itself) and 3 copies
+    with 2 workers (chunks of 42 episodes instead of 48 and 40) give the same bytes."""
     out, _ = clean_run
     for copies, workers in ((1, 1), (3, 2)):
         other = tmp_path / f"copies{copies}"

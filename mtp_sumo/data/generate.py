@@ -210,18 +210,22 @@ def _check_manifest(out_dir: Path, config: DatasetConfig, limit: int | None) -> 
 
 def generate(config: DatasetConfig, out_dir: Path | str, workers: int | None = None, executor: str = "local",
              ray_address: str | None = None, limit: int | None = None, progress: bool = True,
-             chunk_size: int = DEFAULT_CHUNK, inject_failures: dict[int, int] | None = None,
+             chunk_size: int | None = None, inject_failures: dict[int, int] | None = None,
              copies: int = DEFAULT_COPIES) -> GenerateSummary:
     """Generate (or resume) the dataset of ``config`` into ``out_dir``; returns what was done.
 
     ``copies``: episodes each worker runs side by side in its SUMO instance (on that many copies of the
-    network); the shards are byte-identical for any value."""
+    network); the shards are byte-identical for any value. ``chunk_size``: episodes per worker task
+    (default: the multiple of ``copies`` nearest above :data:`DEFAULT_CHUNK`, so that no batch runs short
+    but a shard's last)."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     if limit is not None and limit < 1:
         raise ValueError(f"--limit must be at least 1, got {limit}")
     if copies < 1:
         raise ValueError(f"--copies must be at least 1, got {copies}")
+    if chunk_size is None:
+        chunk_size = copies * -(-DEFAULT_CHUNK // copies)
     if inject_failures is None:
         inject_failures = parse_injections(os.environ.get(INJECT_ENV))
     ids = select_ids(config, limit)
