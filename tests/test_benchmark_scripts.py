@@ -52,3 +52,12 @@ def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(ca
     assert figures["ratio_ceiling"] > 0 and figures["grid_episodes"] == 1_296_000
     assert figures["grid_h_2w_floor"] > 0 and figures["grid_h_2w"] > 0
     assert libsumo.simulationStep is step and libsumo.vehicle.getAllSubscriptionResults is results
+
+
+def test_copies_scan_script_times_each_number_of_copies(capsys):
+    from benchmarks import copies_scan
+
+    assert copies_scan.main(["--episodes", "6", "--copies", "1,3", "--rounds", "1"]) == 0
+    figures = _last_json(capsys)
+    assert figures["episodes"] == 6 and set(figures["episodes_per_s"]) == {"1", "3"}
+    assert all(len(v) == 1 and v[0] > 0 for v in figures["episodes_per_s"].values()) and figures["best"] in (1, 3)
