@@ -58,6 +58,7 @@ from mtp_sumo.network import Intersection
 from mtp_sumo.network.geometry import split_lane_id
 from mtp_sumo.collisions import _REACH_M
 from mtp_sumo.rollout import TrafficLoop, insert_vehicles
+from mtp_sumo.sim.drivers import FREE, NORMALS_BLOCK, Constraint, make_drivers
 from mtp_sumo.sim.session import (_ANGLE, _DIST, _LANE, _POS, _SPEED, CopiesSession,  # noqa: F401 (re-exported)
                                   SnapshotSession, SumoError, SumoSession)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
@@ -69,6 +70,9 @@ NEUTRAL_REACTION_TIME_S = 1.0
 NEUTRAL_IGNORE_PROB = 0.0
 #: the episode seed's stream for the decentralized drivers' draws
 DRIVER_STREAM = 3
+#: what the compiled batches read of SUMO's subscription results per agent
+_POSITION, _MOVED, _LANE_OF = itemgetter(_POS), itemgetter(_ANGLE, _SPEED, _DIST), itemgetter(_LANE)
+_flat = chain.from_iterable
 #: the stop that keeps a finished agent in the network sits this far before its exit lane's end (m)
 PARKING_MARGIN_M = 1.0
 
@@ -299,155 +303,22 @@ class EpisodeRunner:
                             ) -> list[EpisodeResult | BaseException]:
         """:meth:`run_batch` for decentralized drivers with the step of every copy in one compiled kernel
         (:func:`mtp_sumo.data.batch.batch_step`): the same episodes, outcomes and exceptions as the
-        Python path (:meth:`episode` per copy). Python reads SUMO's values, applies the constraints that
-        changed, and ends episodes."""
-        from mtp_sumo.data import batch as K
-        from mtp_sumo.sim.drivers import _NORMALS_BLOCK as NORMALS_BLOCK
-        from mtp_sumo.sim.drivers import FREE, Constraint, make_drivers
-
-        owner, config, step_s = self.session, self.config, self.config.step_s
-        specs = list(specs)  # each one's spec with the speeds driven, as :meth:`episode` records it
-        if self._tables is None:
-            self._tables = K.movement_tables(self.intersection)
-        index, (moves, conflict, by_origin), lane_table = self._tables
-        k, n = len(specs), specs[0].n_agents
-        n_steps = int(round(config.time_limit_s / step_s))
-        outcomes: list[EpisodeResult | BaseException | None] = [None] * k
-        A = np.zeros((k * n, K.N_A))  # the kernel's state: per agent row, per copy (mtp_sumo.data.batch)
-        A[:, K.A_STOP:K.A_CAP + 1] = np.nan
-        B = np.zeros((k * n, K.N_B), np.int64)
-        C = np.zeros((k, K.N_C), np.int64)
-        C[:, K.C_DRIVE] = 1
-        C[:, K.C_HEAD] = -1
-        lists = np.zeros((3, k * n), np.int64)
-        normals = np.zeros((k, NORMALS_BLOCK, n))
-        ids: list[list[str]] = [[] for _ in range(k)]
-        sumo_ids: list[list[str]] = [[] for _ in range(k)]
-        drivers: list = [None] * k
-        columns: list = [None] * k
-        live: list[int] = []
-        owner.reset(0)
-        for i, spec in enumerate(specs):
-            copy = owner.copies[i]
+        Python path (:meth:`episode` per copy)."""
+        batch = _KernelBatch(self, specs)
+        batch.start(inject)  # every episode's cars in its copy, its drivers' state in the kernel's arrays
+        while batch.live:
             try:
-                if inject is not None and inject[i]:
-                    raise InjectedFailure("injected failure (attempt 1)")
-                spec, vehicles = self._vehicles(spec)
-                specs[i] = spec
-                insert_vehicles(copy, vehicles, spec.seed, {v.vehicle_id: self._park[v.movement] for v in vehicles})
-                layer = make_drivers(self.regime, self.intersection, {v.vehicle_id: v.params for v in vehicles},
-                                     step_s, spec.seed)
-            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
-                outcomes[i] = exc
-                copy.release()
-                continue
-            ids[i] = [v.vehicle_id for v in vehicles]
-            for a, v in enumerate(vehicles):
-                r = i * n + a
-                sumo_id, A[r, K.A_START], A[r, K.A_HALF], _ = copy.fixed_state(v.vehicle_id)
-                sumo_ids[i].append(sumo_id)
-                A[r, K.A_END] = self._end_s[v.movement]
-                A[r, K.A_FREE] = self.intersection.movements[v.movement].stop_line_s
-                A[r, K.P_FIRST:K.P_LAST] = K.driver_params(v.params, layer.perception_step(v.vehicle_id))
-                A[r, K.F_ERROR:K.F_NEXT_DECISION + 1] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
-                B[r, K.B_MOV] = index[v.movement]
-                B[r, K.B_DELAY] = layer.delay_steps[v.vehicle_id]
-            drivers[i] = layer
-            columns[i] = [layer.ids.index(vid) for vid in ids[i]]  # its normals' columns, in agent order
-            # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
-            normals[i] = layer.normals_block()[:, columns[i]]
-            live.append(i)
-        seen = np.zeros((k, int(B[:, K.B_DELAY].max(initial=0)) + 1, n, 3))  # the delay line: s, speed, lane
-        traj, times = np.zeros((k, n_steps, n, 4)), np.zeros((k, n_steps))
-        sumo_reason: dict[int, str] = {}
-        lane_code = self._lane_codes
-        position, moved, lane_of = itemgetter(_POS), itemgetter(_ANGLE, _SPEED, _DIST), itemgetter(_LANE)
-        flat = chain.from_iterable
-        live_sids = [sid for i in live for sid in sumo_ids[i]]
-        live_arr = np.array(live, np.int64)
-        while live:
-            try:
-                owner.step()
+                self.session.step()
             except Exception as exc:  # noqa: BLE001 - SUMO itself failed: every episode still running fails
-                for i in live:
-                    outcomes[i] = exc
+                for i in batch.live:
+                    batch.outcomes[i] = exc
                 break
-            t = owner.time_s
-            results = owner.shared_results()
-            got = list(map(results.get, live_sids))
-            if None in got:  # an agent is not in the network: its episode fails (as in :meth:`episode`)
-                failing = []
-                for q, i in enumerate(live):
-                    missing = [vid for vid, r in zip(ids[i], got[q * n:(q + 1) * n]) if r is None]
-                    if missing:
-                        outcomes[i] = RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
-                        failing.append(i)
-                self._end_batch_episodes(failing, live, owner)
-                live_sids = [sid for i in live for sid in sumo_ids[i]]
-                live_arr = np.array(live, np.int64)
-                if not live:
-                    break
-                got = list(map(results.get, live_sids))
-            lanes = list(map(lane_code.get, map(lane_of, got)))
-            if None in lanes:
-                for q, i in enumerate(live):
-                    for a in range(n):
-                        if lanes[q * n + a] is None:
-                            sumo_lane = got[q * n + a][_LANE]
-                            lanes[q * n + a] = lane_code[sumo_lane] = lane_table.get(
-                                owner.copies[i].original_lane(sumo_lane), K.LANE_OTHER)
-            if owner.colliding:
-                for i in live:
-                    hits = owner.copies[i].collisions()
-                    if hits:
-                        c = hits[0]
-                        C[i, K.C_SUMO_HIT] = 1
-                        sumo_reason[i] = f"sumo {c.kind} collision {c.collider}-{c.victim} at t={t:.1f} s"
-            m = len(got)
-            n_changed, n_need, n_ended = K.batch_step(
-                live_arr, np.fromiter(flat(map(position, got)), float, 2 * m).reshape(m, 2),
-                np.fromiter(flat(map(moved, got)), float, 3 * m).reshape(m, 3), np.fromiter(lanes, np.int64, m),
-                t, step_s, n_steps, _REACH_M, A, B, C, lists, seen, normals, traj, times, moves, conflict, by_origin)
-            for r in lists[K.L_CHANGED, :n_changed].tolist():  # the constraints SUMO's models must be told
-                i, a = divmod(r, n)
-                vid, stop_s, cap_mps = ids[i][a], A[r, K.A_STOP], A[r, K.A_CAP]
-                stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
-                cap_mps = None if cap_mps != cap_mps else float(cap_mps)
-                want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
-                copy = owner.copies[i]
-                copy.constrain(vid, want)
-                B[r, K.B_REFUSED] = copy.applied(vid) is not want  # SUMO refused the stop: asked again next step
-            for i in lists[K.L_NORMALS, :n_need].tolist():
-                normals[i] = drivers[i].normals_block()[:, columns[i]]
-                C[i, K.C_NORMAL_ROW] = 0
-            if not n_ended:
-                continue
-            over = lists[K.L_ENDED, :n_ended].tolist()
-            for i in over:
-                spec, code, steps = specs[i], C[i, K.C_STATUS], C[i, K.C_STEPS]
-                if code == K.SUMO_COLLISION:
-                    outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, sumo_reason.pop(i))
-                elif code == K.GEOMETRIC_COLLISION:
-                    a, b = sorted((ids[i][C[i, K.C_PAIR_A]], ids[i][C[i, K.C_PAIR_B]]))
-                    outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
-                elif code == K.DONE:
-                    outcomes[i] = self._recorded(spec, traj[i, :steps].transpose(1, 0, 2), times[i, :steps])
-                else:
-                    late = [vid for a, vid in enumerate(ids[i]) if A[i * n + a, K.A_S] < A[i * n + a, K.A_END]]
-                    outcomes[i] = EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not "
-                                                f"{config.end_distance_m:g} m past the centre after "
-                                                f"{config.time_limit_s:g} s")
-            self._end_batch_episodes(over, live, owner)
-            live_sids = [sid for i in live for sid in sumo_ids[i]]
-            live_arr = np.array(live, np.int64)
-        return outcomes  # type: ignore[return-value]
-
-    @staticmethod
-    def _end_batch_episodes(ended: list[int], live: list[int], owner: CopiesSession) -> None:
-        """Episodes ``ended`` are over: out of ``live``, and their copies' vehicles out of SUMO."""
-        for i in ended:
-            live.remove(i)
-            owner.copies[i].release()
+            t = self.session.time_s
+            if batch.read(t):  # SUMO's values (an agent missing from them fails its episode)
+                batch.step(t)  # the kernel: states, recording, end and collision tests, drivers
+                batch.pass_on_constraints()
+                batch.finish(t)
+        return batch.outcomes
 
     def _recorded(self, spec: EpisodeSpec, traj: np.ndarray, times: np.ndarray) -> EpisodeResult:
         """A finished episode's result from its recording ``(n, T, 4)`` in the net's coordinates."""
@@ -463,6 +334,184 @@ class EpisodeRunner:
         return EpisodeResult(spec, STATUS_OK, traj=np.ascontiguousarray(traj), time_s=times.copy(),
                              windings=tuple(float(lam[i, j]) for i, j in pairs), winding_signs=mode.windings,
                              mode_key=mode_to_key(mode))
+
+
+class _KernelBatch:
+    """The Python side of one compiled batch (:meth:`EpisodeRunner._run_batch_compiled`): the kernel's
+    arrays (:mod:`mtp_sumo.data.batch`; copy i's agent a is row ``i * n + a``), what each copy's episode
+    needs that the kernel does not hold (ids, drivers' random streams, outcomes), and the exchange with
+    SUMO around each kernel step."""
+
+    def __init__(self, runner: EpisodeRunner, specs: list[EpisodeSpec]):
+        from mtp_sumo.data import batch as kernel
+
+        self.runner, self.owner, self.kernel = runner, runner.session, kernel
+        self.specs = list(specs)  # each one's spec with the speeds driven, as EpisodeRunner.episode records it
+        self.k, self.n = len(specs), specs[0].n_agents
+        self.step_s = runner.config.step_s
+        self.n_steps = int(round(runner.config.time_limit_s / self.step_s))
+        if runner._tables is None:
+            runner._tables = kernel.movement_tables(runner.intersection)
+        self.index, self.tables, self.lane_table = runner._tables
+        rows = self.k * self.n
+        self.A = np.zeros((rows, kernel.N_A))  # per agent row: floats
+        self.A[:, kernel.A_STOP:kernel.A_CAP + 1] = np.nan  # no constraint asked for yet
+        self.B = np.zeros((rows, kernel.N_B), np.int64)  # per agent row: integers
+        self.C = np.zeros((self.k, kernel.N_C), np.int64)  # per copy
+        self.C[:, kernel.C_DRIVE] = 1
+        self.C[:, kernel.C_HEAD] = -1
+        self.lists = np.zeros((3, rows), np.int64)
+        self.normals = np.zeros((self.k, NORMALS_BLOCK, self.n))
+        self.outcomes: list[EpisodeResult | BaseException | None] = [None] * self.k
+        self.ids: list[list[str]] = [[] for _ in range(self.k)]
+        self.sumo_ids: list[list[str]] = [[] for _ in range(self.k)]
+        self.drivers: list = [None] * self.k  # each copy's DecentralizedDrivers: its random stream
+        self.columns: list = [None] * self.k  # its normals' columns, in agent order
+        self.sumo_reason: dict[int, str] = {}
+        self.live: list[int] = []
+        self.got: list = []
+
+    def start(self, inject: list[bool] | None) -> None:
+        """Every episode's cars into its copy (from the t = 0 snapshot) and its drivers' parameters and
+        state into the kernel's arrays; an episode whose start raises has that as its outcome."""
+        kernel, runner, owner, n = self.kernel, self.runner, self.owner, self.n
+        A, B = self.A, self.B
+        owner.reset(0)
+        for i, spec in enumerate(self.specs):
+            copy = owner.copies[i]
+            try:
+                if inject is not None and inject[i]:
+                    raise InjectedFailure("injected failure (attempt 1)")
+                spec, vehicles = runner._vehicles(spec)
+                self.specs[i] = spec
+                insert_vehicles(copy, vehicles, spec.seed, {v.vehicle_id: runner._park[v.movement] for v in vehicles})
+                layer = make_drivers(runner.regime, runner.intersection, {v.vehicle_id: v.params for v in vehicles},
+                                     self.step_s, spec.seed)
+            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
+                self.outcomes[i] = exc
+                copy.release()
+                continue
+            self.ids[i] = [v.vehicle_id for v in vehicles]
+            for a, v in enumerate(vehicles):
+                r = i * n + a
+                sumo_id, A[r, kernel.A_START], A[r, kernel.A_HALF], _ = copy.fixed_state(v.vehicle_id)
+                self.sumo_ids[i].append(sumo_id)
+                A[r, kernel.A_END] = runner._end_s[v.movement]
+                A[r, kernel.A_FREE] = runner.intersection.movements[v.movement].stop_line_s
+                A[r, kernel.P_FIRST:kernel.P_LAST] = kernel.driver_params(v.params, layer.perception_step(v.vehicle_id))
+                A[r, kernel.F_ERROR:kernel.F_NEXT_DECISION + 1] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
+                B[r, kernel.B_MOV] = self.index[v.movement]
+                B[r, kernel.B_DELAY] = layer.delay_steps[v.vehicle_id]
+            self.drivers[i] = layer
+            self.columns[i] = [layer.ids.index(vid) for vid in self.ids[i]]
+            # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
+            self.normals[i] = layer.normals_block()[:, self.columns[i]]
+            self.live.append(i)
+        self.seen = np.zeros((self.k, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 3))  # the delay line
+        self.traj, self.times = np.zeros((self.k, self.n_steps, n, 4)), np.zeros((self.k, self.n_steps))
+        self._live_changed()
+
+    def _live_changed(self) -> None:
+        self.live_sids = [sid for i in self.live for sid in self.sumo_ids[i]]
+        self.live_arr = np.array(self.live, np.int64)
+
+    def _end(self, ended: list[int]) -> None:
+        """Episodes ``ended`` are over: out of the live ones, their copies' vehicles out of SUMO."""
+        for i in ended:
+            self.live.remove(i)
+            self.owner.copies[i].release()
+        self._live_changed()
+
+    def read(self, t: float) -> bool:
+        """This step's SUMO results of the live copies' agents, and their SUMO collisions; an episode with
+        an agent missing from them fails (as in EpisodeRunner.episode). False: no episode is left."""
+        results = self.owner.shared_results()
+        got = list(map(results.get, self.live_sids))
+        if None in got:
+            n, failing = self.n, []
+            for q, i in enumerate(self.live):
+                missing = [vid for vid, r in zip(self.ids[i], got[q * n:(q + 1) * n]) if r is None]
+                if missing:
+                    self.outcomes[i] = RuntimeError(f"agents {', '.join(missing)} not in the network at t={t:.1f} s")
+                    failing.append(i)
+            self._end(failing)
+            got = list(map(results.get, self.live_sids))
+        if self.owner.colliding:
+            for i in self.live:
+                hits = self.owner.copies[i].collisions()
+                if hits:
+                    c = hits[0]
+                    self.C[i, self.kernel.C_SUMO_HIT] = 1
+                    self.sumo_reason[i] = f"sumo {c.kind} collision {c.collider}-{c.victim} at t={t:.1f} s"
+        self.got = got
+        return bool(self.live)
+
+    def _lane_codes(self) -> list[int]:
+        """The kernel's lane code of each agent's lane (looked up once per SUMO lane id)."""
+        codes = self.runner._lane_codes
+        got = self.got
+        lanes = list(map(codes.get, map(_LANE_OF, got)))
+        if None in lanes:
+            n = self.n
+            for q, i in enumerate(self.live):
+                for a in range(n):
+                    if lanes[q * n + a] is None:
+                        lane = got[q * n + a][_LANE]
+                        lanes[q * n + a] = codes[lane] = self.lane_table.get(
+                            self.owner.copies[i].original_lane(lane), self.kernel.LANE_OTHER)
+        return lanes
+
+    def step(self, t: float) -> None:
+        """The kernel on this step's values, then new normals for the drivers that will need them."""
+        kernel, got = self.kernel, self.got
+        m = len(got)
+        moves, conflict, by_origin = self.tables
+        self.counts = kernel.batch_step(
+            self.live_arr, np.fromiter(_flat(map(_POSITION, got)), float, 2 * m).reshape(m, 2),
+            np.fromiter(_flat(map(_MOVED, got)), float, 3 * m).reshape(m, 3),
+            np.fromiter(self._lane_codes(), np.int64, m), t, self.step_s, self.n_steps, _REACH_M,
+            self.A, self.B, self.C, self.lists, self.seen, self.normals, self.traj, self.times, moves, conflict,
+            by_origin)
+        for i in self.lists[kernel.L_NORMALS, :self.counts[1]].tolist():
+            self.normals[i] = self.drivers[i].normals_block()[:, self.columns[i]]
+            self.C[i, kernel.C_NORMAL_ROW] = 0
+
+    def pass_on_constraints(self) -> None:
+        """The constraints the kernel listed (changed, or refused by SUMO last time) to SUMO's models."""
+        kernel, A, B, n = self.kernel, self.A, self.B, self.n
+        for r in self.lists[kernel.L_CHANGED, :self.counts[0]].tolist():
+            i, a = divmod(r, n)
+            vid, stop_s, cap_mps = self.ids[i][a], A[r, kernel.A_STOP], A[r, kernel.A_CAP]
+            stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
+            cap_mps = None if cap_mps != cap_mps else float(cap_mps)
+            want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
+            copy = self.owner.copies[i]
+            copy.constrain(vid, want)
+            B[r, kernel.B_REFUSED] = copy.applied(vid) is not want  # SUMO refused the stop: asked again next step
+
+    def finish(self, t: float) -> None:
+        """The outcomes of the episodes that ended this step (as EpisodeRunner.episode words them)."""
+        n_ended = self.counts[2]
+        if not n_ended:
+            return
+        kernel, C, A, n, config = self.kernel, self.C, self.A, self.n, self.runner.config
+        over = self.lists[kernel.L_ENDED, :n_ended].tolist()
+        for i in over:
+            spec, code, steps, ids = self.specs[i], C[i, kernel.C_STATUS], C[i, kernel.C_STEPS], self.ids[i]
+            if code == kernel.SUMO_COLLISION:
+                self.outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, self.sumo_reason.pop(i))
+            elif code == kernel.GEOMETRIC_COLLISION:
+                a, b = sorted((ids[C[i, kernel.C_PAIR_A]], ids[C[i, kernel.C_PAIR_B]]))
+                self.outcomes[i] = EpisodeResult(spec, STATUS_COLLISION, f"geometric collision {a}-{b} at t={t:.1f} s")
+            elif code == kernel.DONE:
+                self.outcomes[i] = self.runner._recorded(spec, self.traj[i, :steps].transpose(1, 0, 2),
+                                                         self.times[i, :steps])
+            else:
+                late = [vid for a, vid in enumerate(ids) if A[i * n + a, kernel.A_S] < A[i * n + a, kernel.A_END]]
+                self.outcomes[i] = EpisodeResult(spec, STATUS_TIMEOUT, f"timeout: {', '.join(late)} not "
+                                                 f"{config.end_distance_m:g} m past the centre after "
+                                                 f"{config.time_limit_s:g} s")
+        self._end(over)
 
 
 def _reason(exc: BaseException) -> str:

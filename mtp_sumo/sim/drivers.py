@@ -69,7 +69,7 @@ OBSERVED_ACCEL_MPS2 = 2.5
 OBSERVED_SPEED_MPS = 11.0
 _FAR_S = 1e9
 #: steps of perception-error normals drawn at once (an episode of 30 s at 0.1 s steps takes five blocks)
-_NORMALS_BLOCK = 64
+NORMALS_BLOCK = 64
 #: a decentralized driver extrapolates a moving car at its current speed (misjudging one that speeds up,
 #: a common cause of crashes at uncontrolled junctions), but expects a car slower than this to move off
 LAUNCH_SPEED_MPS = 3.0
@@ -327,7 +327,7 @@ class DecentralizedDrivers(_YieldingLayer):
             error[vid] = decay * error[vid] + kick * z
 
     def _next_normals(self) -> list[float]:
-        """This step's len(ids) standard normals. They are drawn _NORMALS_BLOCK steps at a time: numpy
+        """This step's len(ids) standard normals. They are drawn NORMALS_BLOCK steps at a time: numpy
         draws an array element by element in order, so the stream is the same as one draw per driver
         per step (the generator is this layer's own)."""
         if not self._normals:
@@ -339,9 +339,9 @@ class DecentralizedDrivers(_YieldingLayer):
         return self._ou[vehicle_id]
 
     def normals_block(self) -> np.ndarray:
-        """The next _NORMALS_BLOCK steps' normals ``(steps, len(ids))``, columns in the order of ``ids``
+        """The next NORMALS_BLOCK steps' normals ``(steps, len(ids))``, columns in the order of ``ids``
         (also what :mod:`mtp_sumo.data.batch` draws its normals with)."""
-        return self.rng.standard_normal((_NORMALS_BLOCK, len(self.ids)))
+        return self.rng.standard_normal((NORMALS_BLOCK, len(self.ids)))
 
     def observed(self, vehicle_id: str) -> dict[str, VehicleState]:
         """What the driver sees: the others as they were its reaction time ago (cars that had not
