@@ -21,8 +21,9 @@ Those stay the definitions: an episode run here is byte for byte the episode run
 instance, which runs the Python path; tests/test_batch.py compares the two batch paths). The
 coordinated drivers have no kernel: their batches run the Python path.
 
-Layout: copy ``c``'s agent ``a`` is row ``c * n + a`` of the per-agent arrays; agents in the order of
-their ids (a0, a1, ...), which is also the drivers' and the states' order.
+Layout: copy ``c``'s agent ``a`` is row ``c * n + a`` of the per-agent arrays, agents in the order of
+the episode's vehicles (a0, a1, ...: the states' order; each copy's block of normals is reordered to it
+from the drivers' sorted ids).
 """
 
 from __future__ import annotations
@@ -58,8 +59,19 @@ LANE_EXIT, LANE_OTHER = -2, -1
 #: per-copy outcome of a step
 GOING, DONE, GEOMETRIC_COLLISION, SUMO_COLLISION, TIMEOUT = range(5)
 
-_L = CAR_LENGTH_M
-_HL, _HW = 0.5 * CAR_LENGTH_M, 0.5 * CAR_WIDTH_M
+# numba freezes the constants a kernel reads into its cached machine code, and its cache only watches
+# this file: so the drivers' and the footprint's constants are written out here, and checked against
+# theirs on import (a change there must be made here too, which recompiles the kernels).
+_STOP_MARGIN_M, _WAITING_SPEED_MPS, _STANDSTILL_MPS, _FULL_STOP_S = 0.5, 0.5, 0.5, 0.5
+_ATTENTION_MARGIN_M, _OBSERVED_ACCEL_MPS2, _OBSERVED_SPEED_MPS, _LAUNCH_SPEED_MPS = 10.0, 2.5, 11.0, 3.0
+_L, _W = 5.0, 1.8
+if ((_STOP_MARGIN_M, _WAITING_SPEED_MPS, _STANDSTILL_MPS, _FULL_STOP_S, _ATTENTION_MARGIN_M, _OBSERVED_ACCEL_MPS2,
+     _OBSERVED_SPEED_MPS, _LAUNCH_SPEED_MPS, _L, _W)
+        != (D.STOP_MARGIN_M, D.WAITING_SPEED_MPS, D.STANDSTILL_MPS, D.FULL_STOP_S, D.ATTENTION_MARGIN_M,
+            D.OBSERVED_ACCEL_MPS2, D.OBSERVED_SPEED_MPS, D.LAUNCH_SPEED_MPS, CAR_LENGTH_M, CAR_WIDTH_M)):
+    raise ImportError("mtp_sumo.data.batch: its copies of the drivers' constants (mtp_sumo.sim.drivers, "
+                      "mtp_sumo.state) are out of date; update them")
+_HL, _HW = 0.5 * _L, 0.5 * _W
 
 
 def movement_tables(intersection: Intersection) -> tuple[dict, tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -71,7 +83,7 @@ def movement_tables(intersection: Intersection) -> tuple[dict, tuple[np.ndarray,
     keys = list(intersection.movements)
     index = {k: i for i, k in enumerate(keys)}
     m = len(keys)
-    moves = np.array([(intersection.movements[k].stop_line_s - D.STOP_MARGIN_M, float(k[0])) for k in keys])
+    moves = np.array([(intersection.movements[k].stop_line_s - _STOP_MARGIN_M, float(k[0])) for k in keys])
     conflict = np.full((m, m, 4), np.nan)
     for i, a in enumerate(keys):
         for j, b in enumerate(keys):
@@ -136,7 +148,7 @@ def _braking_distance(speed_mps, decel_mps2, step_s):
 def _committed(r, line, A, B, step_s):
     """_YieldingLayer.committed of agent row r."""
     d = line - A[r, A_S]
-    if d < -D.STOP_MARGIN_M:
+    if d < -_STOP_MARGIN_M:
         return True
     if B[r, B_YIELDING]:
         return False
@@ -152,9 +164,9 @@ def _observed_window(s_o, v_o, in_s, out_s, assume_accelerating, error):
         return False, 0.0, 0.0
     scale = max(0.2, 1.0 + error)
     if assume_accelerating:
-        v_max = max(v_o, D.OBSERVED_SPEED_MPS)
-        return (True, scale * _time_to_travel(in_s - s_o, v_o, v_max, D.OBSERVED_ACCEL_MPS2),
-                scale * _time_to_travel(out_s - rear, v_o, v_max, D.OBSERVED_ACCEL_MPS2))
+        v_max = max(v_o, _OBSERVED_SPEED_MPS)
+        return (True, scale * _time_to_travel(in_s - s_o, v_o, v_max, _OBSERVED_ACCEL_MPS2),
+                scale * _time_to_travel(out_s - rear, v_o, v_max, _OBSERVED_ACCEL_MPS2))
     vv = max(v_o, 0.5)
     return True, scale * max(0.0, in_s - s_o) / vv, scale * (out_s - rear) / vv
 
@@ -200,7 +212,7 @@ def _must_yield(r, o, s_o, v_o, lane_o, gap_s, A, B, moves, conflict, by_origin)
         target, accel = A[r, P_TARGET], A[r, P_ACCEL]
         mine_in = _time_to_travel(a_in - s, v, target, accel)
         mine_out = _time_to_travel(a_out - rear, v, target, accel)
-        ok, soonest_in, _ = _observed_window(s_o, v_o, b_in, b_out, v_o < D.LAUNCH_SPEED_MPS, error)
+        ok, soonest_in, _ = _observed_window(s_o, v_o, b_in, b_out, v_o < _LAUNCH_SPEED_MPS, error)
         if not ok:
             continue
         _, _, latest_out = _observed_window(s_o, v_o, b_in, b_out, False, error)
@@ -238,7 +250,7 @@ def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_o
     for a in range(n):
         r = base + a
         d = moves[B[r, B_MOV], 0] - A[r, A_S]
-        if A[r, A_V] < D.WAITING_SPEED_MPS and -D.STOP_MARGIN_M <= d < A[r, P_NEAR_LINE]:
+        if A[r, A_V] < _WAITING_SPEED_MPS and -_STOP_MARGIN_M <= d < A[r, P_NEAR_LINE]:
             if np.isnan(A[r, F_WAITING]):
                 A[r, F_WAITING] = t
         else:
@@ -246,10 +258,10 @@ def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_o
     # decide
     for a in range(n):
         r = base + a
-        if A[r, A_V] < D.STANDSTILL_MPS:
+        if A[r, A_V] < _STANDSTILL_MPS:
             if np.isnan(A[r, F_STOOD]):
                 A[r, F_STOOD] = t
-            if B[r, B_ENGAGED] and t - A[r, F_STOOD] >= D.FULL_STOP_S - 1e-9:
+            if B[r, B_ENGAGED] and t - A[r, F_STOOD] >= _FULL_STOP_S - 1e-9:
                 B[r, B_FULL_STOPPED] = 1
         else:
             A[r, F_STOOD] = np.nan
@@ -284,7 +296,7 @@ def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_o
             continue
         d = line - A[r, A_S]
         if not B[r, B_ENGAGED]:
-            attention = _braking_distance(A[r, A_V], 0.5 * A[r, P_DECEL], step_s) + D.ATTENTION_MARGIN_M
+            attention = _braking_distance(A[r, A_V], 0.5 * A[r, P_DECEL], step_s) + _ATTENTION_MARGIN_M
             if d > attention:
                 continue  # it has decided to yield but drives on until it is near the line
             B[r, B_ENGAGED] = 1
