@@ -32,7 +32,10 @@ Side by side: :meth:`EpisodeRunner.episode` is the episode as a generator that p
 step, so that :meth:`EpisodeRunner.run_batch` can run K of them in the K network copies of one
 :class:`~mtp_sumo.sim.session.CopiesSession`, one SUMO step for all (:func:`run_episodes` batches a list
 and retries a failed episode alone). Each copy starts from the same t = 0 snapshot and the copies do not
-interact, so every episode comes out as it would alone (tests/test_copies.py).
+interact, so every episode comes out as it would alone (tests/test_copies.py). With the decentralized
+drivers a batch does not resume K generators: :class:`_KernelBatch` runs every copy's step in one
+compiled kernel (:mod:`mtp_sumo.data.batch`), the same computations, tested bit for bit against the
+generator (tests/test_batch.py).
 
 The step, the collision checks and the drivers are :class:`mtp_sumo.rollout.TrafficLoop`'s, the same
 as the navigation trials' (:class:`mtp_sumo.rollout.ClosedLoop` builds on it); the SUMO calls are all
