@@ -16,6 +16,8 @@ Variants, each timed ``--episodes`` times, with the order rotated every round:
   then ``libsumo.simulationStep()`` for the same number of steps and nothing else;
 * ``harness_autopilot``: ``run_trial(..., "autopilot", record=True)`` (the whole closed loop);
 * ``harness_autopilot_norecord``: the same with ``record=False``;
+* ``harness_autopilot_python``: ``harness_autopilot`` on the Python path of each step (``compiled=False``:
+  no compiled kernel, the reference the compiled step is measured against);
 * ``harness_mpc``: ``run_trial(..., "mpc", record=True)``; its planner time (``planning_runtimes_s``)
   is reported separately so that harness overhead and planning cost can be told apart.
 
@@ -45,10 +47,11 @@ from mtp_sumo.sim.session import SumoSession
 from mtp_sumo.trial import sample_trial
 
 ROOT = Path(__file__).resolve().parents[1]
-HARNESS_VARIANTS = {  # name -> (controller, record)
-    "harness_autopilot": ("autopilot", True),
-    "harness_autopilot_norecord": ("autopilot", False),
-    "harness_mpc": ("mpc", True),
+HARNESS_VARIANTS = {  # name -> (controller, record, compiled)
+    "harness_autopilot": ("autopilot", True, True),
+    "harness_autopilot_norecord": ("autopilot", False, True),
+    "harness_autopilot_python": ("autopilot", True, False),
+    "harness_mpc": ("mpc", True, True),
 }
 VARIANTS = ["bare", "bare_replay", *HARNESS_VARIANTS]
 EPISODE_S = 30.0
@@ -199,7 +202,7 @@ def pick_trial(session, scenario, intersection, first: int, n_steps: int, tries:
         spec = sample_trial(scenario, intersection, k)
         counts: dict[str, int] = {}
         ok = True
-        for name, (controller, record) in HARNESS_VARIANTS.items():
+        for name, (controller, record, compiled) in HARNESS_VARIANTS.items():
             seen = {"steps": 0, "vehicle_steps": 0, "max_vehicles": 0}
 
             def on_step(_session, states, _controller, seen=seen):
@@ -207,7 +210,8 @@ def pick_trial(session, scenario, intersection, first: int, n_steps: int, tries:
                 seen["vehicle_steps"] += len(states)
                 seen["max_vehicles"] = max(seen["max_vehicles"], len(states))
 
-            r = run_trial(session, scenario, intersection, spec, controller, record=record, on_step=on_step)
+            r = run_trial(session, scenario, intersection, spec, controller, record=record, on_step=on_step,
+                          compiled=compiled)
             if r.error or r.collided or r.arrived or seen["steps"] != n_steps or seen["max_vehicles"] < 4:
                 ok = False
                 break
@@ -269,9 +273,9 @@ def main(argv: list[str] | None = None) -> int:
                                 bare_setup[c].append(setup[c])
                                 bare_step[c].append(stepping[c])
                     continue
-                controller, record = HARNESS_VARIANTS[name]
+                controller, record, compiled = HARNESS_VARIANTS[name]
                 t0 = _now()
-                result = run_trial(session, scenario, intersection, spec, controller, record=record)
+                result = run_trial(session, scenario, intersection, spec, controller, record=record, compiled=compiled)
                 dt = _ms(t0, _now())
                 check_full(result, name, n_steps)
                 if timed:
@@ -348,12 +352,14 @@ def main(argv: list[str] | None = None) -> int:
         figures[f"ratio_autopilot_vs_replay{tag}"] = round(med["harness_autopilot"] / med["bare_replay"], 4)
         figures[f"loop_ratio_autopilot_vs_replay{tag}"] = round(loop["harness_autopilot"] / loop["bare_replay"], 4)
         for v, key in [("harness_autopilot", "autopilot"), ("harness_autopilot_norecord", "autopilot_norecord"),
-                       ("harness_mpc", "mpc")]:
+                       ("harness_autopilot_python", "autopilot_python"), ("harness_mpc", "mpc")]:
             figures[f"harness_{key}_ms_per_episode{tag}"] = round(med[v], 4)
             figures[f"harness_{key}_us_per_step{tag}"] = round(us_step(med[v]), 3)
             figures[f"harness_{key}_loop_us_per_step{tag}"] = round(us_step(loop[v]), 3)
             figures[f"ratio_{key}{tag}"] = round(med[v] / med["bare"], 4)
             figures[f"loop_ratio_{key}{tag}"] = round(loop[v] / loop["bare"], 4)
+    figures["speedup_compiled_vs_python"] = round(wall["med"]["harness_autopilot_python"]
+                                                  / wall["med"]["harness_autopilot"], 4)
     figures["mpc_planning_ms_per_episode"] = round(plan_ms, 4)
     figures["ratio_mpc_without_planning"] = round((wall["med"]["harness_mpc"] - plan_ms) / wall["med"]["bare"], 4)
     figures["vehicle_steps"] = vehicle_steps

@@ -14,17 +14,19 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections import deque
 from dataclasses import dataclass, field
+from operator import itemgetter
 
 import numpy as np
 
-from mtp_sumo.collisions import colliding_pairs
+from mtp_sumo.collisions import _REACH_M, colliding_pairs
 from mtp_sumo.config import Scenario
 from mtp_sumo.network import Intersection
 from mtp_sumo.plan import Controller, EgoCommand, Observation, controller_names, make_controller
-from mtp_sumo.sim.drivers import make_drivers
-from mtp_sumo.sim.session import SumoError, SumoSession
+from mtp_sumo.sim.drivers import FREE, Constraint, DecentralizedDrivers, make_drivers
+from mtp_sumo.sim.session import _ANGLE, _DIST, _LANE, _POS, _SPEED, SumoError, SumoSession
 from mtp_sumo.state import VehicleState
 from mtp_sumo.trial import EGO_ID, TrialSpec
 
@@ -212,9 +214,13 @@ class ClosedLoop(TrafficLoop):
 
     def __init__(self, session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
                  controller: Controller | None, controller_name: str | None = None, record: bool = True,
-                 stage_times: StageTimes | None = None, takes_over: bool | None = None):
+                 stage_times: StageTimes | None = None, takes_over: bool | None = None, compiled: bool = True):
         super().__init__(session, intersection, scenario.simulation.step_s)
         self.scenario, self.spec = scenario, spec
+        #: run each step's states, history, collision tests and decentralized drivers in one compiled kernel
+        #: (:class:`_CompiledTrial`; False: the Python path below, which is the definition)
+        self.compiled = compiled
+        self._compiled: _CompiledTrial | None = None
         self.controller = controller
         self.takes_over = controller is not None if takes_over is None else takes_over
         self.record = record
@@ -233,23 +239,34 @@ class ClosedLoop(TrafficLoop):
         self.phase = "approach"  # -> "controlled" -> "handed_back"
         self.done = False
         self.ended = False  #: the ego collided or arrived (``done`` is also set at the time limit)
-        self.states: dict[str, VehicleState] = {}
+        self._states: dict[str, VehicleState] = {}
         self.history: dict[str, deque] = {}
         self.collision_log = _CollisionLog()
+
+    @property
+    def states(self) -> dict[str, VehicleState]:
+        """Every vehicle in the network at the last step, keyed by id in insertion order."""
+        if self._compiled is not None:
+            return self._compiled.states()
+        return self._states
 
     def reset(self) -> None:
         """Reload SUMO with the trial's seed and insert its vehicles (no step yet)."""
         self.session.use_profiles(self.scenario.all_profiles())
         self.start(self.spec.vehicles, self.scenario.drivers.regime.value, self.spec.seed)
+        if self.compiled and isinstance(self.drivers, DecentralizedDrivers):
+            self._compiled = _CompiledTrial(self)
         self.lap("setup")
 
     def advance(self) -> Observation | None:
         """One step of the loop up to the ego's command (see the class doc)."""
-        session, result, lap = self.session, self.result, self.lap
         if self.done:
             raise RuntimeError("the trial is over: call finish()")
+        if self._compiled is not None:
+            return self._compiled.advance()
+        result, lap = self.result, self.lap
         t, states = self.step()
-        self.states = states
+        self._states = states
         self.steps += 1
         if self.takes_over:  # only controllers read the history
             history, step_s = self.history, self.step_s
@@ -279,32 +296,20 @@ class ClosedLoop(TrafficLoop):
         result.min_distance_m = min(result.min_distance_m, _min_distance_to_ego(states))
         lap("min_distance")
         if collisions.ego_hit:
-            ego_hits = [e for e in collisions.events if e.involves_ego]
-            result.collided = True
-            result.collided_sumo = any(e.source == "sumo" for e in ego_hits)
-            result.collided_geometric = any(e.source == "geometric" for e in ego_hits)
-            self.done = self.ended = True
+            self._end_collided()
             return None
 
         ego = states.get(EGO_ID)
         if ego is not None and ego.s_m >= self.arrival_s:
-            result.arrived = True
-            result.time_to_destination_s = t - self.spec.ego.depart_time_s
-            self.done = self.ended = True
+            self._end_arrived(t)
             return None
 
         # the ego: take over inside the radius, hand back once across
         if self.takes_over and ego is not None:
             if self.phase == "approach" and ego.s_m >= self.takeover_s:
-                session.take_over(EGO_ID, result.controller)
-                if self.controller is not None:
-                    self.controller.reset()
-                result.takeover_time_s = t
-                self.phase = "controlled"
+                self._take_over(t)
             elif self.phase == "controlled" and ego.s_m >= self.handback_s:
-                session.hand_back(EGO_ID)
-                result.handback_time_s = t
-                self.phase = "handed_back"
+                self._hand_back(t)
         lap("ego_checks")
 
         # background drivers (and the ego while it is not controlled)
@@ -314,13 +319,42 @@ class ClosedLoop(TrafficLoop):
             self.done = True
         if self.phase != "controlled":
             return None
-        obs = Observation(
-            time_s=t, step_s=self.step_s, ego=ego, others=tuple(s for v, s in states.items() if v != EGO_ID),
-            history={vid: np.asarray(h) for vid, h in self.history.items()},
-            origin_arms=self.origin_arms, ego_movement=self.ego_path, ego_params=self.spec.ego.params,
-            intersection=self.intersection)
+        obs = self._observation(t, states, {vid: np.asarray(h) for vid, h in self.history.items()})
         lap("observation")
         return obs
+
+    # the steps of advance that both paths share
+    def _end_collided(self) -> None:
+        result = self.result
+        ego_hits = [e for e in self.collision_log.events if e.involves_ego]
+        result.collided = True
+        result.collided_sumo = any(e.source == "sumo" for e in ego_hits)
+        result.collided_geometric = any(e.source == "geometric" for e in ego_hits)
+        self.done = self.ended = True
+
+    def _end_arrived(self, t: float) -> None:
+        self.result.arrived = True
+        self.result.time_to_destination_s = t - self.spec.ego.depart_time_s
+        self.done = self.ended = True
+
+    def _take_over(self, t: float) -> None:
+        self.session.take_over(EGO_ID, self.result.controller)
+        if self.controller is not None:
+            self.controller.reset()
+        self.result.takeover_time_s = t
+        self.phase = "controlled"
+
+    def _hand_back(self, t: float) -> None:
+        self.session.hand_back(EGO_ID)
+        self.result.handback_time_s = t
+        self.phase = "handed_back"
+
+    def _observation(self, t: float, states: dict[str, VehicleState], history: dict[str, np.ndarray]
+                     ) -> Observation:
+        return Observation(
+            time_s=t, step_s=self.step_s, ego=states[EGO_ID], others=tuple(s for v, s in states.items() if v != EGO_ID),
+            history=history, origin_arms=self.origin_arms, ego_movement=self.ego_path,
+            ego_params=self.spec.ego.params, intersection=self.intersection)
 
     def apply(self, command: EgoCommand) -> None:
         """The controlled ego's command for the next step: a speed along its route, or a pose."""
@@ -333,6 +367,8 @@ class ClosedLoop(TrafficLoop):
         """The trial's result: the time limit counts for a collision or no arrival (the paper's penalty)."""
         result = self.result
         self.done = True
+        if self._compiled is not None and self.record:
+            result.trajectory = self._compiled.trajectory()
         if not result.arrived or result.collided:
             result.time_to_destination_s = self.scenario.simulation.time_limit_s
         result.collisions = self.collision_log.events
@@ -345,19 +381,214 @@ class ClosedLoop(TrafficLoop):
         return result
 
 
+#: what the compiled step reads of SUMO's subscription results per vehicle, and an absent vehicle's values
+_VALUES = itemgetter(_POS, _ANGLE, _SPEED, _DIST, _LANE)
+_ABSENT_LANE = "\0absent"  #: no SUMO lane id: the lane of a vehicle not in the network
+_ABSENT = {_POS: (0.0, 0.0), _ANGLE: 0.0, _SPEED: 0.0, _DIST: 0.0, _LANE: _ABSENT_LANE}
+#: per intersection, the compiled step's movement tables and lane codes (built once)
+_TABLES: "weakref.WeakKeyDictionary[Intersection, tuple]" = weakref.WeakKeyDictionary()
+
+
+class _CompiledTrial:
+    """:meth:`ClosedLoop.advance` with each step's states, history, collision tests and decentralized drivers
+    in one compiled kernel (:func:`mtp_sumo.data.batch.trial_step`: the batch kernel's drivers for one
+    copy, the cars that have not departed or have left and the controlled ego left out). Python reads
+    SUMO's values into an array, logs the collisions, takes over and hands back the ego, passes on the
+    constraints that changed, and builds the states and the observation when they are asked for. The
+    same trial as the Python path, bit for bit (tests/test_trial_kernel.py)."""
+
+    def __init__(self, loop: ClosedLoop):
+        from mtp_sumo.data import batch as kernel
+
+        self.loop, self.kernel, self.session = loop, kernel, loop.session
+        vehicles = loop.spec.vehicles
+        self.ids = [v.vehicle_id for v in vehicles]
+        n = self.n = len(vehicles)
+        tables = _TABLES.get(loop.intersection)
+        if tables is None:
+            index, arrays, lane_table = kernel.movement_tables(loop.intersection)
+            tables = _TABLES[loop.intersection] = (index, arrays, lane_table, {_ABSENT_LANE: kernel.LANE_ABSENT})
+        index, self.tables, self.lane_table, self.lane_codes = tables
+        drivers = loop.drivers
+        self.A = A = np.zeros((n, kernel.N_A))
+        A[:, kernel.A_STOP:kernel.A_CAP + 1] = np.nan  # no constraint asked for yet
+        self.B = B = np.zeros((n, kernel.N_B), np.int64)
+        self.C = np.zeros((1, kernel.N_C), np.int64)
+        self.C[0, kernel.C_HEAD] = -1
+        self.C[0, kernel.C_EGO] = self.ids.index(EGO_ID)
+        self.C[0, kernel.C_TAKES_OVER] = loop.takes_over
+        self.movements = []
+        for a, v in enumerate(vehicles):
+            _, A[a, kernel.A_START], A[a, kernel.A_HALF], movement = self.session.fixed_state(v.vehicle_id)
+            self.movements.append(movement)
+            A[a, kernel.P_FIRST:kernel.P_LAST] = kernel.driver_params(v.params, drivers.perception_step(v.vehicle_id))
+            A[a, kernel.F_ERROR:kernel.F_NEXT_DECISION + 1] = (drivers.error[v.vehicle_id], np.nan, np.nan, -1.0)
+            B[a, kernel.B_MOV] = index[v.movement]
+            B[a, kernel.B_DELAY] = drivers.delay_steps[v.vehicle_id]
+        self.sumo_ids = [self.session.fixed_state(vid)[0] for vid in self.ids]
+        self.columns = [drivers.ids.index(vid) for vid in self.ids]  # the normals' columns, in vehicle order
+        # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
+        self.normals = drivers.normals_block()[None][:, :, self.columns]
+        self.seen = np.zeros((1, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
+        self.P = np.array([loop.step_s, _REACH_M, loop.takeover_s, loop.handback_s, loop.arrival_s])
+        self.traj = np.zeros((loop.n_steps, n, 4))
+        self.hist = np.zeros((n, HISTORY_STEPS, 4))
+        self.out = np.zeros((3, max(n * (n - 1) // 2, n)), np.int64)
+        self.times: list[float] = []
+        self.present_log: list = []  # per step: the presence flags (None: every car)
+        self.by = tuple(self.session.controlled_by(vid) for vid in self.ids)  # who drives each car now
+        self.by_log: list[tuple[str, ...]] = []  # per step: ``by`` as the step's states held it
+        self.history_order: list[int] = []  # the cars in the order they first appeared (the history's keys)
+        self.got: list = []
+        self._states: dict[str, VehicleState] | None = {}
+        #: trial_step's arguments after this step's values, time and SUMO ego hit (the same arrays every step)
+        self.arrays = (self.P, self.A, self.B, self.C, self.seen, self.normals, self.traj, self.hist, self.out,
+                       *self.tables)
+
+    def advance(self) -> Observation | None:
+        loop, session, collisions, ids = self.loop, self.session, self.loop.collision_log, self.ids
+        lap = loop.lap
+        session.step()
+        lap("sumo_step")
+        t = session.time_s
+        got = list(map(session.subscription_results().get, self.sumo_ids))
+        flags = None  # every car present
+        if None in got:
+            flags = tuple(r is not None for r in got)
+            got = [_ABSENT if r is None else r for r in got]
+        self.got, self._states = got, None
+        if loop.pending:
+            self._check_departures(t, flags)
+        if loop.takes_over and len(self.history_order) < self.n:
+            self.history_order += [a for a in range(self.n) if (flags is None or flags[a]) and a not in
+                                   self.history_order]
+        self.times.append(t)
+        self.present_log.append(flags)
+        self.by_log.append(self.by)
+        lap("states")
+        for c in loop.sumo_collisions():
+            collisions.add(t, c.collider, c.victim, "sumo")
+        lap("collisions_sumo")
+        outcome, n_pairs, n_changed, dx, dy, phase_changed, need_normals = self.kernel.trial_step(
+            self._values(got), t, collisions.ego_hit, *self.arrays)
+        loop.steps += 1
+        lap("drivers")
+        if n_pairs:
+            for a, b in self.out[:2, :n_pairs].T.tolist():
+                collisions.add(t, ids[a], ids[b], "geometric")
+        if dx == dx:  # not NaN: a car near the ego
+            loop.result.min_distance_m = min(loop.result.min_distance_m, math.hypot(dx, dy))
+        if outcome == self.kernel.EGO_HIT:
+            loop._end_collided()
+            return None
+        if outcome == self.kernel.ARRIVED:
+            loop._end_arrived(t)
+            return None
+        if phase_changed:
+            if loop.phase == "approach":
+                loop._take_over(t)
+            else:
+                loop._hand_back(t)
+            self.by = tuple(session.controlled_by(vid) for vid in ids)
+        lap("ego_checks")
+        if n_changed:
+            self._pass_on_constraints(n_changed)
+        if need_normals:
+            self.normals[0] = loop.drivers.normals_block()[:, self.columns]
+            self.C[0, self.kernel.C_NORMAL_ROW] = 0
+        lap("drivers")
+        if loop.steps >= loop.n_steps:
+            loop.done = True
+        if loop.phase != "controlled":
+            return None
+        obs = loop._observation(t, self.states(), self._history())
+        lap("observation")
+        return obs
+
+    def _values(self, got: list) -> np.ndarray:
+        """The kernel's ``vals``: per car SUMO's values and its lane code (looked up once per SUMO lane id)."""
+        codes, n = self.lane_codes, self.n
+        values: list[float] = []
+        try:
+            for position, angle, speed, dist, lane in map(_VALUES, got):  # a plain loop: the fastest way here
+                values += position
+                values += (angle, speed, dist, codes[lane])
+            return np.array(values).reshape(n, 6)
+        except KeyError:  # a lane not seen before
+            for r in got:
+                lane = r[_LANE]
+                if lane not in codes:
+                    codes[lane] = self.lane_table.get(self.session.original_lane(lane), self.kernel.LANE_OTHER)
+            return self._values(got)
+
+    def _check_departures(self, t: float, flags: tuple[int, ...] | None) -> None:
+        """TrafficLoop._check_departures on this step's presence flags."""
+        pending, index = self.loop.pending, self.ids.index
+        for vid, depart_s in list(pending.items()):
+            if flags is None or flags[index(vid)]:
+                del pending[vid]
+            elif t > depart_s + self.loop.step_s + 1e-6:
+                raise SumoError(f"SUMO did not insert vehicle {vid} at its departure time {depart_s:g} s")
+
+    def _pass_on_constraints(self, n_changed: int) -> None:
+        """The constraints the kernel listed (changed, or refused by SUMO last time) to SUMO's models."""
+        kernel, A, B, session = self.kernel, self.A, self.B, self.session
+        for a in self.out[2, :n_changed].tolist():
+            vid, stop_s, cap_mps = self.ids[a], A[a, kernel.A_STOP], A[a, kernel.A_CAP]
+            stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
+            cap_mps = None if cap_mps != cap_mps else float(cap_mps)
+            want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
+            session.constrain(vid, want)
+            B[a, kernel.B_REFUSED] = session.applied(vid) is not want  # SUMO refused the stop: asked again
+
+    def states(self) -> dict[str, VehicleState]:
+        """This step's states, as SumoSession.states built them (on demand, once per step)."""
+        if self._states is None:
+            k = self.C[0, self.kernel.C_STEPS] - 1
+            flags, by, got, A, kernel = self.present_log[-1], self.by_log[-1], self.got, self.A, self.kernel
+            rows = self.traj[k].tolist()
+            new = tuple.__new__
+            self._states = {vid: new(VehicleState, (vid, *rows[a], float(A[a, kernel.A_S]), got[a][_LANE],
+                                                    self.movements[a], by[a]))
+                            for a, vid in enumerate(self.ids) if flags is None or flags[a]}
+        return self._states
+
+    def _history(self) -> dict[str, np.ndarray]:
+        """ClosedLoop.history as arrays (oldest first), in the order the cars first appeared."""
+        k = self.C[0, self.kernel.C_STEPS] - 1
+        h = HISTORY_STEPS
+        out = {}
+        for a in self.history_order:
+            m = min(int(self.B[a, self.kernel.B_HISTORY]), h)
+            out[self.ids[a]] = self.hist[a, np.arange(k - m + 1, k + 1) % h]
+        return out
+
+    def trajectory(self) -> list[tuple]:
+        """The recorded rows, as the Python path appends them (see TrialResult.trajectory)."""
+        rows: list[tuple] = []
+        ids = self.ids
+        for t, flags, by, step in zip(self.times, self.present_log, self.by_log, self.traj[:len(self.times)].tolist()):
+            if flags is None:
+                rows += [(t, vid, x, y, heading, v, b) for vid, (x, y, heading, v), b in zip(ids, step, by)]
+            else:
+                rows += [(t, vid, x, y, heading, v, b) for vid, (x, y, heading, v), b, f in zip(ids, step, by, flags)
+                         if f]
+        return rows
+
+
 def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
               controller_name: str, record: bool = True, on_step=None,
-              stage_times: StageTimes | None = None) -> TrialResult:
+              stage_times: StageTimes | None = None, compiled: bool = True) -> TrialResult:
     """Run one trial in ``session`` and return its result (trajectory rows if ``record``): a short loop
     over :class:`ClosedLoop`, the controller computing the ego's command while it is in control.
 
     ``on_step(session, states, controller)`` is called after each control step (sumo-gui overlays).
-    ``stage_times``, if given, accumulates the loop's time per stage (profiling).
+    ``stage_times``, if given, accumulates the loop's time per stage (profiling). ``compiled=False``: the
+    Python path of every step (:class:`ClosedLoop`'s ``compiled``).
     """
     controller: Controller | None = make_controller(controller_name, scenario, seed=spec.seed)
     loop = ClosedLoop(session, scenario, intersection, spec, controller, controller_names(controller_name),
-                      record=record,
-                      stage_times=stage_times)
+                      record=record, stage_times=stage_times, compiled=compiled)
     loop.reset()
     while not loop.done:
         obs = loop.advance()

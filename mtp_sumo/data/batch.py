@@ -50,14 +50,27 @@ from mtp_sumo.state import CAR_LENGTH_M, CAR_WIDTH_M
 P_FIRST, P_LAST = P_TARGET, P_OU_KICK + 1
 (B_MOV, B_DELAY, B_REFUSED, B_LANE,  # movement index, reaction delay (steps), SUMO refused the stop, lane code
  B_YIELDING, B_LAST, B_CREEPING, B_ENGAGED, B_FULL_STOPPED,  # the driver's flags (0 / 1)
- N_B) = range(10)
-(C_NORMAL_ROW, C_DRIVE, C_STEPS, C_STATUS, C_PAIR_A, C_PAIR_B, C_HEAD, C_COUNT, C_SUMO_HIT, N_C) = range(10)
+ B_PRESENT, B_EXCLUDED,  # in the network this step; not driven by the drivers this step (a controlled ego)
+ B_HISTORY,  # a trial's: steps of history held (trial_step)
+ N_B) = range(13)
+(C_NORMAL_ROW, C_DRIVE, C_STEPS, C_STATUS, C_PAIR_A, C_PAIR_B, C_HEAD, C_COUNT, C_SUMO_HIT,
+ C_PHASE, C_EGO, C_TAKES_OVER,  # a trial's (trial_step): the ego's phase, its row, whether it is taken over
+ N_C) = range(13)
 #: rows of the kernel's output lists: constraints to pass on (agent rows), copies needing normals, ended copies
 L_CHANGED, L_NORMALS, L_ENDED = range(3)
 #: lane codes: >= 0 an internal lane of that movement; these for an exit lane and any other lane
 LANE_EXIT, LANE_OTHER = -2, -1
-#: per-copy outcome of a step
-GOING, DONE, GEOMETRIC_COLLISION, SUMO_COLLISION, TIMEOUT = range(5)
+#: per-copy outcome of a step (a trial's: GOING, EGO_HIT or ARRIVED)
+GOING, DONE, GEOMETRIC_COLLISION, SUMO_COLLISION, TIMEOUT, EGO_HIT, ARRIVED = range(7)
+#: a trial's ego phases (ClosedLoop.phase)
+APPROACH, CONTROLLED, HANDED_BACK = range(3)
+#: a trial's constants (trial_step's ``P``): the step (s), the collision test's reach (m), the ego's arc
+#: lengths (m) of take-over, hand-back and arrival (NaN: never)
+T_STEP, T_REACH, T_TAKEOVER, T_HANDBACK, T_ARRIVAL = range(5)
+#: columns of trial_step's ``vals`` (one row per car): SUMO's front bumper x, y (m), angle (deg), speed
+#: (m/s), distance driven (m), and the lane code (LANE_ABSENT: not in the network this step)
+V_X, V_Y, V_ANGLE, V_SPEED, V_DIST, V_LANE = range(6)
+LANE_ABSENT = -3
 
 # numba freezes the constants a kernel reads into its cached machine code, and its cache only watches
 # this file: so the drivers' and the footprint's constants are written out here, and checked against
@@ -226,9 +239,9 @@ def _must_yield(r, o, s_o, v_o, lane_o, gap_s, A, B, moves, conflict, by_origin)
 
 @njit(cache=True)
 def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_origin, stop, cap):
-    """DecentralizedDrivers.commands for copy ``c`` (every agent present, none excluded; this step's
-    arc lengths, speeds and lane codes in ``A`` / ``B``): agent a's constraint into ``stop[a]`` /
-    ``cap[a]`` (NaN: None)."""
+    """DecentralizedDrivers.commands for copy ``c`` (this step's arc lengths, speeds, lane codes and
+    presence in ``A`` / ``B``; ``B_EXCLUDED``: the ``exclude`` set): agent a's constraint into ``stop[a]`` /
+    ``cap[a]`` (NaN: None; left as it is for an agent absent or excluded)."""
     base = c * n
     # the delay line: this step's states appended
     h = seen.shape[1]
@@ -240,24 +253,29 @@ def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_o
         seen[c, head, a, 0] = A[r, A_S]
         seen[c, head, a, 1] = A[r, A_V]
         seen[c, head, a, 2] = B[r, B_LANE]
+        seen[c, head, a, 3] = B[r, B_PRESENT]
     # the perception errors drift (this step's normals, in agent order)
     k = C[c, C_NORMAL_ROW]
     for a in range(n):
         r = base + a
         A[r, F_ERROR] = A[r, P_OU_DECAY] * A[r, F_ERROR] + A[r, P_OU_KICK] * normals[c, k, a]
     C[c, C_NORMAL_ROW] = k + 1
-    # _update_waiting
+    # _update_waiting (of the cars present)
     for a in range(n):
         r = base + a
+        if not B[r, B_PRESENT]:
+            continue
         d = moves[B[r, B_MOV], 0] - A[r, A_S]
         if A[r, A_V] < _WAITING_SPEED_MPS and -_STOP_MARGIN_M <= d < A[r, P_NEAR_LINE]:
             if np.isnan(A[r, F_WAITING]):
                 A[r, F_WAITING] = t
         else:
             A[r, F_WAITING] = np.nan
-    # decide
+    # decide (the cars present and not excluded)
     for a in range(n):
         r = base + a
+        if not B[r, B_PRESENT] or B[r, B_EXCLUDED]:
+            continue
         if A[r, A_V] < _STANDSTILL_MPS:
             if np.isnan(A[r, F_STOOD]):
                 A[r, F_STOOD] = t
@@ -275,17 +293,21 @@ def _drivers_step(c, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_o
             since = A[r, F_WAITING]
             waited = 0.0 if np.isnan(since) else t - since
             gap = max(A[r, P_GAP_MIN], A[r, P_GAP] - A[r, P_GAP_SHRINK] * waited)
-            for b in range(n):
-                if b != a and _must_yield(r, base + b, seen[c, slot, b, 0], seen[c, slot, b, 1],
-                                          int(seen[c, slot, b, 2]), gap, A, B, moves, conflict, by_origin):
+            for b in range(n):  # the others it saw then that are still here
+                if b == a or seen[c, slot, b, 3] == 0.0 or not B[base + b, B_PRESENT]:
+                    continue
+                if _must_yield(r, base + b, seen[c, slot, b, 0], seen[c, slot, b, 1], int(seen[c, slot, b, 2]), gap,
+                               A, B, moves, conflict, by_origin):
                     decision = True
                     break
             if not decision and A[r, P_FULL_STOP] != 0.0 and B[r, B_ENGAGED] and not B[r, B_FULL_STOPPED]:
                 decision = True
         B[r, B_LAST] = decision
-    # the constraints
+    # the constraints (the cars present and not excluded)
     for a in range(n):
         r = base + a
+        if not B[r, B_PRESENT] or B[r, B_EXCLUDED]:
+            continue
         line = moves[B[r, B_MOV], 0]
         y = B[r, B_LAST] != 0 and not _committed(r, line, A, B, step_s)
         B[r, B_YIELDING] = y
@@ -432,3 +454,122 @@ def batch_step(live, pos, asd, lane, t, step_s, n_steps, reach_m, A, B, C, lists
             lists[L_ENDED, n_ended] = c
             n_ended += 1
     return n_changed, n_need, n_ended
+
+
+# ------------------------------------------------------------------ a navigation trial's step (rollout.py)
+
+@njit(cache=True)
+def trial_step(vals, t, sumo_ego_hit, P, A, B, C, seen, normals, traj, hist, out, moves, conflict, by_origin):
+    """One SUMO step of a navigation trial (:meth:`mtp_sumo.rollout.ClosedLoop.advance`; one copy, ``C[0]``):
+    car a's SUMO values in row a of ``vals`` (columns ``V_*``; the ego is row ``C_EGO``).
+
+    In the order of ``advance``: the present cars' states into ``traj[steps]`` (x, y, heading, speed) and
+    ``A_S`` / ``A_V`` / ``B_LANE`` / ``B_PRESENT``; their history (while ``C_TAKES_OVER``: ``hist (n, H, 4)``, a
+    ring of the last H steps, row ``steps % H``; a car that has left drives on at constant velocity); the
+    overlapping pairs (``out[0:2, :pairs]``, in the order of itertools.combinations); the offset (dx, dy)
+    of the present car nearest the ego (NaN: none; the caller takes its math.hypot, as
+    ``_min_distance_to_ego``: numba's hypot rounds differently). Then the outcome: EGO_HIT
+    (``sumo_ego_hit`` or a pair with the ego), ARRIVED (the ego at ``P[T_ARRIVAL]``), or GOING: the ego's
+    phase (``C_PHASE``; ``phase_changed`` when it changed this step: the caller takes over or hands
+    back) and the drivers, the ego excluded while controlled. The constraints the caller must pass on
+    to SUMO (changed, or refused last time) are the car rows ``out[2, :changed]``; ``need_normals``: the
+    drivers need a new block of normals for their next step.
+
+    Returns (outcome, pairs, changed, dx, dy, phase_changed, need_normals)."""
+    n = A.shape[0]
+    k = C[0, C_STEPS]
+    ego = C[0, C_EGO]
+    step_s = P[T_STEP]
+    two_pi = 2.0 * math.pi
+    for a in range(n):
+        code = int(vals[a, V_LANE])
+        present = code != LANE_ABSENT
+        B[a, B_PRESENT] = present
+        if not present:
+            continue
+        heading = ((90.0 - vals[a, V_ANGLE]) * (math.pi / 180.0) + math.pi) % two_pi - math.pi
+        traj[k, a, 0] = vals[a, V_X] - A[a, A_HALF] * math.cos(heading)
+        traj[k, a, 1] = vals[a, V_Y] - A[a, A_HALF] * math.sin(heading)
+        traj[k, a, 2] = heading
+        traj[k, a, 3] = vals[a, V_SPEED]
+        A[a, A_S] = A[a, A_START] + vals[a, V_DIST]
+        A[a, A_V] = vals[a, V_SPEED]
+        B[a, B_LANE] = code
+    C[0, C_STEPS] = k + 1
+    if C[0, C_TAKES_OVER]:  # ClosedLoop's history: appended for every car seen so far
+        h = hist.shape[1]
+        slot, last = k % h, (k - 1) % h
+        for a in range(n):
+            if B[a, B_PRESENT]:
+                for j in range(4):
+                    hist[a, slot, j] = traj[k, a, j]
+                B[a, B_HISTORY] += 1
+            elif B[a, B_HISTORY] > 0:
+                x, y, heading, v = hist[a, last, 0], hist[a, last, 1], hist[a, last, 2], hist[a, last, 3]
+                hist[a, slot, 0] = x + v * step_s * math.cos(heading)
+                hist[a, slot, 1] = y + v * step_s * math.sin(heading)
+                hist[a, slot, 2] = heading
+                hist[a, slot, 3] = v
+                B[a, B_HISTORY] += 1
+    # colliding_pairs: every overlapping pair of present cars
+    reach_m = P[T_REACH]
+    n_pairs = 0
+    hit = sumo_ego_hit
+    for a in range(n):
+        if not B[a, B_PRESENT]:
+            continue
+        for b in range(a + 1, n):
+            if not B[b, B_PRESENT]:
+                continue
+            xa, ya, xb, yb = traj[k, a, 0], traj[k, a, 1], traj[k, b, 0], traj[k, b, 1]
+            if abs(xa - xb) > reach_m or abs(ya - yb) > reach_m:
+                continue
+            if _boxes_overlap(xa, ya, traj[k, a, 2], xb, yb, traj[k, b, 2]):
+                out[0, n_pairs], out[1, n_pairs] = a, b
+                n_pairs += 1
+                if a == ego or b == ego:
+                    hit = True
+    # the present car nearest the ego
+    dx_best, dy_best, best = np.nan, np.nan, np.inf
+    if B[ego, B_PRESENT]:
+        for a in range(n):
+            if a != ego and B[a, B_PRESENT]:
+                dx, dy = traj[k, a, 0] - traj[k, ego, 0], traj[k, a, 1] - traj[k, ego, 1]
+                d2 = dx * dx + dy * dy
+                if d2 < best:
+                    dx_best, dy_best, best = dx, dy, d2
+    if hit:
+        return EGO_HIT, n_pairs, 0, dx_best, dy_best, False, False
+    s_ego = A[ego, A_S]
+    if B[ego, B_PRESENT] and s_ego >= P[T_ARRIVAL]:
+        return ARRIVED, n_pairs, 0, dx_best, dy_best, False, False
+    changed_phase = False
+    if C[0, C_TAKES_OVER] and B[ego, B_PRESENT]:
+        phase = C[0, C_PHASE]
+        if phase == APPROACH and s_ego >= P[T_TAKEOVER]:
+            C[0, C_PHASE], changed_phase = CONTROLLED, True
+            A[ego, A_STOP] = np.nan  # take-over lifts the driver's constraint (the caller constrains it FREE)
+            A[ego, A_CAP] = np.nan
+            B[ego, B_REFUSED] = 0
+        elif phase == CONTROLLED and s_ego >= P[T_HANDBACK]:
+            C[0, C_PHASE], changed_phase = HANDED_BACK, True
+    B[ego, B_EXCLUDED] = C[0, C_PHASE] == CONTROLLED
+    stop = np.empty(n)
+    cap = np.empty(n)
+    for a in range(n):
+        stop[a] = np.nan
+        cap[a] = np.nan
+    _drivers_step(0, n, t, step_s, A, B, C, seen, normals, moves, conflict, by_origin, stop, cap)
+    n_changed = 0
+    for a in range(n):  # what SumoSession.constrain would not find unchanged, of the cars driven
+        if not B[a, B_PRESENT] or B[a, B_EXCLUDED]:
+            continue
+        old_stop, old_cap = A[a, A_STOP], A[a, A_CAP]
+        same_stop = stop[a] == old_stop or (np.isnan(stop[a]) and np.isnan(old_stop))
+        same_cap = cap[a] == old_cap or (np.isnan(cap[a]) and np.isnan(old_cap))
+        if B[a, B_REFUSED] or not (same_stop and same_cap):
+            out[2, n_changed] = a
+            n_changed += 1
+        A[a, A_STOP] = stop[a]
+        A[a, A_CAP] = cap[a]
+    return GOING, n_pairs, n_changed, dx_best, dy_best, changed_phase, C[0, C_NORMAL_ROW] == normals.shape[1]

@@ -360,6 +360,7 @@ class _KernelBatch:
         self.A = np.zeros((rows, kernel.N_A))  # per agent row: floats
         self.A[:, kernel.A_STOP:kernel.A_CAP + 1] = np.nan  # no constraint asked for yet
         self.B = np.zeros((rows, kernel.N_B), np.int64)  # per agent row: integers
+        self.B[:, kernel.B_PRESENT] = 1  # every agent is in the network from the first step (or its episode fails)
         self.C = np.zeros((self.k, kernel.N_C), np.int64)  # per copy
         self.C[:, kernel.C_DRIVE] = 1
         self.C[:, kernel.C_HEAD] = -1
@@ -410,7 +411,7 @@ class _KernelBatch:
             # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
             self.normals[i] = layer.normals_block()[:, self.columns[i]]
             self.live.append(i)
-        self.seen = np.zeros((self.k, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 3))  # the delay line
+        self.seen = np.zeros((self.k, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
         self.traj, self.times = np.zeros((self.k, self.n_steps, n, 4)), np.zeros((self.k, self.n_steps))
         self._live_changed()
 

@@ -299,6 +299,14 @@ class SumoSession:
     def _subscription_results(self) -> dict:
         return self.sumo.vehicle.getAllSubscriptionResults()
 
+    def subscription_results(self) -> dict:
+        """SUMO's subscription results of this step, by SUMO's vehicle id (what :meth:`states` reads)."""
+        return self._subscription_results()
+
+    def controlled_by(self, vehicle_id: str) -> str:
+        """Who drives the vehicle now: "driver" or the name of the controller that took it over."""
+        return self._controlled_by[vehicle_id]
+
     def _lane(self, sumo_lane_id: str) -> str:
         """A lane id as the intersection knows it (a copy maps its own lanes back to the original's)."""
         return sumo_lane_id
