@@ -417,16 +417,12 @@ class _CompiledTrial:
         self.C[0, kernel.C_HEAD] = -1
         self.C[0, kernel.C_EGO] = self.ids.index(EGO_ID)
         self.C[0, kernel.C_TAKES_OVER] = loop.takes_over
-        self.movements = []
-        for a, v in enumerate(vehicles):
-            _, A[a, kernel.A_START], A[a, kernel.A_HALF], movement = self.session.fixed_state(v.vehicle_id)
+        self.sumo_ids, self.movements = [], []
+        for a, vid in enumerate(self.ids):
+            sumo_id, A[a, kernel.A_START], A[a, kernel.A_HALF], movement = self.session.fixed_state(vid)
+            self.sumo_ids.append(sumo_id)
             self.movements.append(movement)
-            A[a, kernel.P_FIRST:kernel.P_LAST] = kernel.driver_params(v.params, drivers.perception_step(v.vehicle_id))
-            A[a, kernel.F_ERROR:kernel.F_NEXT_DECISION + 1] = (drivers.error[v.vehicle_id], np.nan, np.nan, -1.0)
-            B[a, kernel.B_MOV] = index[v.movement]
-            B[a, kernel.B_DELAY] = drivers.delay_steps[v.vehicle_id]
-        self.sumo_ids = [self.session.fixed_state(vid)[0] for vid in self.ids]
-        self.columns = [drivers.ids.index(vid) for vid in self.ids]  # the normals' columns, in vehicle order
+        self.columns = kernel.driver_rows(A, B, 0, vehicles, drivers, index)  # the normals' columns, in car order
         # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
         self.normals = drivers.normals_block()[None][:, :, self.columns]
         self.seen = np.zeros((1, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line

@@ -128,6 +128,20 @@ def driver_params(params, ou: tuple[float, float]) -> np.ndarray:
                      params.creep_after_s, params.creep_speed_mps, 3.0 + params.creep_distance_m, decay, kick])
 
 
+def driver_rows(A: np.ndarray, B: np.ndarray, first_row: int, vehicles, layer: "D.DecentralizedDrivers",
+                index: dict) -> list[int]:
+    """The drivers' parameters and initial state of ``vehicles`` (their DecentralizedDrivers ``layer``;
+    ``index``: movement key -> index) into rows ``first_row, first_row + 1, ...`` of ``A`` / ``B``. Returns
+    the columns of ``layer``'s normals in the vehicles' order."""
+    for a, v in enumerate(vehicles):
+        r = first_row + a
+        A[r, P_FIRST:P_LAST] = driver_params(v.params, layer.perception_step(v.vehicle_id))
+        A[r, F_ERROR:F_NEXT_DECISION + 1] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
+        B[r, B_MOV] = index[v.movement]
+        B[r, B_DELAY] = layer.delay_steps[v.vehicle_id]
+    return [layer.ids.index(v.vehicle_id) for v in vehicles]
+
+
 # ------------------------------------------------------------------ the drivers' arithmetic (drivers.py)
 
 @njit(cache=True)

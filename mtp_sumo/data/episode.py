@@ -197,20 +197,14 @@ class EpisodeRunner:
             raise ValueError(f"{len(specs)} episodes for {len(owner.copies)} network copies")
         if self.compiled and self.regime == "decentralized" and len({s.n_agents for s in specs}) == 1:
             return self._run_batch_compiled(specs, inject)
-        outcomes: list[EpisodeResult | BaseException | None] = [None] * len(specs)
         live: dict[int, object] = {}
-        owner.reset(0)
-        for i, spec in enumerate(specs):
-            copy = owner.copies[i]
-            try:
-                if inject is not None and inject[i]:
-                    raise InjectedFailure("injected failure (attempt 1)")
-                episode = self.episode(spec, copy)
-                next(episode)  # start: the copy's vehicles are in, waiting for the first step
-                live[i] = episode
-            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
-                outcomes[i] = exc
-                copy.release()
+
+        def start(i: int, spec: EpisodeSpec, copy: SumoSession) -> None:
+            episode = self.episode(spec, copy)
+            next(episode)  # start: the copy's vehicles are in, waiting for the first step
+            live[i] = episode
+
+        outcomes = self._start_batch(specs, inject, start)
         while live:
             try:
                 owner.step()
@@ -229,6 +223,25 @@ class EpisodeRunner:
                 del live[i]
                 owner.copies[i].release()
         return outcomes  # type: ignore[return-value]
+
+    def _start_batch(self, specs: list[EpisodeSpec], inject: list[bool] | None, start
+                     ) -> list[EpisodeResult | BaseException | None]:
+        """Both batch paths' start: from the t = 0 snapshot, ``start(i, spec, copy)`` for every episode in its
+        network copy. An episode whose start raises (or is injected to, ``inject[i]``) has that exception as
+        its outcome and its copy is released; the others start. Returns the outcomes so far (None: started)."""
+        owner = self.session
+        owner.reset(0)
+        outcomes: list[EpisodeResult | BaseException | None] = [None] * len(specs)
+        for i, spec in enumerate(specs):
+            copy = owner.copies[i]
+            try:
+                if inject is not None and inject[i]:
+                    raise InjectedFailure("injected failure (attempt 1)")
+                start(i, spec, copy)
+            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
+                outcomes[i] = exc
+                copy.release()
+        return outcomes
 
     def episode(self, spec: EpisodeSpec, session: SumoSession):
         """One episode in ``session`` as a generator: it yields once before each SUMO step and returns the
@@ -378,42 +391,32 @@ class _KernelBatch:
     def start(self, inject: list[bool] | None) -> None:
         """Every episode's cars into its copy (from the t = 0 snapshot) and its drivers' parameters and
         state into the kernel's arrays; an episode whose start raises has that as its outcome."""
-        kernel, runner, owner, n = self.kernel, self.runner, self.owner, self.n
-        A, B = self.A, self.B
-        owner.reset(0)
-        for i, spec in enumerate(self.specs):
-            copy = owner.copies[i]
-            try:
-                if inject is not None and inject[i]:
-                    raise InjectedFailure("injected failure (attempt 1)")
-                spec, vehicles = runner._vehicles(spec)
-                self.specs[i] = spec
-                insert_vehicles(copy, vehicles, spec.seed, {v.vehicle_id: runner._park[v.movement] for v in vehicles})
-                layer = make_drivers(runner.regime, runner.intersection, {v.vehicle_id: v.params for v in vehicles},
-                                     self.step_s, spec.seed)
-            except Exception as exc:  # noqa: BLE001 - one episode's failure must not stop the others
-                self.outcomes[i] = exc
-                copy.release()
-                continue
-            self.ids[i] = [v.vehicle_id for v in vehicles]
-            for a, v in enumerate(vehicles):
-                r = i * n + a
-                sumo_id, A[r, kernel.A_START], A[r, kernel.A_HALF], _ = copy.fixed_state(v.vehicle_id)
-                self.sumo_ids[i].append(sumo_id)
-                A[r, kernel.A_END] = runner._end_s[v.movement]
-                A[r, kernel.A_FREE] = runner.intersection.movements[v.movement].stop_line_s
-                A[r, kernel.P_FIRST:kernel.P_LAST] = kernel.driver_params(v.params, layer.perception_step(v.vehicle_id))
-                A[r, kernel.F_ERROR:kernel.F_NEXT_DECISION + 1] = (layer.error[v.vehicle_id], np.nan, np.nan, -1.0)
-                B[r, kernel.B_MOV] = self.index[v.movement]
-                B[r, kernel.B_DELAY] = layer.delay_steps[v.vehicle_id]
-            self.drivers[i] = layer
-            self.columns[i] = [layer.ids.index(vid) for vid in self.ids[i]]
-            # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
-            self.normals[i] = layer.normals_block()[:, self.columns[i]]
-            self.live.append(i)
-        self.seen = np.zeros((self.k, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
+        self.outcomes = self.runner._start_batch(self.specs, inject, self._start_one)
+        n = self.n
+        self.seen = np.zeros((self.k, int(self.B[:, self.kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
         self.traj, self.times = np.zeros((self.k, self.n_steps, n, 4)), np.zeros((self.k, self.n_steps))
         self._live_changed()
+
+    def _start_one(self, i: int, spec: EpisodeSpec, copy: SumoSession) -> None:
+        """Episode i's cars into its copy, its drivers' parameters and state into row block i."""
+        kernel, runner, n, A, B = self.kernel, self.runner, self.n, self.A, self.B
+        spec, vehicles = runner._vehicles(spec)
+        self.specs[i] = spec
+        insert_vehicles(copy, vehicles, spec.seed, {v.vehicle_id: runner._park[v.movement] for v in vehicles})
+        layer = make_drivers(runner.regime, runner.intersection, {v.vehicle_id: v.params for v in vehicles},
+                             self.step_s, spec.seed)
+        self.ids[i] = [v.vehicle_id for v in vehicles]
+        for a, v in enumerate(vehicles):
+            r = i * n + a
+            sumo_id, A[r, kernel.A_START], A[r, kernel.A_HALF], _ = copy.fixed_state(v.vehicle_id)
+            self.sumo_ids[i].append(sumo_id)
+            A[r, kernel.A_END] = runner._end_s[v.movement]
+            A[r, kernel.A_FREE] = runner.intersection.movements[v.movement].stop_line_s
+        self.drivers[i] = layer
+        self.columns[i] = kernel.driver_rows(A, B, i * n, vehicles, layer, self.index)
+        # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
+        self.normals[i] = layer.normals_block()[:, self.columns[i]]
+        self.live.append(i)
 
     def _live_changed(self) -> None:
         self.live_sids = [sid for i in self.live for sid in self.sumo_ids[i]]
