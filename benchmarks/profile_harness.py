@@ -9,7 +9,8 @@ ego's arrival check off). Prints four parts:
    the top functions by own time, with calls per step, µs per call and µs per step (profiler overhead
    inflates cheap, frequently called Python functions, so use part 2 for absolute figures);
 2. **sections**: ``run_trial`` itself with its ``stage_times`` laps (a ``perf_counter_ns`` reading
-   after each stage), no profiler: µs per step of each stage;
+   after each stage), no profiler: µs per step of each stage, for the compiled step (its kernel one
+   stage) and, for the autopilot, the Python path of every step (``compiled=False``) too;
 3. **SUMO ladder**: bare ``simulationStep`` -> ``SumoSession.step`` (vehicle subscriptions) ->
    ``+ states()``, µs per step, to split SUMO-side subscription cost from Python-side conversion;
 4. **leaf costs**: ``timeit`` of the per-vehicle / per-pair functions on states recorded from the episode.
@@ -97,15 +98,17 @@ def clock_overhead_ns() -> float:
     return (clock() - t0) / n
 
 
-def sections(session, scenario, intersection, spec, controller: str, episodes: int, n_steps: int) -> None:
-    """run_trial itself, with its ``stage_times`` laps: µs per step of each stage, median over episodes."""
+def sections(session, scenario, intersection, spec, controller: str, episodes: int, n_steps: int,
+             compiled: bool = True) -> None:
+    """run_trial itself, with its ``stage_times`` laps: µs per step of each stage, median over episodes
+    (``compiled``: the compiled step, whose kernel is one stage; False: the Python path of every step)."""
     per_episode: list[dict[str, int]] = []
     ref: list[float] = []
-    run_trial(session, scenario, intersection, spec, controller, stage_times=StageTimes())  # warm-up
+    run_trial(session, scenario, intersection, spec, controller, stage_times=StageTimes(), compiled=compiled)
     for _ in range(episodes):
         gc.collect()
         times = StageTimes()
-        r = run_trial(session, scenario, intersection, spec, controller, stage_times=times)
+        r = run_trial(session, scenario, intersection, spec, controller, stage_times=times, compiled=compiled)
         assert not (r.collided or r.arrived), "the episode ended early"
         acc = dict(times.ns)
         acc["loop"] = sum(v for k, v in acc.items() if k != "setup")
@@ -114,12 +117,13 @@ def sections(session, scenario, intersection, spec, controller: str, episodes: i
         per_episode.append(acc)
         gc.collect()
         t0 = time.perf_counter_ns()
-        run_trial(session, scenario, intersection, spec, controller)
+        run_trial(session, scenario, intersection, spec, controller, compiled=compiled)
         ref.append((time.perf_counter_ns() - t0) / 1e6)
     med = {k: statistics.median(a.get(k, 0) for a in per_episode) for k in per_episode[0]}
     overhead = clock_overhead_ns()
-    print(f"\n== 2. sections: {controller}, {episodes} episodes, no profiler, median per episode (clock overhead "
-          f"{overhead:.0f} ns per lap, {len(SECTIONS)} laps per step, not subtracted) ==")
+    print(f"\n== 2. sections: {controller} ({'compiled step' if compiled else 'Python path'}), {episodes} episodes, "
+          f"no profiler, median per episode (clock overhead "
+          f"{overhead:.0f} ns per lap, one lap per stage and step, not subtracted) ==")
     print(f"{'section':24s} {'us/step':>9s} {'share':>7s}")
     loop_us = med["loop"] / 1e3 / n_steps
     for s in SECTIONS:
@@ -296,6 +300,7 @@ def main(argv=None) -> int:
         if args.mpc_episodes:
             profile(session, scenario, intersection, spec, "mpc", args.mpc_episodes, args.top, n_steps)
         sections(session, scenario, intersection, spec, "autopilot", args.section_episodes, n_steps)
+        sections(session, scenario, intersection, spec, "autopilot", args.section_episodes, n_steps, compiled=False)
         sections(session, scenario, intersection, spec, "mpc", max(5, args.section_episodes // 5), n_steps)
         ladder(session, spec, n_steps, args.section_episodes)
         recorded: list = []

@@ -95,7 +95,7 @@ class StageTimes:
     ``setup`` is the time from the object's creation to the first step. When ``run_trial`` gets none,
     each lap is a no-op call (harness_speed.py: no difference beyond its run-to-run noise)."""
 
-    STAGES = ("sumo_step", "states", "history", "record", "collisions_sumo", "collisions_geometric",
+    STAGES = ("sumo_step", "states", "history", "record", "collisions_sumo", "kernel", "collisions_geometric",
               "min_distance", "ego_checks", "drivers", "observation", "controller")
 
     def __init__(self) -> None:
@@ -468,12 +468,14 @@ class _CompiledTrial:
         outcome, n_pairs, n_changed, dx, dy, phase_changed, need_normals = self.kernel.trial_step(
             self._values(got), t, collisions.ego_hit, *self.arrays)
         loop.steps += 1
-        lap("drivers")
+        lap("kernel")
         if n_pairs:
             for a, b in self.out[:2, :n_pairs].T.tolist():
                 collisions.add(t, ids[a], ids[b], "geometric")
+        lap("collisions_geometric")
         if dx == dx:  # not NaN: a car near the ego
             loop.result.min_distance_m = min(loop.result.min_distance_m, math.hypot(dx, dy))
+        lap("min_distance")
         if outcome == self.kernel.EGO_HIT:
             loop._end_collided()
             return None
