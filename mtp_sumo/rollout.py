@@ -428,7 +428,7 @@ class _CompiledTrial:
         self.seen = np.zeros((1, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
         self.P = np.array([loop.step_s, _REACH_M, loop.takeover_s, loop.handback_s, loop.arrival_s])
         self.traj = np.zeros((loop.n_steps, n, 4))
-        self.hist = np.zeros((n, HISTORY_STEPS, 4))
+        self.hist = np.zeros((n, 2 * HISTORY_STEPS, 4))  # the history ring, each entry twice (trial_step)
         self.out = np.zeros((3, max(n * (n - 1) // 2, n)), np.int64)
         self.times: list[float] = []
         self.present_log: list = []  # per step: the presence flags (None: every car)
@@ -553,13 +553,11 @@ class _CompiledTrial:
 
     def _history(self) -> dict[str, np.ndarray]:
         """ClosedLoop.history as arrays (oldest first), in the order the cars first appeared."""
-        k = self.C[0, self.kernel.C_STEPS] - 1
         h = HISTORY_STEPS
-        out = {}
-        for a in self.history_order:
-            m = min(int(self.B[a, self.kernel.B_HISTORY]), h)
-            out[self.ids[a]] = self.hist[a, np.arange(k - m + 1, k + 1) % h]
-        return out
+        end = (self.C[0, self.kernel.C_STEPS] - 1) % h + h + 1  # the last h entries are rows end - h ... end - 1
+        block = self.hist[:, end - h:end].copy()  # (n, h, 4): fresh arrays, as np.asarray(deque) gives
+        held = self.B[:, self.kernel.B_HISTORY].tolist()
+        return {self.ids[a]: block[a] if held[a] >= h else block[a, h - held[a]:] for a in self.history_order}
 
     def trajectory(self) -> list[tuple]:
         """The recorded rows, as the Python path appends them (see TrialResult.trajectory)."""

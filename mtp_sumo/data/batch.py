@@ -478,8 +478,9 @@ def trial_step(vals, t, sumo_ego_hit, P, A, B, C, seen, normals, traj, hist, out
     car a's SUMO values in row a of ``vals`` (columns ``V_*``; the ego is row ``C_EGO``).
 
     In the order of ``advance``: the present cars' states into ``traj[steps]`` (x, y, heading, speed) and
-    ``A_S`` / ``A_V`` / ``B_LANE`` / ``B_PRESENT``; their history (while ``C_TAKES_OVER``: ``hist (n, H, 4)``, a
-    ring of the last H steps, row ``steps % H``; a car that has left drives on at constant velocity); the
+    ``A_S`` / ``A_V`` / ``B_LANE`` / ``B_PRESENT``; their history (while ``C_TAKES_OVER``: ``hist (n, 2H, 4)``, a
+    ring of the last H steps written twice, at rows ``steps % H`` and ``steps % H + H``, so that the last H
+    are rows ``steps % H + 1 ... steps % H + H``; a car that has left drives on at constant velocity); the
     overlapping pairs (``out[0:2, :pairs]``, in the order of itertools.combinations); the offset (dx, dy)
     of the present car nearest the ego (NaN: none; the caller takes its math.hypot, as
     ``_min_distance_to_ego``: numba's hypot rounds differently). Then the outcome: EGO_HIT
@@ -511,20 +512,20 @@ def trial_step(vals, t, sumo_ego_hit, P, A, B, C, seen, normals, traj, hist, out
         B[a, B_LANE] = code
     C[0, C_STEPS] = k + 1
     if C[0, C_TAKES_OVER]:  # ClosedLoop's history: appended for every car seen so far
-        h = hist.shape[1]
+        h = hist.shape[1] // 2  # each entry is written twice, at slot and slot + h: the last h are contiguous
         slot, last = k % h, (k - 1) % h
         for a in range(n):
             if B[a, B_PRESENT]:
-                for j in range(4):
-                    hist[a, slot, j] = traj[k, a, j]
-                B[a, B_HISTORY] += 1
+                x, y, heading, v = traj[k, a, 0], traj[k, a, 1], traj[k, a, 2], traj[k, a, 3]
             elif B[a, B_HISTORY] > 0:
-                x, y, heading, v = hist[a, last, 0], hist[a, last, 1], hist[a, last, 2], hist[a, last, 3]
-                hist[a, slot, 0] = x + v * step_s * math.cos(heading)
-                hist[a, slot, 1] = y + v * step_s * math.sin(heading)
-                hist[a, slot, 2] = heading
-                hist[a, slot, 3] = v
-                B[a, B_HISTORY] += 1
+                x0, y0, heading, v = hist[a, last, 0], hist[a, last, 1], hist[a, last, 2], hist[a, last, 3]
+                x = x0 + v * step_s * math.cos(heading)
+                y = y0 + v * step_s * math.sin(heading)
+            else:
+                continue
+            for q in (slot, slot + h):
+                hist[a, q, 0], hist[a, q, 1], hist[a, q, 2], hist[a, q, 3] = x, y, heading, v
+            B[a, B_HISTORY] += 1
     # colliding_pairs: every overlapping pair of present cars
     reach_m = P[T_REACH]
     n_pairs = 0
