@@ -12,9 +12,13 @@ the autopilot nor the MPC ego collides is used; every timed episode is checked t
 
 Variants, each timed ``--episodes`` times, with the order rotated every round:
 
-* ``bare``: ``SumoSession.reset`` + ``add_vehicle`` for the same four vehicles (same net, vTypes, seed),
-  then ``libsumo.simulationStep()`` for the same number of steps and nothing else;
-* ``harness_autopilot``: ``run_trial(..., "autopilot", record=True)`` (the whole closed loop);
+* ``bare``: ``SumoSession.reset`` (SUMO reloaded with the trial's seed) + ``add_vehicle`` for the same
+  four vehicles (same net, vTypes, seed), then ``libsumo.simulationStep()`` for the same number of steps
+  and nothing else: one episode of plain SUMO, the reference of every ``x bare``;
+* ``bare_snapshot``: the same with the reset the trials use, the t = 0 snapshot restored
+  (``SnapshotSession``, chosen by ``trial_session`` for profiles that draw nothing from SUMO);
+* ``harness_autopilot``: ``run_trial(..., "autopilot", record=True)`` (the whole closed loop, on the
+  session ``mtp-sumo run`` and ``benchmark`` use);
 * ``harness_autopilot_norecord``: the same with ``record=False``;
 * ``harness_autopilot_python``: ``harness_autopilot`` on the Python path of each step (``compiled=False``:
   no compiled kernel, the reference the compiled step is measured against);
@@ -43,7 +47,7 @@ from pathlib import Path
 from mtp_sumo.config import load_scenario
 from mtp_sumo.network import resolve_intersection
 from mtp_sumo.rollout import run_trial
-from mtp_sumo.sim.session import SumoSession
+from mtp_sumo.sim.session import SnapshotSession, SumoSession, trial_session
 from mtp_sumo.trial import sample_trial
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,7 +57,7 @@ HARNESS_VARIANTS = {  # name -> (controller, record, compiled)
     "harness_autopilot_python": ("autopilot", True, False),
     "harness_mpc": ("mpc", True, True),
 }
-VARIANTS = ["bare", "bare_replay", *HARNESS_VARIANTS]
+VARIANTS = ["bare", "bare_snapshot", "bare_replay", *HARNESS_VARIANTS]
 EPISODE_S = 30.0
 
 
@@ -75,13 +79,18 @@ def _ms(t0: tuple[int, int], t1: tuple[int, int]) -> tuple[float, float]:
     return (t1[0] - t0[0]) / 1e6, (t1[1] - t0[1]) / 1e6
 
 
-def bare_episode(session: SumoSession, spec, n_steps: int, schedule=None):
+def bare_episode(session: SnapshotSession, spec, n_steps: int, schedule=None, reload: bool = True):
     """Reset + insert + n_steps bare steps; returns ((setup wall, cpu), (stepping wall, cpu)) in ms.
 
     ``schedule`` (bare_replay): per step, the libsumo commands to issue before it (see record_commands).
+    ``reload``: the reset reloads SUMO with the seed (``SumoSession.reset``, what one episode of plain
+    SUMO does); False: it restores the session's t = 0 snapshot, as the trials do.
     """
     t0 = _now()
-    session.reset(spec.seed)
+    if reload:
+        SumoSession.reset(session, spec.seed)
+    else:
+        session.reset(spec.seed)
     for vehicle in spec.vehicles:
         session.add_vehicle(vehicle)
     step = session.sumo.simulationStep
@@ -157,7 +166,7 @@ def record_commands(session: SumoSession, scenario, intersection, spec, controll
 def replay_check(session: SumoSession, spec, schedule, result) -> tuple[int, float]:
     """Untimed: (vehicle-steps, max |speed difference| against the harness's trajectory) of the replay."""
     speeds = {(round(t, 3), vid): v for t, vid, _x, _y, _h, v, _c in result.trajectory}
-    session.reset(spec.seed)
+    SumoSession.reset(session, spec.seed)
     for vehicle in spec.vehicles:
         session.add_vehicle(vehicle)
     total, worst = 0, 0.0
@@ -177,7 +186,7 @@ def replay_check(session: SumoSession, spec, schedule, result) -> tuple[int, flo
 
 def bare_vehicle_steps(session: SumoSession, spec, n_steps: int) -> int:
     """Untimed: vehicles in the network summed over the bare episode's steps."""
-    session.reset(spec.seed)
+    SumoSession.reset(session, spec.seed)
     for vehicle in spec.vehicles:
         session.add_vehicle(vehicle)
     total = 0
@@ -245,10 +254,12 @@ def main(argv: list[str] | None = None) -> int:
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     step_s = scenario.simulation.step_s
     n_steps = int(round(scenario.simulation.time_limit_s / step_s))
-    session = SumoSession(intersection, step_s)
+    session = trial_session(intersection, step_s, scenario.all_profiles())  # as mtp-sumo run and benchmark
+    if not isinstance(session, SnapshotSession):
+        raise SystemExit("the scenario's profiles draw SUMO's own random numbers: its trials reload SUMO")
     try:
         spec, vehicle_steps = pick_trial(session, scenario, intersection, args.trial, n_steps)
-        vehicle_steps["bare"] = bare_vehicle_steps(session, spec, n_steps)
+        vehicle_steps["bare"] = vehicle_steps["bare_snapshot"] = bare_vehicle_steps(session, spec, n_steps)
         schedule, recorded = record_commands(session, scenario, intersection, spec, "autopilot", n_steps)
         vehicle_steps["bare_replay"], replay_diff = replay_check(session, spec, schedule, recorded)
         n_commands = sum(len(c) for c in schedule)
@@ -263,9 +274,10 @@ def main(argv: list[str] | None = None) -> int:
             order = VARIANTS[rnd % len(VARIANTS):] + VARIANTS[:rnd % len(VARIANTS)]
             for name in order:
                 gc.collect()
-                if name in ("bare", "bare_replay"):
+                if name in ("bare", "bare_snapshot", "bare_replay"):
                     setup, stepping = bare_episode(session, spec, n_steps,
-                                                   schedule if name == "bare_replay" else None)
+                                                   schedule if name == "bare_replay" else None,
+                                                   reload=name != "bare_snapshot")
                     if timed:
                         for c in range(2):
                             samples[c][name].append(setup[c] + stepping[c])
@@ -347,6 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         figures[f"bare_stepping_ms{tag}"] = round(f["step"], 4)
         figures[f"bare_us_per_step{tag}"] = round(us_step(med["bare"]), 3)
         figures[f"bare_stepping_us_per_step{tag}"] = round(us_step(f["step"]), 3)
+        figures[f"bare_snapshot_ms_per_episode{tag}"] = round(med["bare_snapshot"], 4)
+        figures[f"ratio_autopilot_vs_snapshot{tag}"] = round(med["harness_autopilot"] / med["bare_snapshot"], 4)
         figures[f"bare_replay_ms_per_episode{tag}"] = round(med["bare_replay"], 4)
         figures[f"bare_replay_loop_us_per_step{tag}"] = round(us_step(loop["bare_replay"]), 3)
         figures[f"ratio_autopilot_vs_replay{tag}"] = round(med["harness_autopilot"] / med["bare_replay"], 4)

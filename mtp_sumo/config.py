@@ -185,6 +185,17 @@ class DriverProfile(_Frozen):
     _creep_d = field_validator("creep_distance_m", mode="before")(range_field(ge=0.0, le=10.0))
     _creep_t = field_validator("creep_after_s", mode="before")(range_field(ge=0.0, le=60.0))
 
+    @property
+    def sumo_draws_random(self) -> bool:
+        """Whether SUMO draws random numbers for this profile's cars: Krauss's slow-down (``imperfection``),
+        or EIDM's own driving and estimation errors (its ``sigmaerror``, ``sigmagap``, ``sigmaleader``,
+        SUMO's defaults unless set to 0 here). Then a trial depends on the seed SUMO is given."""
+        if self.imperfection[1] > 0.0:
+            return True
+        if self.car_following_model == CarFollowingModel.EIDM:
+            return any(self.car_following_params.get(k, 1.0) != 0.0 for k in _NO_SUMO_NOISE)
+        return False
+
     @model_validator(mode="after")
     def _check_car_following(self) -> "DriverProfile":
         allowed = CAR_FOLLOWING_PARAMS[self.car_following_model.value]

@@ -58,7 +58,7 @@ from mtp_sumo.config import load_scenario
 from mtp_sumo.network import resolve_intersection
 from mtp_sumo.plan import EgoCommand
 from mtp_sumo.rollout import ClosedLoop
-from mtp_sumo.sim.session import SumoSession, check_display
+from mtp_sumo.sim.session import check_display, trial_session
 from mtp_sumo.trial import sample_trial
 
 ENV_ID = "mtp_sumo/Intersection-v0"
@@ -105,8 +105,8 @@ class IntersectionEnv(gym.Env):
                              else spaces.Discrete(3))
         if render_mode == "rgb_array":
             check_display()
-        self.session = SumoSession(self.intersection, self.scenario.simulation.step_s, gui=render_mode == "rgb_array",
-                                   profiles=self.scenario.all_profiles())
+        self.session = trial_session(self.intersection, self.scenario.simulation.step_s, self.scenario.all_profiles(),
+                                     gui=render_mode == "rgb_array")
         self._frames = Path(tempfile.mkdtemp(prefix="mtp_sumo_env_"))
         self._frame_k = 0
         self.loop: ClosedLoop | None = None

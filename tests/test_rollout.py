@@ -91,16 +91,19 @@ def test_stage_times_cover_the_loop_and_leave_the_trial_unchanged(crossing_scena
     from mtp_sumo.sim.session import SumoSession
     from mtp_sumo.trial import sample_trial
 
-    scenario = crossing_scenario(regime="coordinated", controller="mpc")
-    spec = sample_trial(scenario, intersection, 0, run_seed=0)
-    session = SumoSession(intersection, scenario.simulation.step_s)
-    try:
-        plain = run_trial(session, scenario, intersection, spec, "mpc")
-        times = StageTimes()
-        timed = run_trial(session, scenario, intersection, spec, "mpc", stage_times=times)
-    finally:
-        session.close()
-    assert timed.trajectory == plain.trajectory and timed.arrived
-    assert set(times.ns) == set(StageTimes.STAGES) | {"setup"}
-    assert all(ns > 0 for ns in times.ns.values())
-    assert times.ns["controller"] >= 0.9e9 * sum(timed.planning_runtimes_s)
+    python_path = set(StageTimes.STAGES) - {"kernel"}  # the coordinated drivers' trials
+    compiled_step = python_path - {"history", "record"} | {"kernel"}  # the decentralized drivers'
+    for regime, stages in (("coordinated", python_path), ("decentralized", compiled_step)):
+        scenario = crossing_scenario(regime=regime, controller="mpc")
+        spec = sample_trial(scenario, intersection, 0, run_seed=0)
+        session = SumoSession(intersection, scenario.simulation.step_s)
+        try:
+            plain = run_trial(session, scenario, intersection, spec, "mpc")
+            times = StageTimes()
+            timed = run_trial(session, scenario, intersection, spec, "mpc", stage_times=times)
+        finally:
+            session.close()
+        assert timed.trajectory == plain.trajectory and timed.arrived
+        assert set(times.ns) == stages | {"setup"}, regime
+        assert all(ns > 0 for ns in times.ns.values())
+        assert times.ns["controller"] >= 0.9e9 * sum(timed.planning_runtimes_s)

@@ -2,7 +2,8 @@
 gives the same trials as the Python path of every step (``compiled=False``), bit for bit: trajectories,
 collisions (SUMO's and the boxes', the ego's and the background's), arrivals, take-over and hand-back,
 minimum distances, the planners' logs, and every observation a controller is handed, with cars that
-depart late and cars that leave the network, on the bundled cross and on a real T junction."""
+depart late and cars that leave the network, on the bundled cross and on a real T junction; and trials
+started from the t = 0 snapshot (trial_session) are the trials SUMO reloaded with their seeds gives."""
 
 from __future__ import annotations
 
@@ -139,3 +140,35 @@ def test_the_coordinated_drivers_run_the_python_path(intersection):
         assert loop._compiled is not None
     finally:
         session.close()
+
+
+def test_trials_start_from_the_snapshot_where_sumo_draws_nothing():
+    """Built-in profiles: every trial restores the t = 0 state instead of reloading SUMO with its seed, and
+    comes out as with the reload. A profile with SUMO's own randomness gets the reload with the seed."""
+    from mtp_sumo.config import DriverProfile
+    from mtp_sumo.sim.session import SnapshotSession, trial_session
+
+    scenario = load_scenario(ROOT / "scenarios" / "four_agent_hard.yaml")
+    intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
+    session = trial_session(intersection, 0.1, scenario.all_profiles())
+    reload = SumoSession(intersection, 0.1)
+    try:
+        assert isinstance(session, SnapshotSession)
+        for controller in ("autopilot", "mpc"):
+            for k in range(6):
+                spec = sample_trial(scenario, intersection, k)
+                assert (_comparable(run_trial(session, scenario, intersection, spec, controller))
+                        == _comparable(run_trial(reload, scenario, intersection, spec, controller))), (controller, k)
+    finally:
+        session.close()
+        reload.close()
+    assert not any(p.sumo_draws_random for p in scenario.all_profiles().values())
+    assert DriverProfile(target_speed_kmh=(20, 30), car_following_model="Krauss", imperfection=(0, 0.3)).sumo_draws_random
+    assert DriverProfile(target_speed_kmh=(20, 30)).sumo_draws_random  # EIDM with SUMO's own error defaults
+    assert not DriverProfile(target_speed_kmh=(20, 30), car_following_model="IDM").sumo_draws_random
+    noisy = {"noisy": DriverProfile(target_speed_kmh=(20, 30), car_following_model="Krauss", imperfection=(0.2, 0.5))}
+    other = trial_session(intersection, 0.1, {**scenario.all_profiles(), **noisy})
+    try:
+        assert type(other) is SumoSession
+    finally:
+        other.close()

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from mtp_sumo.config import Scenario
 from mtp_sumo.network import resolve_intersection
 from mtp_sumo.rollout import TrialResult, run_trial
-from mtp_sumo.sim.session import SumoError, SumoSession
+from mtp_sumo.sim.session import SumoError, trial_session
 from mtp_sumo.trial import sample_trial
 from mtp_sumo.viz.gui import GuiViewer
 
@@ -132,7 +132,8 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     is saved as a PNG there.
     """
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
-    session = SumoSession(intersection, scenario.simulation.step_s, gui=gui, gui_delay_ms=50 if gui else 0)
+    session = trial_session(intersection, scenario.simulation.step_s, scenario.all_profiles(), gui=gui,
+                            gui_delay_ms=50 if gui else 0)
     rows, timing_rows, traj_frames, collision_rows, planning_rows, runtime_rows = [], [], [], [], [], []
     vehicle_rows = []
     bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",

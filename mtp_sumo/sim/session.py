@@ -530,6 +530,18 @@ class SnapshotSession(SumoSession):
         self._snapshot = None
 
 
+def trial_session(intersection: Intersection, step_s: float, profiles: Mapping[str, "DriverProfile"],
+                  gui: bool = False, gui_delay_ms: int = 0) -> SumoSession:
+    """The session for navigation trials with these driver profiles. Where SUMO draws nothing random for
+    their cars (no profile ``sumo_draws_random``: the built-in ones), the seed SUMO would be given changes
+    nothing, so every trial starts from the t = 0 state (:class:`SnapshotSession`: about 4 ms less per
+    trial than a reload; the same trials, tests/test_trial_kernel.py). Otherwise, and in sumo-gui, SUMO
+    is reloaded with each trial's seed (:class:`SumoSession`)."""
+    if not gui and not any(p.sumo_draws_random for p in profiles.values()):
+        return SnapshotSession(intersection, step_s, profiles=profiles)
+    return SumoSession(intersection, step_s, gui=gui, gui_delay_ms=gui_delay_ms, profiles=profiles)
+
+
 class CopiesSession(SnapshotSession):
     """One SUMO instance on K copies of the intersection's network (:mod:`mtp_sumo.network.copies`), so
     that K episodes run side by side: ``copies[j]`` is a :class:`CopySession` that episodes use like a
