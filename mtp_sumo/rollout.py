@@ -16,6 +16,7 @@ import math
 import time
 import weakref
 from collections import deque
+from itertools import chain, compress
 from dataclasses import dataclass, field
 from operator import itemgetter
 
@@ -561,15 +562,16 @@ class _CompiledTrial:
 
     def trajectory(self) -> list[tuple]:
         """The recorded rows, as the Python path appends them (see TrialResult.trajectory)."""
-        rows: list[tuple] = []
-        ids = self.ids
-        for t, flags, by, step in zip(self.times, self.present_log, self.by_log, self.traj[:len(self.times)].tolist()):
-            if flags is None:
-                rows += [(t, vid, x, y, heading, v, b) for vid, (x, y, heading, v), b in zip(ids, step, by)]
-            else:
-                rows += [(t, vid, x, y, heading, v, b) for vid, (x, y, heading, v), b, f in zip(ids, step, by, flags)
-                         if f]
-        return rows
+        k, n = len(self.times), self.n
+        # one row per car and step, in step then car order, kept where the car was present
+        times = np.repeat(np.array(self.times), n).tolist()
+        ids, by = self.ids * k, list(chain.from_iterable(self.by_log))
+        columns = self.traj[:k].reshape(k * n, 4).T.tolist()  # x, y, heading, speed
+        rows = zip(times, ids, *columns, by)
+        if any(flags is not None for flags in self.present_log):
+            present = chain.from_iterable((True,) * n if flags is None else flags for flags in self.present_log)
+            return list(compress(rows, present))
+        return list(rows)
 
 
 def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
