@@ -42,7 +42,7 @@ from mtp_sumo import collisions as coll  # noqa: E402
 from mtp_sumo.network import resolve_intersection  # noqa: E402
 from mtp_sumo.rollout import HISTORY_STEPS, StageTimes, _min_distance_to_ego, run_trial  # noqa: E402
 from mtp_sumo.sim.drivers import make_drivers  # noqa: E402
-from mtp_sumo.sim.session import SumoSession  # noqa: E402
+from mtp_sumo.sim.session import trial_session  # noqa: E402
 from mtp_sumo.state import VehicleState  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -290,7 +290,7 @@ def main(argv=None) -> int:
     scenario = episode_scenario(Path(args.scenario))
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     n_steps = int(round(scenario.simulation.time_limit_s / scenario.simulation.step_s))
-    session = SumoSession(intersection, scenario.simulation.step_s)
+    session = trial_session(intersection, scenario.simulation.step_s, scenario.all_profiles())  # as the trials
     try:
         spec, _ = pick_trial(session, scenario, intersection, args.trial, n_steps)
         print(f"episode: {Path(args.scenario).name} trial {spec.trial} (seed {spec.seed}), {len(spec.vehicles)} "

@@ -8,6 +8,12 @@
 A trial ends when the ego arrives (its front bumper ``arrival_distance_m`` past the
 centre on its exit arm), when it collides, or at the time limit. A collision, or no
 arrival, counts as the time limit (30 s, as in the paper).
+
+With the decentralized drivers (the default) a step's states, history, recording, collision
+boxes, distance to the ego, the ego's take-over test and the drivers run in one compiled kernel
+(:class:`_CompiledTrial`, :func:`mtp_sumo.data.batch.trial_step`); :meth:`ClosedLoop.advance`'s
+Python path below is the definition, and ``compiled=False`` runs it (tests/test_trial_kernel.py
+compares the two bit for bit).
 """
 
 from __future__ import annotations
