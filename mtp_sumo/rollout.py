@@ -169,15 +169,15 @@ class TrafficLoop:
         states = self.session.states()
         self.lap("states")
         if self.pending:
-            self._check_departures(states)
+            self._check_departures(self.session.time_s, states.__contains__)
         return self.session.time_s, states
 
-    def _check_departures(self, states: dict[str, VehicleState]) -> None:
+    def _check_departures(self, t: float, present) -> None:
         """A vehicle that SUMO has not inserted a step after its departure time never will be (SUMO refused
-        it: for example, its departure speed too high for a slow lane just ahead): a SumoError naming it."""
-        t = self.session.time_s
+        it: for example, its departure speed too high for a slow lane just ahead): a SumoError naming it.
+        ``present(vehicle_id)``: whether it is in the network now."""
         for vid, depart_s in list(self.pending.items()):
-            if vid in states:
+            if present(vid):
                 del self.pending[vid]
             elif t > depart_s + self.step_s + 1e-6:
                 raise SumoError(f"SUMO did not insert vehicle {vid} at its departure time {depart_s:g} s")
@@ -461,7 +461,8 @@ class _CompiledTrial:
             got = [_ABSENT if r is None else r for r in got]
         self.got, self._states = got, None
         if loop.pending:
-            self._check_departures(t, flags)
+            index = self.ids.index
+            loop._check_departures(t, lambda vid: flags is None or flags[index(vid)])
         if loop.takes_over and len(self.history_order) < self.n:
             self.history_order += [a for a in range(self.n) if (flags is None or flags[a]) and a not in
                                    self.history_order]
@@ -525,15 +526,6 @@ class _CompiledTrial:
                 if lane not in codes:
                     codes[lane] = self.lane_table.get(self.session.original_lane(lane), self.kernel.LANE_OTHER)
             return self._values(got)
-
-    def _check_departures(self, t: float, flags: tuple[int, ...] | None) -> None:
-        """TrafficLoop._check_departures on this step's presence flags."""
-        pending, index = self.loop.pending, self.ids.index
-        for vid, depart_s in list(pending.items()):
-            if flags is None or flags[index(vid)]:
-                del pending[vid]
-            elif t > depart_s + self.loop.step_s + 1e-6:
-                raise SumoError(f"SUMO did not insert vehicle {vid} at its departure time {depart_s:g} s")
 
     def _pass_on_constraints(self, n_changed: int) -> None:
         """The constraints the kernel listed (changed, or refused by SUMO last time) to SUMO's models."""

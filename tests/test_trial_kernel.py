@@ -172,3 +172,29 @@ def test_trials_start_from_the_snapshot_where_sumo_draws_nothing():
         assert type(other) is SumoSession
     finally:
         other.close()
+
+
+def test_a_car_sumo_never_inserts_is_the_same_error_on_both_paths(intersection, monkeypatch):
+    from mtp_sumo.sim.session import SumoError
+
+    scenario = load_scenario(ROOT / "scenarios" / "three_agent_hard.yaml")
+    spec = sample_trial(scenario, intersection, 0)
+    add = SumoSession.add_vehicle
+
+    def add_then_withdraw(self, vehicle):  # agent1 is withdrawn before it departs: it never appears
+        add(self, vehicle)
+        if vehicle.vehicle_id == "agent1":
+            self.sumo.vehicle.remove(self.fixed_state("agent1")[0])
+
+    monkeypatch.setattr(SumoSession, "add_vehicle", add_then_withdraw)
+    session = SumoSession(intersection, 0.1)
+    try:
+        messages = []
+        for compiled in (True, False):
+            with pytest.raises(SumoError, match="did not insert vehicle agent1") as err:
+                run_trial(session, scenario, intersection, spec, "autopilot", compiled=compiled)
+            messages.append(str(err.value))
+            session.abandon()
+    finally:
+        session.close()
+    assert messages[0] == messages[1]
