@@ -1,4 +1,5 @@
-"""The dataset episode's step for K episodes side by side, as one compiled kernel per SUMO step.
+"""The dataset episode's step for K episodes side by side, and a navigation trial's step, each as one
+compiled kernel per SUMO step (:func:`batch_step`, :func:`trial_step`).
 
 Why: in :meth:`mtp_sumo.data.episode.EpisodeRunner.run_batch` on K network copies, SUMO's own step is
 about half of an episode's time; the rest was Python, spread over each copy's states, the
@@ -24,6 +25,13 @@ coordinated drivers have no kernel: their batches run the Python path.
 Layout: copy ``c``'s agent ``a`` is row ``c * n + a`` of the per-agent arrays, agents in the order of
 the episode's vehicles (a0, a1, ...: the states' order; each copy's block of normals is reordered to it
 from the drivers' sorted ids).
+
+A trial (:class:`mtp_sumo.rollout.ClosedLoop`, its Python side ``rollout._CompiledTrial``) is one copy
+whose cars may be absent (not yet departed, or gone) and whose ego is left to its controller while it
+is taken over: :func:`trial_step` runs the same drivers (``_drivers_step`` skips absent and excluded
+cars, and a driver sees only the cars it saw then that are still there), plus the controllers'
+history, every colliding pair, the car nearest the ego and the take-over test (tests/test_trial_kernel.py
+compares it with ``ClosedLoop``'s Python path bit for bit).
 """
 
 from __future__ import annotations
