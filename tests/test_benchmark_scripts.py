@@ -61,3 +61,12 @@ def test_copies_scan_script_times_each_number_of_copies(capsys):
     figures = _last_json(capsys)
     assert figures["episodes"] == 6 and set(figures["episodes_per_s"]) == {"1", "3"}
     assert all(len(v) == 1 and v[0] > 0 for v in figures["episodes_per_s"].values()) and figures["best"] in (1, 3)
+
+
+def test_env_speed_script_times_both_paths_on_the_same_episodes(capsys):
+    from benchmarks import env_speed
+
+    assert env_speed.main(["--steps", "80", "--rounds", "1"]) == 0
+    figures = _last_json(capsys)
+    assert set(figures["steps_per_s"]) == {"compiled", "python"} and all(v > 0 for v in figures["steps_per_s"].values())
+    assert figures["episodes_ended"] >= 1 and figures["speedup"] > 0

@@ -198,3 +198,29 @@ def test_a_car_sumo_never_inserts_is_the_same_error_on_both_paths(intersection, 
     finally:
         session.close()
     assert messages[0] == messages[1]
+
+
+def test_the_environment_is_the_same_on_both_paths():
+    import gymnasium as gym
+
+    import mtp_sumo.env  # noqa: F401
+
+    runs = {}
+    for compiled in (True, False):
+        env = gym.make("mtp_sumo/Intersection-v0", scenario=str(ROOT / "scenarios" / "three_agent_hard.yaml"),
+                       compiled=compiled)
+        try:
+            obs, _ = env.reset(seed=3)
+            seen, rng = [obs], np.random.default_rng(0)
+            for _ in range(150):
+                obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 1).astype(np.float32))
+                seen += [obs, reward, terminated, truncated, info["time_s"]]
+                if terminated or truncated:
+                    seen.append(env.reset()[0])
+        finally:
+            env.close()
+        runs[compiled] = seen
+    assert len(runs[True]) == len(runs[False])
+    for a, b in zip(runs[True], runs[False]):
+        assert np.array_equal(a, b)
+    assert sum(1 for x in runs[True] if x is True) >= 2  # episodes ended and the environment was reset
