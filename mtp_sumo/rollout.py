@@ -247,6 +247,8 @@ class ClosedLoop(TrafficLoop):
         self.done = False
         self.ended = False  #: the ego collided or arrived (``done`` is also set at the time limit)
         self._states: dict[str, VehicleState] = {}
+        #: the Python path's history per car (the compiled step keeps its own ring; both hand it to the
+        #: controller as ``Observation.history``)
         self.history: dict[str, deque] = {}
         self.collision_log = _CollisionLog()
 
