@@ -32,7 +32,7 @@ from mtp_sumo.collisions import _REACH_M, colliding_pairs
 from mtp_sumo.config import Scenario
 from mtp_sumo.network import Intersection
 from mtp_sumo.plan import Controller, EgoCommand, Observation, controller_names, make_controller
-from mtp_sumo.sim.drivers import FREE, Constraint, DecentralizedDrivers, make_drivers
+from mtp_sumo.sim.drivers import DecentralizedDrivers, make_drivers
 from mtp_sumo.sim.session import _ANGLE, _DIST, _LANE, _POS, _SPEED, SumoError, SumoSession
 from mtp_sumo.state import VehicleState
 from mtp_sumo.trial import EGO_ID, TrialSpec
@@ -419,11 +419,8 @@ class _CompiledTrial:
             tables = _TABLES[loop.intersection] = (index, arrays, lane_table, {_ABSENT_LANE: kernel.LANE_ABSENT})
         index, self.tables, self.lane_table, self.lane_codes = tables
         drivers = loop.drivers
-        self.A = A = np.zeros((n, kernel.N_A))
-        A[:, kernel.A_STOP:kernel.A_CAP + 1] = np.nan  # no constraint asked for yet
-        self.B = B = np.zeros((n, kernel.N_B), np.int64)
-        self.C = np.zeros((1, kernel.N_C), np.int64)
-        self.C[0, kernel.C_HEAD] = -1
+        self.A, self.B, self.C = kernel.new_state(n, 1)  # (the kernel sets B_PRESENT every step)
+        A, B = self.A, self.B
         self.C[0, kernel.C_EGO] = self.ids.index(EGO_ID)
         self.C[0, kernel.C_TAKES_OVER] = loop.takes_over
         self.sumo_ids, self.movements = [], []
@@ -434,7 +431,7 @@ class _CompiledTrial:
         self.columns = kernel.driver_rows(A, B, 0, vehicles, drivers, index)  # the normals' columns, in car order
         # the first block now (DecentralizedDrivers draws it at its first step: nothing draws between)
         self.normals = drivers.normals_block()[None][:, :, self.columns]
-        self.seen = np.zeros((1, int(B[:, kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
+        self.seen = kernel.delay_line(B, 1, n)
         self.P = np.array([loop.step_s, _REACH_M, loop.takeover_s, loop.handback_s, loop.arrival_s])
         self.traj = np.zeros((loop.n_steps, n, 4))
         self.hist = np.zeros((n, 2 * HISTORY_STEPS, 4))  # the history ring, each entry twice (trial_step)
@@ -531,14 +528,8 @@ class _CompiledTrial:
 
     def _pass_on_constraints(self, n_changed: int) -> None:
         """The constraints the kernel listed (changed, or refused by SUMO last time) to SUMO's models."""
-        kernel, A, B, session = self.kernel, self.A, self.B, self.session
         for a in self.out[2, :n_changed].tolist():
-            vid, stop_s, cap_mps = self.ids[a], A[a, kernel.A_STOP], A[a, kernel.A_CAP]
-            stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
-            cap_mps = None if cap_mps != cap_mps else float(cap_mps)
-            want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
-            session.constrain(vid, want)
-            B[a, kernel.B_REFUSED] = session.applied(vid) is not want  # SUMO refused the stop: asked again
+            self.kernel.pass_on(self.session, self.ids[a], self.A, self.B, a)
 
     def states(self) -> dict[str, VehicleState]:
         """This step's states, as SumoSession.states built them (on demand, once per step)."""

@@ -136,6 +136,35 @@ def driver_params(params, ou: tuple[float, float]) -> np.ndarray:
                      params.creep_after_s, params.creep_speed_mps, 3.0 + params.creep_distance_m, decay, kick])
 
 
+def new_state(rows: int, copies: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernels' ``A`` (floats), ``B`` (integers) per agent row and ``C`` per copy, before any step:
+    no constraint asked for, every agent present, the drivers on, the delay line empty."""
+    A = np.zeros((rows, N_A))
+    A[:, A_STOP:A_CAP + 1] = np.nan
+    B = np.zeros((rows, N_B), np.int64)
+    B[:, B_PRESENT] = 1
+    C = np.zeros((copies, N_C), np.int64)
+    C[:, C_DRIVE] = 1
+    C[:, C_HEAD] = -1
+    return A, B, C
+
+
+def delay_line(B: np.ndarray, copies: int, n: int) -> np.ndarray:
+    """The drivers' delay line ``(copies, longest delay + 1, n, 4)``: arc length, speed, lane code, present."""
+    return np.zeros((copies, int(B[:, B_DELAY].max(initial=0)) + 1, n, 4))
+
+
+def pass_on(session, vehicle_id: str, A: np.ndarray, B: np.ndarray, r: int) -> None:
+    """Row r's constraint as the kernel asked for it (``A_STOP`` / ``A_CAP``, NaN: None) to SUMO's models
+    (``session.constrain``); ``B_REFUSED`` when SUMO refused the stop, so that it is asked again next step."""
+    stop_s, cap_mps = A[r, A_STOP], A[r, A_CAP]
+    stop_s = None if stop_s != stop_s else float(stop_s)
+    cap_mps = None if cap_mps != cap_mps else float(cap_mps)
+    want = D.FREE if stop_s is None and cap_mps is None else D.Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
+    session.constrain(vehicle_id, want)
+    B[r, B_REFUSED] = session.applied(vehicle_id) is not want
+
+
 def driver_rows(A: np.ndarray, B: np.ndarray, first_row: int, vehicles, layer: "D.DecentralizedDrivers",
                 index: dict) -> list[int]:
     """The drivers' parameters and initial state of ``vehicles`` (their DecentralizedDrivers ``layer``;

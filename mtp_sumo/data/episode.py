@@ -61,7 +61,7 @@ from mtp_sumo.network import Intersection
 from mtp_sumo.network.geometry import split_lane_id
 from mtp_sumo.collisions import _REACH_M
 from mtp_sumo.rollout import TrafficLoop, insert_vehicles
-from mtp_sumo.sim.drivers import FREE, NORMALS_BLOCK, Constraint, make_drivers
+from mtp_sumo.sim.drivers import NORMALS_BLOCK, make_drivers
 from mtp_sumo.sim.session import (_ANGLE, _DIST, _LANE, _POS, _SPEED, CopiesSession,  # noqa: F401 (re-exported)
                                   SnapshotSession, SumoError, SumoSession)
 from mtp_sumo.topology import episode_mode, mode_to_key, pairwise_winding_numbers, unordered_pairs
@@ -370,13 +370,9 @@ class _KernelBatch:
             runner._tables = kernel.movement_tables(runner.intersection)
         self.index, self.tables, self.lane_table = runner._tables
         rows = self.k * self.n
-        self.A = np.zeros((rows, kernel.N_A))  # per agent row: floats
-        self.A[:, kernel.A_STOP:kernel.A_CAP + 1] = np.nan  # no constraint asked for yet
-        self.B = np.zeros((rows, kernel.N_B), np.int64)  # per agent row: integers
-        self.B[:, kernel.B_PRESENT] = 1  # every agent is in the network from the first step (or its episode fails)
-        self.C = np.zeros((self.k, kernel.N_C), np.int64)  # per copy
-        self.C[:, kernel.C_DRIVE] = 1
-        self.C[:, kernel.C_HEAD] = -1
+        # per agent row floats and integers, per copy integers; every agent is in the network from the first
+        # step (or its episode fails)
+        self.A, self.B, self.C = kernel.new_state(rows, self.k)
         self.lists = np.zeros((3, rows), np.int64)
         self.normals = np.zeros((self.k, NORMALS_BLOCK, self.n))
         self.outcomes: list[EpisodeResult | BaseException | None] = [None] * self.k
@@ -393,7 +389,7 @@ class _KernelBatch:
         state into the kernel's arrays; an episode whose start raises has that as its outcome."""
         self.outcomes = self.runner._start_batch(self.specs, inject, self._start_one)
         n = self.n
-        self.seen = np.zeros((self.k, int(self.B[:, self.kernel.B_DELAY].max(initial=0)) + 1, n, 4))  # the delay line
+        self.seen = self.kernel.delay_line(self.B, self.k, n)
         self.traj, self.times = np.zeros((self.k, self.n_steps, n, 4)), np.zeros((self.k, self.n_steps))
         self._live_changed()
 
@@ -485,16 +481,10 @@ class _KernelBatch:
 
     def pass_on_constraints(self) -> None:
         """The constraints the kernel listed (changed, or refused by SUMO last time) to SUMO's models."""
-        kernel, A, B, n = self.kernel, self.A, self.B, self.n
+        kernel, n = self.kernel, self.n
         for r in self.lists[kernel.L_CHANGED, :self.counts[0]].tolist():
             i, a = divmod(r, n)
-            vid, stop_s, cap_mps = self.ids[i][a], A[r, kernel.A_STOP], A[r, kernel.A_CAP]
-            stop_s = None if stop_s != stop_s else float(stop_s)  # NaN: None
-            cap_mps = None if cap_mps != cap_mps else float(cap_mps)
-            want = FREE if stop_s is None and cap_mps is None else Constraint(stop_s=stop_s, max_speed_mps=cap_mps)
-            copy = self.owner.copies[i]
-            copy.constrain(vid, want)
-            B[r, kernel.B_REFUSED] = copy.applied(vid) is not want  # SUMO refused the stop: asked again next step
+            kernel.pass_on(self.owner.copies[i], self.ids[i][a], self.A, self.B, r)
 
     def finish(self, t: float) -> None:
         """The outcomes of the episodes that ended this step (as EpisodeRunner.episode words them)."""
