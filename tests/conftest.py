@@ -41,6 +41,30 @@ def write_yaml(tmp_path):
     return write
 
 
+@pytest.fixture
+def copies_runner():
+    """copies_runner(dataset, count) -> (specs, runner): the first ``count`` selected episodes of a dataset
+    config (a dict, as in the YAML) and an EpisodeRunner on ``count`` network copies of one SUMO instance,
+    closed after the test."""
+    from mtp_sumo.data.config import dataset_intersection, parse_dataset
+    from mtp_sumo.data.episode import EpisodeRunner
+    from mtp_sumo.data.grid import episode_spec, select_ids
+    from mtp_sumo.sim.session import CopiesSession
+
+    runners = []
+
+    def make(dataset: dict, count: int):
+        config = parse_dataset(dataset)
+        specs = [episode_spec(config, int(i)) for i in select_ids(config, count)]
+        session = CopiesSession(dataset_intersection(config), config.step_s, n_copies=count, snapshot_seed=config.seed)
+        runners.append(EpisodeRunner(config, session))
+        return specs, runners[-1]
+
+    yield make
+    for runner in runners:
+        runner.close()
+
+
 @pytest.fixture(scope="session")
 def intersection():
     """The bundled cross intersection (networks/cross.net.xml, junction C)."""

@@ -114,18 +114,12 @@ def test_compiled_batches_are_the_python_path_on_drawn_junctions(which, tmp_path
     assert kernel_steps > 50 and STATUS_OK in {r.status for r in reference}
 
 
-def test_a_failing_episode_in_a_compiled_batch_fails_alone(monkeypatch):
+def test_a_failing_episode_in_a_compiled_batch_fails_alone(copies_runner):
     """An episode whose start raises (the test hook) is retried alone, the others are unchanged."""
-    config = parse_dataset(CROSS)
-    intersection = dataset_intersection(config)
-    specs = [episode_spec(config, int(i)) for i in select_ids(config, 5)]
-    runner = EpisodeRunner(config, CopiesSession(intersection, config.step_s, n_copies=5, snapshot_seed=config.seed))
-    try:
-        clean = run_episodes(runner, specs)
-        bad = specs[2].episode_id
-        failed = run_episodes(runner, specs, inject_failures={bad: 2})
-    finally:
-        runner.close()
+    specs, runner = copies_runner(CROSS, 5)
+    clean = run_episodes(runner, specs)
+    bad = specs[2].episode_id
+    failed = run_episodes(runner, specs, inject_failures={bad: 2})
     for i, (c, f) in enumerate(zip(clean, failed)):
         if i == 2:
             assert f.status == "failed" and "injected failure (attempt 2)" in f.reason
@@ -133,29 +127,23 @@ def test_a_failing_episode_in_a_compiled_batch_fails_alone(monkeypatch):
             assert c.status == f.status and np.array_equal(c.traj, f.traj)
 
 
-def test_an_agent_missing_from_sumo_fails_its_episode_alone(monkeypatch):
+def test_an_agent_missing_from_sumo_fails_its_episode_alone(monkeypatch, copies_runner):
     """An agent absent from SUMO's results (as if SUMO had not inserted it) fails its own episode with the
     Python path's message; the episodes beside it run on unchanged."""
-    config = parse_dataset(CROSS)
-    intersection = dataset_intersection(config)
-    specs = [episode_spec(config, int(i)) for i in select_ids(config, 4)]
-    runner = EpisodeRunner(config, CopiesSession(intersection, config.step_s, n_copies=4, snapshot_seed=config.seed))
-    try:
-        clean = run_episodes(runner, specs)
-        shared = CopiesSession.shared_results
-        calls = [0]
+    specs, runner = copies_runner(CROSS, 4)
+    clean = run_episodes(runner, specs)
+    shared = CopiesSession.shared_results
+    calls = [0]
 
-        def without_copy_2_a1(self):
-            results = shared(self)
-            calls[0] += 1
-            if calls[0] >= 30:  # from the 30th step on
-                results = {sid: r for sid, r in results.items() if sid != "k2.a1"}
-            return results
+    def without_copy_2_a1(self):
+        results = shared(self)
+        calls[0] += 1
+        if calls[0] >= 30:  # from the 30th step on
+            results = {sid: r for sid, r in results.items() if sid != "k2.a1"}
+        return results
 
-        monkeypatch.setattr(CopiesSession, "shared_results", without_copy_2_a1)
-        outcomes = runner.run_batch(specs)
-    finally:
-        runner.close()
+    monkeypatch.setattr(CopiesSession, "shared_results", without_copy_2_a1)
+    outcomes = runner.run_batch(specs)
     assert isinstance(outcomes[2], RuntimeError) and "agents a1 not in the network at t=3.0 s" in str(outcomes[2])
     for i in (0, 1, 3):
         assert outcomes[i].status == clean[i].status and np.array_equal(outcomes[i].traj, clean[i].traj)

@@ -76,18 +76,12 @@ def test_episodes_side_by_side_are_identical_to_episodes_alone(alone_and_side_by
             assert np.array_equal(res.traj, ref.traj) and np.array_equal(res.time_s, ref.time_s), ref.spec.episode_id
 
 
-def test_an_injected_failure_in_a_batch_fails_alone_then_recovers_on_retry():
-    config = parse_dataset(CONFIG)
-    intersection = dataset_intersection(config)
-    specs = [episode_spec(config, int(i)) for i in select_ids(config, 4)]
-    runner = EpisodeRunner(config, CopiesSession(intersection, config.step_s, n_copies=4, snapshot_seed=config.seed))
-    try:
-        clean = run_episodes(runner, specs)
-        bad = specs[1].episode_id
-        recovered = run_episodes(runner, specs, inject_failures={bad: 1})
-        failed = run_episodes(runner, specs, inject_failures={bad: 2})
-    finally:
-        runner.close()
+def test_an_injected_failure_in_a_batch_fails_alone_then_recovers_on_retry(copies_runner):
+    specs, runner = copies_runner(CONFIG, 4)
+    clean = run_episodes(runner, specs)
+    bad = specs[1].episode_id
+    recovered = run_episodes(runner, specs, inject_failures={bad: 1})
+    failed = run_episodes(runner, specs, inject_failures={bad: 2})
     for i, (c, r, f) in enumerate(zip(clean, recovered, failed)):
         assert np.array_equal(c.traj, r.traj) and c.status == r.status
         if i == 1:
