@@ -39,6 +39,21 @@ def controller_names(name: str) -> str:
     return label(name)
 
 
+def _check_copies(copies: int | None, runs, gui: bool = False) -> None:
+    """``--copies``: at least 1, and above 1 only where trials can run side by side (one error line)."""
+    from mtp_sumo.rollout import side_by_side_blocker
+
+    if copies is None:
+        return
+    if copies < 1:
+        raise ConfigError("--copies", f"must be at least 1, got {copies}")
+    for scenario, controller in runs:
+        why_not = side_by_side_blocker(scenario, controller, gui) if copies > 1 else None
+        if why_not is not None:
+            raise ConfigError("--copies", f"{scenario.name} with {controller}: trials cannot run side by side "
+                                          f"({why_not}); use --copies 1")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from mtp_sumo.experiments.run import run_scenario, summarise
     from mtp_sumo.sim.session import check_display
@@ -56,9 +71,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError("--trials", f"must be at least 1, got {trials}")
     if not 0 <= seed < 2**31:
         raise ConfigError("--seed", f"must be in [0, 2^31), got {seed}")
+    _check_copies(args.copies, [(scenario, controller)], args.gui)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{controller_names(controller)}"
     results = run_scenario(scenario, controller, trials, seed, out, gui=args.gui, progress=not args.quiet,
-                           screenshot_dir=Path(args.screenshot) if args.screenshot else None)
+                           screenshot_dir=Path(args.screenshot) if args.screenshot else None, copies=args.copies)
     print(summarise(results).line(controller_names(controller)))
     print(f"wrote {out / 'results.csv'}, trajectories.parquet, collisions.csv, vehicles.csv, timing.csv")
     return 0
@@ -75,9 +91,10 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ConfigError("--workers", f"must be at least 1, got {args.workers}")
     reference = args.reference or ("mtpnav" if "mtpnav" in controllers else controllers[-1])
+    _check_copies(args.copies, [(load_scenario(p), c) for p in args.scenarios for c in controllers])
     summary = run_benchmark([Path(p) for p in args.scenarios], controllers, args.trials, args.seed,
                             Path(args.out), workers=args.workers, reference=reference, progress=not args.quiet,
-                            executor=args.executor, ray_address=args.ray_address)
+                            executor=args.executor, ray_address=args.ray_address, copies=args.copies)
     print(markdown_table(summary, reference), end="")
     print(f"wrote {Path(args.out) / 'summary.csv'}, table.md, summary.png in {summary.attrs['wall_s']:.0f} s")
     return 0
@@ -224,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--gui", action="store_true", help="show the trials in sumo-gui (needs a display)")
     run.add_argument("--screenshot", metavar="DIR", help="with --gui: save every step as a PNG in DIR")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--copies", type=int, metavar="K",
+                     help="trials run side by side in one SUMO instance, on K copies of the network (the same "
+                          "results as one at a time; default: 12 where they can, 1 for sumo-gui, the kinematic "
+                          "ego, plug-ins, SUMO's own noise and large networks)")
     run.set_defaults(func=_cmd_run)
 
     bench = sub.add_parser("benchmark", help="paired trials of several controllers (the paper's Table 2)")
@@ -239,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
                                            "else the last one listed)")
     bench.add_argument("--out", default="runs/benchmark")
     bench.add_argument("--quiet", action="store_true")
+    bench.add_argument("--copies", type=int, metavar="K",
+                       help="trials each worker runs side by side in one SUMO instance (as mtp-sumo run --copies)")
     bench.set_defaults(func=_cmd_benchmark)
 
     plot = sub.add_parser("plot", help="figures of runs and datasets")

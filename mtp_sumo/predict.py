@@ -23,6 +23,7 @@ one future with probability 1.
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 from dataclasses import dataclass
@@ -298,6 +299,19 @@ class Predictor:
     def constant_velocity(cls, n_agents: int, past: int = 15, future: int = 25) -> "Predictor":
         cfg = ModelConfig(kind="cv", n_agents=n_agents, past=past, future=future)
         return cls(Checkpoint(cfg, {}, {}), fast=False)
+
+    def seeded(self, seed: int, latent_temperature: float | None = None) -> "Predictor":
+        """A predictor on this one's model (its weights and compiled path are shared, nothing is copied) with
+        its own latent generator seeded with ``seed`` and, if given, its own latent temperature: what one trial's
+        planner holds, so that trials run side by side (:func:`mtp_sumo.rollout.run_trials_side_by_side`) draw
+        what each would draw alone."""
+        clone = copy.copy(self)
+        clone.generator = torch.Generator().manual_seed(int(seed))
+        if latent_temperature is not None:
+            if not latent_temperature > 0.0:
+                raise ValueError(f"latent_temperature must be positive, got {latent_temperature}")
+            clone.latent_temperature = float(latent_temperature)
+        return clone
 
     @property
     def n_agents(self) -> int:

@@ -19,6 +19,7 @@ compares the two bit for bit).
 from __future__ import annotations
 
 import math
+import os
 import time
 import weakref
 from collections import deque
@@ -33,7 +34,7 @@ from mtp_sumo.config import Scenario
 from mtp_sumo.network import Intersection
 from mtp_sumo.plan import Controller, EgoCommand, Observation, controller_names, make_controller
 from mtp_sumo.sim.drivers import DecentralizedDrivers, make_drivers
-from mtp_sumo.sim.session import _ANGLE, _DIST, _LANE, _POS, _SPEED, SumoError, SumoSession
+from mtp_sumo.sim.session import _ANGLE, _DIST, _LANE, _POS, _SPEED, CopiesSession, SumoError, SumoSession
 from mtp_sumo.state import VehicleState
 from mtp_sumo.trial import EGO_ID, TrialSpec
 
@@ -587,3 +588,95 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
         if on_step is not None and not loop.ended:
             on_step(session, loop.states, controller)
     return loop.finish()
+
+
+def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersection: Intersection,
+                            specs: list[TrialSpec], controller_name: str, record: bool = True,
+                            before_trial=None) -> list[TrialResult | BaseException | None]:
+    """Up to K trials at once, trial i in network copy i of ``owner`` (one SUMO step for all of them): each is
+    :func:`run_trial` in its copy, and it is the same trial, bit for bit, as alone in a
+    :class:`~mtp_sumo.sim.session.SnapshotSession` (the copies never interact and all start from the t = 0
+    snapshot; tests/test_side_by_side.py). Only for controllers that keep their state per trial and command
+    speeds (:func:`side_by_side_blocker` says which runs qualify).
+
+    Returns per trial its :class:`TrialResult`, the SUMO error it raised itself (its copy is then released and
+    the others go on), or None where SUMO's shared step failed: then every trial still running is left
+    unfinished, to be run again alone (one trial's fault must not fail the others).
+    ``before_trial(copy, trial)`` runs before each trial starts (the tests' fault injection)."""
+    if len(specs) > len(owner.copies):
+        raise ValueError(f"{len(specs)} trials for {len(owner.copies)} network copies")
+    errors = (SumoError, *owner.errors)
+    outcomes: list[TrialResult | BaseException | None] = [None] * len(specs)
+    live: dict[int, tuple[ClosedLoop, Controller | None]] = {}
+    owner.use_profiles(scenario.all_profiles())  # before the owner's reset, which reloads SUMO if they changed
+    owner.reset(0)
+    names = controller_names(controller_name)
+    for i, spec in enumerate(specs):
+        copy = owner.copies[i]
+        try:
+            if before_trial is not None:
+                before_trial(copy, spec.trial)
+            controller = make_controller(controller_name, scenario, seed=spec.seed)
+            loop = ClosedLoop(copy, scenario, intersection, spec, controller, names, record=record)
+            loop.reset()
+            live[i] = (loop, controller)
+        except errors as exc:
+            outcomes[i] = exc
+            copy.release()
+    while live:
+        try:
+            owner.step()
+        except errors:
+            owner.abandon()  # SUMO itself failed: the trials still running are run again alone
+            break
+        for i, (loop, controller) in list(live.items()):
+            try:
+                obs = loop.advance()
+                if obs is not None:
+                    loop.apply(controller.step(obs))
+                if not loop.done:
+                    continue
+                outcomes[i] = loop.finish()
+            except errors as exc:
+                outcomes[i] = exc
+            del live[i]
+            owner.copies[i].release()
+    return outcomes
+
+
+#: trials ``mtp-sumo run`` and ``benchmark`` run side by side in one SUMO instance by default, where they may
+#: (:func:`default_trial_copies`): autopilot trials of four_agent_hard took 10.3-11.0 ms one at a time and
+#: 7.9-8.2 / 7.2-7.5 / 7.1-7.3 / 7.0-7.2 / 7.2-7.4 ms with 4 / 8 / 12 / 16 / 24 side by side (README "Harness speed")
+DEFAULT_TRIAL_COPIES = 12
+#: above this size of the junction's network file, trials run one at a time: restoring K copies of a city's
+#: network at every batch costs more than they save (measured: 12 autopilot trials on the 0.87 MB bs3d net
+#: 0.45 s alone against 1.03 s side by side, 1.75 against 5.51 s on the 5.5 MB DRT net; the bundled cross is 9 kB)
+SIDE_BY_SIDE_MAX_NET_BYTES = 250_000
+
+
+def side_by_side_blocker(scenario: Scenario, controller_name: str, gui: bool = False) -> str | None:
+    """Why trials of ``scenario`` with ``controller_name`` cannot run side by side
+    (:func:`run_trials_side_by_side`), or None if they can. Side by side needs: no sumo-gui (one network to
+    draw); SUMO drawing nothing random for the profiles (every copy starts from one t = 0 snapshot); the ego
+    commanded by speed (``moveToXY`` cannot tell the overlapping copies apart); and a built-in controller on
+    the built-in predictor (a plug-in's state may be shared between its instances)."""
+    if gui:
+        return "sumo-gui shows one network"
+    if any(p.sumo_draws_random for p in scenario.all_profiles().values()):
+        return "a driver profile has SUMO draw random numbers (each trial needs its own seed)"
+    if scenario.ego.control_mode.value == "kinematic":
+        return "the kinematic ego is placed with moveToXY, which cannot tell network copies apart"
+    if ":" in controller_name:
+        return "a plug-in planner may share state between trials"
+    if controller_name == "mtpnav" and scenario.ego.mtpnav.predictor is not None:
+        return "a plug-in predictor may share state between trials"
+    return None
+
+
+def default_trial_copies(scenario: Scenario, controller_name: str, intersection: Intersection,
+                         gui: bool = False) -> int:
+    """Trials run side by side by default: :data:`DEFAULT_TRIAL_COPIES` where they can
+    (:func:`side_by_side_blocker`) and the network is small (:data:`SIDE_BY_SIDE_MAX_NET_BYTES`), else 1."""
+    if side_by_side_blocker(scenario, controller_name, gui) is not None:
+        return 1
+    return DEFAULT_TRIAL_COPIES if os.path.getsize(intersection.net_file) <= SIDE_BY_SIDE_MAX_NET_BYTES else 1

@@ -41,6 +41,7 @@ class _Job:
     trials: int
     seed: int
     out_dir: str
+    copies: int | None = None  #: trials side by side (None: run_scenario's default)
 
 
 def _run_job(job: _Job) -> tuple[str, str, str]:
@@ -49,7 +50,7 @@ def _run_job(job: _Job) -> tuple[str, str, str]:
 
     scenario = load_scenario(job.scenario_path)
     run_scenario(scenario, job.controller, job.trials, job.seed, Path(job.out_dir), progress=False,
-                 echo=lambda _line: None)
+                 echo=lambda _line: None, copies=job.copies)
     from mtp_sumo.plan import controller_names
 
     return scenario.name, controller_names(job.controller), job.out_dir
@@ -164,17 +165,18 @@ def plot_summary(summary: pd.DataFrame, path: Path) -> None:
 
 def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: int, seed: int, out_dir: Path,
                   workers: int = 1, reference: str | None = None, progress: bool = True, executor: str = "local",
-                  ray_address: str | None = None) -> pd.DataFrame:
+                  ray_address: str | None = None, copies: int | None = None) -> pd.DataFrame:
     """Run every (scenario, controller) pair on ``workers`` processes (``executor`` local or ray, one
-    SUMO per process) and write the summary."""
+    SUMO per process; ``copies`` trials side by side in each, None: run_scenario's default) and write the
+    summary."""
     from mtp_sumo.parallel import TaskFailed, make_executor
 
     out_dir = Path(out_dir)
     names = [load_scenario(p).name for p in scenario_paths]  # validates every scenario up front
     from mtp_sumo.plan import controller_names
 
-    jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / name / controller_names(c)).resolve()))
-            for p, name in zip(scenario_paths, names) for c in controllers]
+    jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / name / controller_names(c)).resolve()),
+                 copies) for p, name in zip(scenario_paths, names) for c in controllers]
     runs: dict[tuple[str, str], Path] = {}
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="benchmark", unit="run", disable=not progress)

@@ -29,8 +29,8 @@ from tqdm import tqdm
 
 from mtp_sumo.config import Scenario
 from mtp_sumo.network import resolve_intersection
-from mtp_sumo.rollout import TrialResult, run_trial
-from mtp_sumo.sim.session import SumoError, trial_session
+from mtp_sumo.rollout import TrialResult, run_trial, default_trial_copies, run_trials_side_by_side, side_by_side_blocker
+from mtp_sumo.sim.session import CopiesSession, SumoError, trial_session
 from mtp_sumo.trial import sample_trial
 from mtp_sumo.viz.gui import GuiViewer
 
@@ -122,51 +122,87 @@ def _atomic_write(path: Path, write) -> None:
 
 def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, out_dir: Path | None,
                  gui: bool = False, progress: bool = True, echo=print, trial_hook=None,
-                 screenshot_dir: Path | None = None) -> pd.DataFrame:
+                 screenshot_dir: Path | None = None, copies: int | None = None) -> pd.DataFrame:
     """Run ``trials`` paired trials; returns the results table (and writes it if ``out_dir``).
 
     Trial k uses the seed derived from (seed, k), the same for every controller. A SUMO error
     in one trial is recorded in that trial's ``error`` column and the next trials still run.
     ``trial_hook(session, trial)`` runs before each trial (used by tests to inject faults).
     With ``gui``, the controller's plan is drawn live and, with ``screenshot_dir``, every step
-    is saved as a PNG there.
+    is saved as a PNG there. ``copies``: trials run side by side in one SUMO instance
+    (:func:`~mtp_sumo.rollout.run_trials_side_by_side`; the same results as one at a time); None: as many as
+    :func:`~mtp_sumo.rollout.default_trial_copies` (12 on the bundled cross), 1: one at a time.
     """
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
+    if copies is None:
+        copies = default_trial_copies(scenario, controller, intersection, gui)
+    elif copies < 1:
+        raise ValueError(f"copies must be at least 1, got {copies}")
+    elif copies > 1 and (why_not := side_by_side_blocker(scenario, controller, gui)) is not None:
+        raise ValueError(f"trials cannot run side by side here: {why_not}")
     session = trial_session(intersection, scenario.simulation.step_s, scenario.all_profiles(), gui=gui,
                             gui_delay_ms=50 if gui else 0)
+    owner = CopiesSession(intersection, scenario.simulation.step_s, n_copies=min(copies, trials),
+                          profiles=scenario.all_profiles()) if copies > 1 and trials > 1 else None
     rows, timing_rows, traj_frames, collision_rows, planning_rows, runtime_rows = [], [], [], [], [], []
     vehicle_rows = []
-    bar = tqdm(range(trials), desc=f"{scenario.name}/{controller}", unit="trial",
+    record = out_dir is not None
+    bar = tqdm(total=trials, desc=f"{scenario.name}/{controller}", unit="trial",
                disable=not progress or trials < 2, leave=False)
-    try:
-        for k in bar:
-            spec = sample_trial(scenario, intersection, k, run_seed=seed)
-            vehicle_rows += [_vehicle_row(k, v) for v in spec.vehicles]
-            try:
-                if trial_hook is not None:
-                    trial_hook(session, k)
-                viewer = GuiViewer(screenshot_dir, trial=k) if gui else None
-                result = run_trial(session, scenario, intersection, spec, controller, record=out_dir is not None,
-                                   on_step=viewer)
-            except (SumoError, *session.errors) as exc:
+
+    def alone(k: int, spec) -> TrialResult:
+        """Trial k by itself in ``session`` (a SUMO error: the row's ``error``). libsumo runs one SUMO per process,
+        so beside side-by-side batches the network copies' instance is closed first and this one after."""
+        if owner is not None:
+            owner.abandon()
+        try:
+            if trial_hook is not None:
+                trial_hook(session, k)
+            viewer = GuiViewer(screenshot_dir, trial=k) if gui else None
+            return run_trial(session, scenario, intersection, spec, controller, record=record, on_step=viewer)
+        except (SumoError, *session.errors) as exc:
+            session.abandon()
+            return _error_result(spec, controller, exc)
+        finally:
+            if owner is not None:
                 session.abandon()
-                message = " ".join(str(exc).split()) or type(exc).__name__
-                result = TrialResult(trial=k, seed=spec.seed, controller=controller, error=message)
-            rows.append(_result_row(result))
-            timing_rows.append(_timing_row(result))
-            runtime_rows += [(k, 1e3 * rt) for rt in result.planning_runtimes_s]
-            if result.trajectory:
-                frame = pd.DataFrame(result.trajectory, columns=[
-                    "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"])
-                frame.insert(0, "trial", k)
-                traj_frames.append(frame)
-            planning_rows += [{"trial": k, **entry} for entry in result.planning_log]
-            collision_rows += [{"trial": k, "time_s": e.time_s, "a": e.a, "b": e.b, "source": e.source,
-                                "involves_ego": int(e.involves_ego)} for e in result.collisions]
-            tqdm.write(_trial_line(result)) if progress and trials >= 2 else echo(_trial_line(result))
+
+    try:
+        batch = owner.n_copies if owner is not None else 1
+        for first in range(0, trials, batch):
+            ks = range(first, min(first + batch, trials))
+            specs = [sample_trial(scenario, intersection, k, run_seed=seed) for k in ks]
+            if owner is not None:
+                outcomes = run_trials_side_by_side(owner, scenario, intersection, specs, controller, record=record,
+                                                   before_trial=trial_hook)
+            else:
+                outcomes = [None] * len(specs)
+            for k, spec, outcome in zip(ks, specs, outcomes):
+                vehicle_rows += [_vehicle_row(k, v) for v in spec.vehicles]
+                if outcome is None:  # one at a time, or SUMO's shared step failed: the trial alone
+                    result = alone(k, spec)
+                elif isinstance(outcome, BaseException):
+                    result = _error_result(spec, controller, outcome)
+                else:
+                    result = outcome
+                rows.append(_result_row(result))
+                timing_rows.append(_timing_row(result))
+                runtime_rows += [(k, 1e3 * rt) for rt in result.planning_runtimes_s]
+                if result.trajectory:
+                    frame = pd.DataFrame(result.trajectory, columns=[
+                        "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"])
+                    frame.insert(0, "trial", k)
+                    traj_frames.append(frame)
+                planning_rows += [{"trial": k, **entry} for entry in result.planning_log]
+                collision_rows += [{"trial": k, "time_s": e.time_s, "a": e.a, "b": e.b, "source": e.source,
+                                    "involves_ego": int(e.involves_ego)} for e in result.collisions]
+                tqdm.write(_trial_line(result)) if progress and trials >= 2 else echo(_trial_line(result))
+                bar.update(1)
     finally:
         bar.close()
         session.close()
+        if owner is not None:
+            owner.close()
     results = pd.DataFrame(rows, columns=RESULT_COLUMNS)
     vehicles = pd.DataFrame(vehicle_rows, columns=VEHICLE_COLUMNS)
     capped = vehicles[vehicles["drawn_target_speed_mps"].notna()]
@@ -197,6 +233,12 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
             columns=["trial", "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]))
         _atomic_write(out_dir / "trajectories.parquet", lambda p: traj.to_parquet(p, index=False))
     return results
+
+
+def _error_result(spec, controller: str, exc: BaseException) -> TrialResult:
+    """The result row of a trial that a SUMO error ended: its message, one line."""
+    message = " ".join(str(exc).split()) or type(exc).__name__
+    return TrialResult(trial=spec.trial, seed=spec.seed, controller=controller, error=message)
 
 
 def _trial_line(r: TrialResult) -> str:

@@ -144,9 +144,8 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
             from mtp_sumo.model.checkpoint import CheckpointError
 
             raise CheckpointError(f"the predictor predicts {predictor.n_agents} agents, the scenario has {n_agents}")
-        if hasattr(predictor, "generator"):  # the MTP predictor: seeded latent samples, its temperature
-            predictor.generator.manual_seed(int(seed))
-            predictor.latent_temperature = cfg.latent_temperature  # the predictor is shared; set per trial
+        if hasattr(predictor, "seeded"):  # the MTP predictor (shared): this trial's latent samples, its temperature
+            predictor = predictor.seeded(seed, cfg.latent_temperature)
         weights = CostWeights(smooth=cfg.w_sm, reference=cfg.w_ref, collision=cfg.w_col, probability=cfg.w_p)
         return Controller(name, MTPnav(predictor, weights, collision_against=cfg.collision_against,
                                          brake_decels=cfg.brake_decels, accelerate=cfg.accelerate,
