@@ -23,7 +23,11 @@ Variants, each timed ``--episodes`` times, with the order rotated every round:
 * ``harness_autopilot_python``: ``harness_autopilot`` on the Python path of each step (``compiled=False``:
   no compiled kernel, the reference the compiled step is measured against);
 * ``harness_mpc``: ``run_trial(..., "mpc", record=True)``; its planner time (``planning_runtimes_s``)
-  is reported separately so that harness overhead and planning cost can be told apart.
+  is reported separately so that harness overhead and planning cost can be told apart;
+* ``side_by_side_autopilot`` (a phase of its own after the others: libsumo runs one SUMO per process):
+  ``--copies`` copies of the same autopilot episode at once on a network with that many copies of the
+  junction (``run_trials_side_by_side``, what ``mtp-sumo run`` and ``benchmark`` do by default), the time
+  of a batch divided by ``--copies``; then ``bare`` once more (``bare_after``), to show the machine's drift.
 
 An episode's time includes reset and insertion, for bare SUMO too. "loop" figures subtract the median
 bare setup time (the same reset + add_vehicle calls) to give the per-step cost of the loop alone.
@@ -46,8 +50,8 @@ from pathlib import Path
 
 from mtp_sumo.config import load_scenario
 from mtp_sumo.network import resolve_intersection
-from mtp_sumo.rollout import run_trial
-from mtp_sumo.sim.session import SnapshotSession, SumoSession, trial_session
+from mtp_sumo.rollout import DEFAULT_TRIAL_COPIES, run_trial, run_trials_side_by_side
+from mtp_sumo.sim.session import CopiesSession, SnapshotSession, SumoSession, trial_session
 from mtp_sumo.trial import sample_trial
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -230,6 +234,26 @@ def pick_trial(session, scenario, intersection, first: int, n_steps: int, tries:
     raise SystemExit(f"no trial in {first}..{first + tries - 1} runs {n_steps} steps without an ego collision")
 
 
+def side_by_side_episodes(scenario, intersection, spec, n_steps: int, copies: int, batches: int, warmup: int
+                          ) -> list[tuple[float, float]]:
+    """(wall, CPU) ms per episode of ``batches`` timed batches of ``copies`` autopilot episodes side by side."""
+    owner = CopiesSession(intersection, scenario.simulation.step_s, n_copies=copies, profiles=scenario.all_profiles())
+    out = []
+    try:
+        for rnd in range(warmup + batches):
+            gc.collect()
+            t0 = _now()
+            results = run_trials_side_by_side(owner, scenario, intersection, [spec] * copies, "autopilot", record=True)
+            dt = _ms(t0, _now())
+            for r in results:
+                check_full(r, "side_by_side_autopilot", n_steps)
+            if rnd >= warmup:
+                out.append((dt[0] / copies, dt[1] / copies))
+    finally:
+        owner.close()
+    return out
+
+
 def median(xs):
     return statistics.median(xs)
 
@@ -247,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trial", type=int, default=0, help="first trial index to try (default 0)")
     ap.add_argument("--episodes", type=int, default=30, help="timed episodes per variant (default 30)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed rounds first (default 2)")
+    ap.add_argument("--copies", type=int, default=DEFAULT_TRIAL_COPIES,
+                    help=f"episodes side by side in the side_by_side_autopilot phase (default {DEFAULT_TRIAL_COPIES})")
     args = ap.parse_args(argv)
     load_start = os.getloadavg()
 
@@ -297,6 +323,18 @@ def main(argv: list[str] | None = None) -> int:
                         planning.append(sum(result.planning_runtimes_s) * 1e3)
     finally:
         session.close()
+    side = side_by_side_episodes(scenario, intersection, spec, n_steps, args.copies, args.episodes, args.warmup)
+    session = trial_session(intersection, step_s, scenario.all_profiles())
+    try:
+        bare_after = [[], []]
+        for rnd in range(args.warmup + args.episodes):
+            gc.collect()
+            setup, stepping = bare_episode(session, spec, n_steps)
+            if rnd >= args.warmup:
+                for c in range(2):
+                    bare_after[c].append(setup[c] + stepping[c])
+    finally:
+        session.close()
     load_end = os.getloadavg()
 
     def us_step(ms: float) -> float:
@@ -340,6 +378,14 @@ def main(argv: list[str] | None = None) -> int:
         mpc_wo = wall["med"]["harness_mpc"] - plan_ms
         print(f"{'  mpc: planner time':27s} {plan_ms:9.2f}   (harness_mpc minus planner: {mpc_wo:.2f} ms, "
               f"{mpc_wo / wall['med']['bare']:.2f} x bare)")
+    side_wall, side_cpu = median([w for w, _ in side]), median([c for _, c in side])
+    after_wall, after_cpu = median(bare_after[0]), median(bare_after[1])
+    print(f"{'side_by_side_autopilot':27s} {side_wall:9.2f} {'':17s}{us_step(side_wall):8.1f} "
+          f"{side_wall / wall['med']['bare']:7.2f} {side_cpu:8.2f} {side_cpu / cpu['med']['bare']:7.2f}"
+          f"   ({args.copies} episodes at once on {args.copies} network copies; per episode)")
+    print(f"{'bare_after':27s} {after_wall:9.2f} {'':17s}{us_step(after_wall):8.1f} "
+          f"{after_wall / wall['med']['bare']:7.2f} {after_cpu:8.2f} {after_cpu / cpu['med']['bare']:7.2f}"
+          f"   (bare again, after the side-by-side phase)")
     print()
     print("x bare: episode time over bare SUMO's (the same reset + insert + steps); cpu = this thread's CPU "
           "time (robust to other processes);")
@@ -372,6 +418,13 @@ def main(argv: list[str] | None = None) -> int:
             figures[f"harness_{key}_loop_us_per_step{tag}"] = round(us_step(loop[v]), 3)
             figures[f"ratio_{key}{tag}"] = round(med[v] / med["bare"], 4)
             figures[f"loop_ratio_{key}{tag}"] = round(loop[v] / loop["bare"], 4)
+    figures["side_by_side_copies"] = args.copies
+    figures["side_by_side_autopilot_ms_per_episode"] = round(side_wall, 4)
+    figures["side_by_side_autopilot_ms_per_episode_cpu"] = round(side_cpu, 4)
+    figures["ratio_side_by_side_autopilot"] = round(side_wall / wall["med"]["bare"], 4)
+    figures["ratio_side_by_side_autopilot_cpu"] = round(side_cpu / cpu["med"]["bare"], 4)
+    figures["bare_after_ms_per_episode"] = round(after_wall, 4)
+    figures["ratio_side_by_side_autopilot_vs_bare_after"] = round(side_wall / after_wall, 4)
     figures["speedup_compiled_vs_python"] = round(wall["med"]["harness_autopilot_python"]
                                                   / wall["med"]["harness_autopilot"], 4)
     figures["mpc_planning_ms_per_episode"] = round(plan_ms, 4)

@@ -70,3 +70,15 @@ def test_env_speed_script_times_both_paths_on_the_same_episodes(capsys):
     figures = _last_json(capsys)
     assert set(figures["steps_per_s"]) == {"compiled", "python"} and all(v > 0 for v in figures["steps_per_s"].values())
     assert figures["episodes_ended"] >= 1 and figures["speedup"] > 0
+
+
+def test_harness_speed_script_times_every_variant_and_the_side_by_side_phase(capsys):
+    from benchmarks import harness_speed
+
+    assert harness_speed.main(["--episodes", "2", "--warmup", "0", "--copies", "3"]) == 0
+    figures = _last_json(capsys)
+    assert figures["steps"] == 300 and figures["side_by_side_copies"] == 3
+    for key in ("bare_ms_per_episode", "harness_autopilot_ms_per_episode", "harness_autopilot_python_ms_per_episode",
+                "harness_mpc_ms_per_episode", "side_by_side_autopilot_ms_per_episode", "bare_after_ms_per_episode"):
+        assert figures[key] > 0, key
+    assert figures["ratio_side_by_side_autopilot"] > 0 and figures["replay_max_speed_diff_mps"] == 0
