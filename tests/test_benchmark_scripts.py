@@ -82,3 +82,12 @@ def test_harness_speed_script_times_every_variant_and_the_side_by_side_phase(cap
                 "harness_mpc_ms_per_episode", "side_by_side_autopilot_ms_per_episode", "bare_after_ms_per_episode"):
         assert figures[key] > 0, key
     assert figures["ratio_side_by_side_autopilot"] > 0 and figures["replay_max_speed_diff_mps"] == 0
+
+
+def test_trial_copies_script_times_each_number_of_trials_side_by_side(capsys):
+    from benchmarks import trial_copies
+
+    assert trial_copies.main(["--trials", "4", "--copies", "1,2", "--rounds", "1"]) == 0
+    figures = _last_json(capsys)
+    assert set(figures["ms_per_trial"]) == {"1", "2"} and figures["best"] in (1, 2)
+    assert all(len(v) == 1 and v[0] > 0 for v in figures["ms_per_trial"].values())
