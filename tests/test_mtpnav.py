@@ -236,8 +236,9 @@ def test_a_driver_who_may_not_yield_counts_in_the_collision_term():
 
 
 def test_each_trial_samples_at_its_scenarios_latent_temperature():
-    """The predictor is loaded once per process and shared by the trials: every controller sets the
-    temperature of its own scenario (a trial at the default after one at 2 samples at the default)."""
+    """The model is loaded once per process and shared by the trials; each controller holds its own view of
+    it (``Predictor.seeded``) at its scenario's temperature, so that a trial at the default made after one at
+    2 samples at the default, and the first keeps its 2 (trials may run side by side)."""
     from mtp_sumo.config import load_scenario
     from mtp_sumo.plan import make_controller
 
@@ -247,8 +248,10 @@ def test_each_trial_samples_at_its_scenarios_latent_temperature():
     first = make_controller("mtpnav", wide, seed=1)
     assert first.planner.predictor.latent_temperature == 2.0
     second = make_controller("mtpnav", base, seed=1)
-    assert second.planner.predictor is first.planner.predictor
+    assert second.planner.predictor is not first.planner.predictor
+    assert second.planner.predictor.ckpt is first.planner.predictor.ckpt  # one model, one compiled path
     assert second.planner.predictor.latent_temperature == base.ego.mtpnav.latent_temperature
+    assert first.planner.predictor.latent_temperature == 2.0
 
 
 def test_non_yielding_top_speed_comes_from_the_scenario_profiles():
