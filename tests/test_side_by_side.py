@@ -88,6 +88,30 @@ def test_a_trials_own_sumo_error_fails_it_alone(repo_root, copies):
     pd.testing.assert_frame_equal(faulty.drop(index=1), clean.drop(index=1))
 
 
+def test_a_car_sumo_never_inserts_fails_its_trial_alone_as_one_at_a_time(repo_root, monkeypatch):
+    """Trial 2's agent1 is withdrawn before it departs (the error raised mid-trial, in the loop): the same row
+    error side by side as one at a time, and the other trials as without it."""
+    from mtp_sumo.sim.session import SumoSession
+
+    scenario = load_scenario(repo_root / "scenarios" / "three_agent_hard.yaml")
+    add = SumoSession.add_vehicle
+
+    def add_then_withdraw(self, vehicle):
+        add(self, vehicle)
+        if getattr(self, "withdraw", False) and vehicle.vehicle_id == "agent1":
+            self.sumo.vehicle.remove(self.fixed_state("agent1")[0])
+
+    def hook(session, trial):
+        session.withdraw = trial == 2
+
+    monkeypatch.setattr(SumoSession, "add_vehicle", add_then_withdraw)
+    alone = _run(scenario, "mpc", 5, 1, None, trial_hook=hook)
+    side = _run(scenario, "mpc", 5, 3, None, trial_hook=hook)
+    pd.testing.assert_frame_equal(alone, side)
+    errors = side["error"].fillna("").tolist()
+    assert "did not insert vehicle agent1" in errors[2] and errors.count("") == 4
+
+
 def test_a_failing_shared_step_runs_the_unfinished_trials_again_alone(repo_root, monkeypatch):
     """SUMO's step for every copy fails once, mid-batch: the trials still running are run alone and every
     trial's result is as without the failure; the next batch runs side by side again."""
