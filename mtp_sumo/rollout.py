@@ -592,7 +592,7 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
 
 def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersection: Intersection,
                             specs: list[TrialSpec], controller_name: str, record: bool = True,
-                            before_trial=None) -> list[TrialResult | BaseException | None]:
+                            before_trial=None, on_done=None) -> list[TrialResult | BaseException | None]:
     """Up to K trials at once, trial i in network copy i of ``owner`` (one SUMO step for all of them): each is
     :func:`run_trial` in its copy, and it is the same trial, bit for bit, as alone in a
     :class:`~mtp_sumo.sim.session.SnapshotSession` (the copies never interact and all start from the t = 0
@@ -602,7 +602,8 @@ def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersecti
     Returns per trial its :class:`TrialResult`, the SUMO error it raised itself (its copy is then released and
     the others go on), or None where SUMO's shared step failed: then every trial still running is left
     unfinished, to be run again alone (one trial's fault must not fail the others).
-    ``before_trial(copy, trial)`` runs before each trial starts (the tests' fault injection)."""
+    ``before_trial(copy, trial)`` runs before each trial starts (the tests' fault injection); ``on_done(i)`` as
+    soon as trial i has its outcome (a progress bar)."""
     if len(specs) > len(owner.copies):
         raise ValueError(f"{len(specs)} trials for {len(owner.copies)} network copies")
     errors = (SumoError, *owner.errors)
@@ -623,6 +624,8 @@ def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersecti
         except errors as exc:
             outcomes[i] = exc
             copy.release()
+            if on_done is not None:
+                on_done(i)
     while live:
         try:
             owner.step()
@@ -641,6 +644,8 @@ def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersecti
                 outcomes[i] = exc
             del live[i]
             owner.copies[i].release()
+            if on_done is not None:
+                on_done(i)
     return outcomes
 
 

@@ -195,3 +195,26 @@ def torch_equal(a, b) -> bool:
     import torch
 
     return bool(torch.equal(a, b))
+
+
+def test_each_trial_reports_when_it_is_done(repo_root, intersection):
+    """``on_done(i)`` once per trial, as it finishes (the progress bar), the errored one included."""
+    from mtp_sumo.rollout import run_trials_side_by_side
+    from mtp_sumo.trial import sample_trial
+
+    scenario = load_scenario(repo_root / "scenarios" / "two_agent_hard.yaml")
+    specs = [sample_trial(scenario, intersection, k) for k in range(4)]
+    owner = CopiesSession(intersection, scenario.simulation.step_s, n_copies=4, profiles=scenario.all_profiles())
+    done: list[int] = []
+
+    def hook(copy, trial):
+        if trial == 3:
+            copy.sumo.vehicle.setSpeed("no_such_vehicle", 1.0)
+
+    try:
+        outcomes = run_trials_side_by_side(owner, scenario, intersection, specs, "autopilot", before_trial=hook,
+                                           on_done=done.append)
+    finally:
+        owner.close()
+    assert done[0] == 3 and sorted(done) == [0, 1, 2, 3]  # the failed start first, the others as they end
+    assert isinstance(outcomes[3], Exception) and all(o.trial == k for k, o in enumerate(outcomes[:3]))

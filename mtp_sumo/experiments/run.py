@@ -174,13 +174,14 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
             specs = [sample_trial(scenario, intersection, k, run_seed=seed) for k in ks]
             if owner is not None:
                 outcomes = run_trials_side_by_side(owner, scenario, intersection, specs, controller, record=record,
-                                                   before_trial=trial_hook)
+                                                   before_trial=trial_hook, on_done=lambda _i: bar.update(1))
             else:
                 outcomes = [None] * len(specs)
             for k, spec, outcome in zip(ks, specs, outcomes):
                 vehicle_rows += [_vehicle_row(k, v) for v in spec.vehicles]
                 if outcome is None:  # one at a time, or SUMO's shared step failed: the trial alone
                     result = alone(k, spec)
+                    bar.update(1)
                 elif isinstance(outcome, BaseException):
                     result = _error_result(spec, controller, outcome)
                 else:
@@ -197,7 +198,6 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
                 collision_rows += [{"trial": k, "time_s": e.time_s, "a": e.a, "b": e.b, "source": e.source,
                                     "involves_ego": int(e.involves_ego)} for e in result.collisions]
                 tqdm.write(_trial_line(result)) if progress and trials >= 2 else echo(_trial_line(result))
-                bar.update(1)
     finally:
         bar.close()
         session.close()
