@@ -56,13 +56,6 @@ def _run_job(job: _Job) -> tuple[str, str, str]:
     return scenario.name, controller_names(job.controller), job.out_dir
 
 
-def _controller_cost_rank(controller: str) -> int:
-    """Which controllers' runs take longest, for the order runs start in: MTPnav (and a plug-in, unknown)
-    plans with a learned predictor every step (Table 2: 14-46 s of planning per run of 50 trials), the
-    MPC's planning is about 1.5 s a run, the autopilot plans nothing."""
-    return {"autopilot": 0, "mpc": 1}.get(controller, 2)
-
-
 def _paired_p(a: np.ndarray, b: np.ndarray) -> float:
     """Two-sided Wilcoxon signed-rank p-value of paired samples (1.0 when they never differ)."""
     d = a - b
@@ -185,10 +178,6 @@ def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: in
 
     jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / s.name / controller_names(c)).resolve()),
                  copies) for p, s in zip(scenario_paths, scenarios) for c in controllers]
-    # the longest runs first, so that no worker is left with a long one at the end (the results do not depend
-    # on the order)
-    agents = {str(Path(p).resolve()): len(s.agents) + 1 for p, s in zip(scenario_paths, scenarios)}
-    jobs.sort(key=lambda job: (_controller_cost_rank(job.controller), agents[job.scenario_path]), reverse=True)
     runs: dict[tuple[str, str], Path] = {}
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="benchmark", unit="run", disable=not progress)
