@@ -576,18 +576,31 @@ def run_trial(session: SumoSession, scenario: Scenario, intersection: Intersecti
     ``stage_times``, if given, accumulates the loop's time per stage (profiling). ``compiled=False``: the
     Python path of every step (:class:`ClosedLoop`'s ``compiled``).
     """
-    controller: Controller | None = make_controller(controller_name, scenario, seed=spec.seed)
-    loop = ClosedLoop(session, scenario, intersection, spec, controller, controller_names(controller_name),
-                      record=record, stage_times=stage_times, compiled=compiled)
-    loop.reset()
+    loop, controller = _start_trial(session, scenario, intersection, spec, controller_name, record=record,
+                                    stage_times=stage_times, compiled=compiled)
     while not loop.done:
-        obs = loop.advance()
-        if obs is not None:
-            loop.apply(controller.step(obs))
-            loop.lap("controller")
+        _step_trial(loop, controller)
         if on_step is not None and not loop.ended:
             on_step(session, loop.states, controller)
     return loop.finish()
+
+
+def _start_trial(session: SumoSession, scenario: Scenario, intersection: Intersection, spec: TrialSpec,
+                 controller_name: str, **loop_options) -> tuple[ClosedLoop, Controller | None]:
+    """A trial's controller and its :class:`ClosedLoop` in ``session``, reset (its vehicles in, no step yet)."""
+    controller = make_controller(controller_name, scenario, seed=spec.seed)
+    loop = ClosedLoop(session, scenario, intersection, spec, controller, controller_names(controller_name),
+                      **loop_options)
+    loop.reset()
+    return loop, controller
+
+
+def _step_trial(loop: ClosedLoop, controller: Controller | None) -> None:
+    """One step of a trial: the loop up to the ego's command, then the controller's command while it drives."""
+    obs = loop.advance()
+    if obs is not None:
+        loop.apply(controller.step(obs))
+        loop.lap("controller")
 
 
 def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersection: Intersection,
@@ -611,16 +624,12 @@ def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersecti
     live: dict[int, tuple[ClosedLoop, Controller | None]] = {}
     owner.use_profiles(scenario.all_profiles())  # before the owner's reset, which reloads SUMO if they changed
     owner.reset(0)
-    names = controller_names(controller_name)
     for i, spec in enumerate(specs):
         copy = owner.copies[i]
         try:
             if before_trial is not None:
                 before_trial(copy, spec.trial)
-            controller = make_controller(controller_name, scenario, seed=spec.seed)
-            loop = ClosedLoop(copy, scenario, intersection, spec, controller, names, record=record)
-            loop.reset()
-            live[i] = (loop, controller)
+            live[i] = _start_trial(copy, scenario, intersection, spec, controller_name, record=record)
         except errors as exc:
             outcomes[i] = exc
             copy.release()
@@ -634,9 +643,7 @@ def run_trials_side_by_side(owner: CopiesSession, scenario: Scenario, intersecti
             break
         for i, (loop, controller) in list(live.items()):
             try:
-                obs = loop.advance()
-                if obs is not None:
-                    loop.apply(controller.step(obs))
+                _step_trial(loop, controller)
                 if not loop.done:
                     continue
                 outcomes[i] = loop.finish()
