@@ -40,18 +40,12 @@ def controller_names(name: str) -> str:
 
 
 def _check_copies(copies: int | None, runs, gui: bool = False) -> None:
-    """``--copies``: at least 1, and above 1 only where trials can run side by side (one error line)."""
-    from mtp_sumo.rollout import side_by_side_blocker
+    """``--copies``, for every (scenario, controller) run before the first starts (one error line)."""
+    from mtp_sumo.rollout import check_trial_copies
 
-    if copies is None:
-        return
-    if copies < 1:
-        raise ConfigError("--copies", f"must be at least 1, got {copies}")
-    for scenario, controller in runs:
-        why_not = side_by_side_blocker(scenario, controller, gui) if copies > 1 else None
-        if why_not is not None:
-            raise ConfigError("--copies", f"{scenario.name} with {controller}: trials cannot run side by side "
-                                          f"({why_not}); use --copies 1")
+    if copies is not None:
+        for scenario, controller in runs:
+            check_trial_copies(copies, scenario, controller, gui, field="--copies")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:

@@ -30,7 +30,7 @@ from operator import itemgetter
 import numpy as np
 
 from mtp_sumo.collisions import _REACH_M, colliding_pairs
-from mtp_sumo.config import Scenario
+from mtp_sumo.config import ConfigError, Scenario
 from mtp_sumo.network import Intersection
 from mtp_sumo.plan import Controller, EgoCommand, Observation, controller_names, make_controller
 from mtp_sumo.sim.drivers import DecentralizedDrivers, make_drivers
@@ -683,6 +683,19 @@ def side_by_side_blocker(scenario: Scenario, controller_name: str, gui: bool = F
     if controller_name == "mtpnav" and scenario.ego.mtpnav.predictor is not None:
         return "a plug-in predictor may share state between trials"
     return None
+
+
+def check_trial_copies(copies: int, scenario: Scenario, controller_name: str, gui: bool = False,
+                       field: str = "copies") -> None:
+    """The one rule for an asked-for number of trials side by side: at least 1, and above 1 only where
+    :func:`side_by_side_blocker` lets them. Raises a one-line :class:`~mtp_sumo.config.ConfigError` on
+    ``field`` (``--copies`` from the CLI, which checks every run of a benchmark before the first starts)."""
+    if copies < 1:
+        raise ConfigError(field, f"must be at least 1, got {copies}")
+    why_not = side_by_side_blocker(scenario, controller_name, gui) if copies > 1 else None
+    if why_not is not None:
+        raise ConfigError(field, f"{scenario.name} with {controller_name}: trials cannot run side by side "
+                                 f"({why_not}); use {field} 1")
 
 
 def default_trial_copies(scenario: Scenario, controller_name: str, intersection: Intersection,

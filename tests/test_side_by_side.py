@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from mtp_sumo.config import load_scenario, parse_scenario
+from mtp_sumo.config import ConfigError, load_scenario, parse_scenario
 from mtp_sumo.experiments.run import run_scenario
 from mtp_sumo.rollout import DEFAULT_TRIAL_COPIES, default_trial_copies, side_by_side_blocker
 from mtp_sumo.sim.session import CopiesSession, SumoError
@@ -144,8 +144,24 @@ def test_the_default_and_what_blocks_side_by_side(repo_root, intersection, monke
     assert "random" in side_by_side_blocker(noisy, "autopilot")
     monkeypatch.setattr("mtp_sumo.rollout.SIDE_BY_SIDE_MAX_NET_BYTES", 1000)  # the cross is 9 kB
     assert default_trial_copies(scenario, "mtpnav", intersection) == 1
-    with pytest.raises(ValueError, match="moveToXY"):
+    with pytest.raises(ConfigError, match="^copies: .*moveToXY.*use copies 1$"):
         run_scenario(kinematic, "mpc", 2, 0, None, copies=2, **QUIET)
+    with pytest.raises(ConfigError, match="^copies: must be at least 1, got 0$"):
+        run_scenario(scenario, "mpc", 2, 0, None, copies=0, **QUIET)
+
+
+def test_side_by_side_starts_no_session_for_trials_alone(repo_root, monkeypatch):
+    """The session of trials alone is built only when a trial runs alone: never when all run side by side."""
+    import mtp_sumo.experiments.run as run_module
+
+    built, real = [], run_module.trial_session
+    monkeypatch.setattr(run_module, "trial_session", lambda *a, **kw: built.append(1) or real(*a, **kw))
+    scenario = load_scenario(repo_root / "scenarios" / "two_agent_hard.yaml")
+    side = _run(scenario, "autopilot", 5, 5, None)
+    assert built == []
+    alone = _run(scenario, "autopilot", 5, 1, None)
+    assert built == [1]
+    pd.testing.assert_frame_equal(side, alone)
 
 
 def test_cli_rejects_copies_it_cannot_use(run_cli, write_yaml, repo_root):

@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from mtp_sumo.config import Scenario
 from mtp_sumo.network import resolve_intersection
-from mtp_sumo.rollout import TrialResult, run_trial, default_trial_copies, run_trials_side_by_side, side_by_side_blocker
+from mtp_sumo.rollout import (TrialResult, check_trial_copies, default_trial_copies, run_trial,
+                             run_trials_side_by_side)
 from mtp_sumo.sim.session import CopiesSession, SumoError, trial_session
 from mtp_sumo.trial import sample_trial
 from mtp_sumo.viz.gui import GuiViewer
@@ -136,14 +137,11 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     if copies is None:
         copies = default_trial_copies(scenario, controller, intersection, gui)
-    elif copies < 1:
-        raise ValueError(f"copies must be at least 1, got {copies}")
-    elif copies > 1 and (why_not := side_by_side_blocker(scenario, controller, gui)) is not None:
-        raise ValueError(f"trials cannot run side by side here: {why_not}")
-    session = trial_session(intersection, scenario.simulation.step_s, scenario.all_profiles(), gui=gui,
-                            gui_delay_ms=50 if gui else 0)
+    else:
+        check_trial_copies(copies, scenario, controller, gui)
     owner = CopiesSession(intersection, scenario.simulation.step_s, n_copies=min(copies, trials),
                           profiles=scenario.all_profiles()) if copies > 1 and trials > 1 else None
+    session = None  # the session of trials alone: built when the first is run (side by side, perhaps never)
     rows, timing_rows, traj_frames, collision_rows, planning_rows, runtime_rows = [], [], [], [], [], []
     vehicle_rows = []
     record = out_dir is not None
@@ -153,8 +151,12 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     def alone(k: int, spec) -> TrialResult:
         """Trial k by itself in ``session`` (a SUMO error: the row's ``error``). libsumo runs one SUMO per process,
         so beside side-by-side batches the network copies' instance is closed first and this one after."""
+        nonlocal session
         if owner is not None:
             owner.abandon()
+        if session is None:
+            session = trial_session(intersection, scenario.simulation.step_s, scenario.all_profiles(), gui=gui,
+                                    gui_delay_ms=50 if gui else 0)
         try:
             if trial_hook is not None:
                 trial_hook(session, k)
@@ -200,7 +202,8 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
                 tqdm.write(_trial_line(result)) if progress and trials >= 2 else echo(_trial_line(result))
     finally:
         bar.close()
-        session.close()
+        if session is not None:
+            session.close()
         if owner is not None:
             owner.close()
     results = pd.DataFrame(rows, columns=RESULT_COLUMNS)
