@@ -48,6 +48,17 @@ def _check_copies(copies: int | None, runs, gui: bool = False) -> None:
             check_trial_copies(copies, scenario, controller, gui, field="--copies")
 
 
+def _trial_list(text: str) -> list[int]:
+    """``--only 3,17``: trial numbers, each at least 0 (one error line otherwise)."""
+    try:
+        numbers = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ConfigError("--only", f"trial numbers separated by commas, e.g. 3,17; got {text!r}") from None
+    if not numbers or min(numbers) < 0:
+        raise ConfigError("--only", f"trial numbers from 0 up, e.g. 3,17; got {text!r}")
+    return numbers
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from mtp_sumo.experiments.run import run_scenario, summarise
     from mtp_sumo.sim.session import check_display
@@ -63,6 +74,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else scenario.simulation.seed
     if trials < 1:
         raise ConfigError("--trials", f"must be at least 1, got {trials}")
+    if args.only is not None:
+        if args.trials is not None:
+            raise ConfigError("--only", "names the trials to run: leave out --trials")
+        trials = _trial_list(args.only)
     if not 0 <= seed < 2**31:
         raise ConfigError("--seed", f"must be in [0, 2^31), got {seed}")
     _check_copies(args.copies, [(scenario, controller)], args.gui)
@@ -231,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "mtp_sumo.plan.Planner subclass (default: the scenario's ego.controller)")
     run.add_argument("--trials", type=int, help="number of trials (default: the scenario's)")
     run.add_argument("--seed", type=int, help="run seed; trial k's seed derives from it and k")
+    run.add_argument("--only", metavar="K[,K...]",
+                     help="run only these trial numbers (as in results.csv), e.g. to watch trial 17 of a "
+                          "benchmark again with --gui: the same trials as in the whole run")
     run.add_argument("--out", help="output folder (default runs/NAME-CONTROLLER)")
     run.add_argument("--gui", action="store_true", help="show the trials in sumo-gui (needs a display)")
     run.add_argument("--screenshot", metavar="DIR", help="with --gui: save every step as a PNG in DIR")

@@ -1,5 +1,6 @@
 """``mtp-sumo run`` as a user runs it (a subprocess): determinism, pairing, results.csv, bad input, --gui."""
 
+import json
 import subprocess
 import sys
 
@@ -63,6 +64,25 @@ def test_same_seed_pairs_trials_across_controllers(paired_runs):
     pd.testing.assert_frame_equal(first_rows(ta), first_rows(tm))
 
 
+def test_only_runs_those_trials_of_the_whole_run(paired_runs, repo_root, run_cli, tmp_path):
+    """``--only 4,1`` gives trials 1 and 4 of the five-trial run: the same rows of results.csv, byte for byte,
+    and the same recorded steps (to see one trial of a benchmark again, in sumo-gui say)."""
+    out = tmp_path / "only"
+    proc = run_cli("run", repo_root / "scenarios" / "two_agent_hard.yaml", "--controller", "mpc", "--seed", "3",
+                   "--only", "4,1", "--quiet", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    whole = (paired_runs["mpc"] / "results.csv").read_text().splitlines()
+    assert (out / "results.csv").read_text().splitlines() == [whole[0], whole[2], whole[5]]
+    traj = pd.read_parquet(paired_runs["mpc"] / "trajectories.parquet")
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "trajectories.parquet"),
+                                  traj[traj["trial"].isin([1, 4])].reset_index(drop=True))
+    assert json.loads((out / "run.json").read_text())["trial_numbers"] == [1, 4]
+    for bad in ("3,x", "-1", ","):
+        proc = run_cli("run", repo_root / "scenarios" / "two_agent_hard.yaml", "--only", bad, "--quiet")
+        assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+            proc.stderr.strip()] and proc.stderr.startswith("mtp-sumo: error: --only: "), proc.stderr
+
+
 def test_results_csv_columns_and_time_limit_for_failed_trials(write_yaml, run_cli, tmp_path):
     """results.csv has the key columns; collided and non-arrived trials count as the 30 s time limit."""
     # Per trial the ego is a crawler (5 km/h: cannot arrive within 30 s) or a reckless 30 km/h car that
@@ -123,6 +143,7 @@ BAD_INPUTS = [
                          "car_following_params": {"taccmax": 1}}}}, [], ["car_following_params.taccmax", "Krauss"]),
     ("negative_seed_argument", {}, ["--seed", "-1"], ["--seed"]),
     ("zero_trials_argument", {}, ["--trials", "0"], ["--trials"]),
+    ("only_beside_trials", {}, ["--only", "2"], ["--only", "--trials"]),
 ]
 
 

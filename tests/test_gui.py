@@ -13,14 +13,21 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_gui_run_under_xvfb_matches_libsumo(tmp_path):
     """`--gui` under xvfb-run finishes and writes the same results.csv as the libsumo run."""
     assert shutil.which("xvfb-run"), "xvfb-run is required (make test installs Debian's xvfb)"
-    args = [sys.executable, "-m", "mtp_sumo.cli", "run", str(ROOT / "scenarios/two_agent_hard.yaml"),
-            "--controller", "autopilot", "--trials", "2", "--seed", "5", "--quiet"]
+    base = [sys.executable, "-m", "mtp_sumo.cli", "run", str(ROOT / "scenarios/two_agent_hard.yaml"),
+            "--controller", "autopilot", "--seed", "5", "--quiet"]
+    args = [*base, "--trials", "2"]
     gui = subprocess.run(["xvfb-run", "-a", *args, "--gui", "--out", str(tmp_path / "gui")],
                          capture_output=True, text=True, timeout=180)
     assert gui.returncode == 0, gui.stderr[-2000:]
     plain = subprocess.run([*args, "--out", str(tmp_path / "plain")], capture_output=True, text=True, timeout=120)
     assert plain.returncode == 0, plain.stderr[-2000:]
     assert (tmp_path / "gui/results.csv").read_bytes() == (tmp_path / "plain/results.csv").read_bytes()
+    # one trial of the run seen again by its number
+    one = subprocess.run(["xvfb-run", "-a", *base, "--gui", "--only", "1", "--out", str(tmp_path / "one")],
+                         capture_output=True, text=True, timeout=180)
+    assert one.returncode == 0, one.stderr[-2000:]
+    header, _, second = (tmp_path / "plain/results.csv").read_text().splitlines()
+    assert (tmp_path / "one/results.csv").read_text().splitlines() == [header, second]
 
 
 def test_gui_screenshots_show_the_plan_overlay(tmp_path):

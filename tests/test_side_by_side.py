@@ -234,3 +234,13 @@ def test_each_trial_reports_when_it_is_done(repo_root, intersection):
         owner.close()
     assert done[0] == 3 and sorted(done) == [0, 1, 2, 3]  # the failed start first, the others as they end
     assert isinstance(outcomes[3], Exception) and all(o.trial == k for k, o in enumerate(outcomes[:3]))
+
+
+def test_trial_numbers_are_checked_before_anything_runs():
+    from mtp_sumo.experiments.run import trial_numbers
+
+    assert trial_numbers(3) == [0, 1, 2]
+    assert trial_numbers([17, 3, 17]) == [3, 17]
+    for bad in (0, -2, [], [3, -1]):
+        with pytest.raises(ValueError):
+            trial_numbers(bad)

@@ -20,6 +20,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,19 +122,36 @@ def _atomic_write(path: Path, write) -> None:
             os.remove(tmp)
 
 
-def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, out_dir: Path | None,
+def trial_numbers(trials: int | Sequence[int]) -> list[int]:
+    """The trial numbers ``run_scenario`` runs: 0 .. trials - 1 for a count, else the given numbers, each
+    once, in increasing order. A count below 1, a negative number or none at all: ValueError."""
+    if isinstance(trials, (int, np.integer)):
+        if trials < 1:
+            raise ValueError(f"trials must be at least 1, got {trials}")
+        return list(range(int(trials)))
+    numbers = sorted({int(k) for k in trials})
+    if not numbers or numbers[0] < 0:
+        raise ValueError(f"trial numbers must be at least 0, and at least one; got {list(trials)}")
+    return numbers
+
+
+def run_scenario(scenario: Scenario, controller: str, trials: int | Sequence[int], seed: int, out_dir: Path | None,
                  gui: bool = False, progress: bool = True, echo=print, trial_hook=None,
                  screenshot_dir: Path | None = None, copies: int | None = None) -> pd.DataFrame:
     """Run ``trials`` paired trials; returns the results table (and writes it if ``out_dir``).
 
-    Trial k uses the seed derived from (seed, k), the same for every controller. A SUMO error
-    in one trial is recorded in that trial's ``error`` column and the next trials still run.
+    ``trials``: how many (trials 0 .. trials - 1), or which trial numbers to run (:func:`trial_numbers`).
+    Trial k uses the seed derived from (seed, k), the same for every controller, so it is the same trial
+    alone as among others: one trial of a long run can be seen again, in sumo-gui say, by its number.
+    A SUMO error in one trial is recorded in that trial's ``error`` column and the next trials still run.
     ``trial_hook(session, trial)`` runs before each trial (used by tests to inject faults).
     With ``gui``, the controller's plan is drawn live and, with ``screenshot_dir``, every step
     is saved as a PNG there. ``copies``: trials run side by side in one SUMO instance
     (:func:`~mtp_sumo.rollout.run_trials_side_by_side`; the same results as one at a time); None: as many as
     :func:`~mtp_sumo.rollout.default_trial_copies` (12 on the bundled cross), 1: one at a time.
     """
+    numbers = trial_numbers(trials)
+    trials = len(numbers)
     intersection = resolve_intersection(scenario.network.net_file, scenario.network.junction)
     if copies is None:
         copies = default_trial_copies(scenario, controller, intersection, gui)
@@ -172,7 +190,7 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
     try:
         batch = owner.n_copies if owner is not None else 1
         for first in range(0, trials, batch):
-            ks = range(first, min(first + batch, trials))
+            ks = numbers[first:first + batch]
             specs = [sample_trial(scenario, intersection, k, run_seed=seed) for k in ks]
             if owner is not None:
                 outcomes = run_trials_side_by_side(owner, scenario, intersection, specs, controller, record=record,
@@ -216,6 +234,8 @@ def run_scenario(scenario: Scenario, controller: str, trials: int, seed: int, ou
         out_dir = Path(out_dir)
         record = {"scenario": scenario.model_dump(mode="json"), "controller": controller, "trials": trials,
                   "seed": seed}
+        if numbers != list(range(trials)):
+            record["trial_numbers"] = numbers
         _atomic_write(out_dir / "run.json", lambda p: Path(p).write_text(json.dumps(record, indent=2) + "\n"))
         _atomic_write(out_dir / "results.csv",
                       lambda p: results.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
