@@ -103,7 +103,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     _check_copies(args.copies, [(load_scenario(p), c) for p in args.scenarios for c in controllers])
     summary = run_benchmark([Path(p) for p in args.scenarios], controllers, args.trials, args.seed,
                             Path(args.out), workers=args.workers, reference=reference, progress=not args.quiet,
-                            executor=args.executor, ray_address=args.ray_address, copies=args.copies)
+                            executor=args.executor, ray_address=args.ray_address, copies=args.copies,
+                            resume=args.resume)
     print(markdown_table(summary, reference), end="")
     print(f"wrote {Path(args.out) / 'summary.csv'}, table.md, summary.png in {summary.attrs['wall_s']:.0f} s")
     return 0
@@ -274,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--quiet", action="store_true")
     bench.add_argument("--copies", type=int, metavar="K",
                        help="trials each worker runs side by side in one SUMO instance (as mtp-sumo run --copies)")
+    bench.add_argument("--resume", action="store_true",
+                       help="keep the runs in --out that an interrupted benchmark finished with the same scenario, "
+                            "controller, trials and seed; run the rest (your code's changes since are not noticed)")
     bench.set_defaults(func=_cmd_benchmark)
 
     plot = sub.add_parser("plot", help="figures of runs and datasets")

@@ -72,3 +72,27 @@ def test_table_counts_trials_that_ended_in_a_sumo_error(tmp_path):
     table = markdown_table(summary, "mpc")
     assert "50 ± 35 (1 SUMO error)" in table
     assert "left out of C and T" in table
+
+
+def test_resume_keeps_the_finished_runs_and_runs_the_rest(tmp_path, capsys):
+    """An interrupted benchmark (one run's record missing, as if it died writing its files) rerun with
+    --resume: the finished run is kept untouched, the other is run again, and the summary is the same."""
+    out = tmp_path / "bench"
+    args = ["benchmark", str(ROOT / "scenarios/two_agent_hard.yaml"), "--trials", "3", "--controllers",
+            "autopilot,mpc", "--seed", "6", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    first = (out / "summary.csv").read_text().splitlines()
+    kept, redo = out / "two_agent_hard/autopilot", out / "two_agent_hard/mpc"
+    kept_stamp = (kept / "results.csv").stat().st_mtime_ns
+    (redo / "run.json").unlink()
+    (redo / "results.csv").write_text("trial\n")  # a half-written run: not to be kept
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 0
+    assert "kept 1 finished runs" in capsys.readouterr().out
+    assert (kept / "results.csv").stat().st_mtime_ns == kept_stamp
+    assert len(pd.read_csv(redo / "results.csv")) == 3
+    cols = lambda lines: [",".join(line.split(",")[:11]) for line in lines]  # noqa: E731 (planning times vary)
+    assert cols((out / "summary.csv").read_text().splitlines()) == cols(first)
+    # another trial count or seed is another run: nothing is kept
+    assert main([*args[:-5], "--seed", "7", "--out", str(out), "--quiet", "--resume"]) == 0
+    assert "kept 0 finished runs" in capsys.readouterr().out

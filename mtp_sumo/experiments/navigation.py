@@ -27,7 +27,7 @@ from scipy.stats import wilcoxon
 from tqdm import tqdm
 
 from mtp_sumo.config import load_scenario
-from mtp_sumo.experiments.run import successful
+from mtp_sumo.experiments.run import finished_run, successful
 
 SUMMARY_COLUMNS = ["scenario", "controller", "trials", "errors", "collision_rate", "collision_se", "timeout_rate",
                    "failure_rate", "failure_se", "time_mean_s", "time_std_s", "planning_p50_ms", "planning_p95_ms",
@@ -165,10 +165,12 @@ def plot_summary(summary: pd.DataFrame, path: Path) -> None:
 
 def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: int, seed: int, out_dir: Path,
                   workers: int = 1, reference: str | None = None, progress: bool = True, executor: str = "local",
-                  ray_address: str | None = None, copies: int | None = None) -> pd.DataFrame:
+                  ray_address: str | None = None, copies: int | None = None, resume: bool = False,
+                  echo=print) -> pd.DataFrame:
     """Run every (scenario, controller) pair on ``workers`` processes (``executor`` local or ray, one
     SUMO per process; ``copies`` trials side by side in each, None: run_scenario's default) and write the
-    summary."""
+    summary. ``resume``: keep the runs in ``out_dir`` that a benchmark before finished with the same
+    scenario, controller, trials and seed (:func:`~mtp_sumo.experiments.run.finished_run`), run the rest."""
     from mtp_sumo.parallel import TaskFailed, make_executor
 
     out_dir = Path(out_dir)
@@ -179,6 +181,13 @@ def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: in
     jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / s.name / controller_names(c)).resolve()),
                  copies) for p, s in zip(scenario_paths, scenarios) for c in controllers]
     runs: dict[tuple[str, str], Path] = {}
+    if resume:
+        kept = [job for job in jobs if finished_run(Path(job.out_dir), load_scenario(job.scenario_path),
+                                                    job.controller, job.trials, job.seed)]
+        for job in kept:
+            runs[(load_scenario(job.scenario_path).name, controller_names(job.controller))] = Path(job.out_dir)
+        jobs = [job for job in jobs if job not in kept]
+        echo(f"resume: kept {len(kept)} finished runs in {out_dir}, running {len(jobs)}")
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="benchmark", unit="run", disable=not progress)
     if workers <= 1 and executor == "local":
@@ -186,7 +195,7 @@ def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: in
             s, c, d = _run_job(job)
             runs[(s, c)] = Path(d)
             bar.update()
-    else:
+    elif jobs:
         with make_executor(executor, workers, ray_address) as pool:
             for index, result in pool.imap_unordered(_run_job, jobs):
                 if isinstance(result, TaskFailed):

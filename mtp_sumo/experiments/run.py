@@ -2,7 +2,8 @@
 
 Outputs in ``out_dir``:
 
-* ``run.json``: the validated scenario, controller, trial count and seed of the run;
+* ``run.json``: the validated scenario, controller, trial count and seed of the run, written after
+  every other file (so it vouches for them: ``benchmark --resume`` keeps such runs);
 * ``results.csv``: one row per trial (trial, seed, controller, collided, time_to_destination_s,
   min_distance_m, ...), floats at fixed precision so the same seed gives identical bytes;
 * ``trajectories.parquet``: every vehicle every step (x, y, heading, speed, who controlled it);
@@ -232,11 +233,8 @@ def run_scenario(scenario: Scenario, controller: str, trials: int | Sequence[int
              f"{capped['trial'].nunique()} trials (drawn and capped speeds in vehicles.csv)")
     if out_dir is not None:
         out_dir = Path(out_dir)
-        record = {"scenario": scenario.model_dump(mode="json"), "controller": controller, "trials": trials,
-                  "seed": seed}
-        if numbers != list(range(trials)):
-            record["trial_numbers"] = numbers
-        _atomic_write(out_dir / "run.json", lambda p: Path(p).write_text(json.dumps(record, indent=2) + "\n"))
+        record = run_record(scenario, controller, numbers, seed)
+        (out_dir / RUN_RECORD).unlink(missing_ok=True)  # written last: it vouches for the files beside it
         _atomic_write(out_dir / "results.csv",
                       lambda p: results.to_csv(p, index=False, float_format="%.4f", lineterminator="\n"))
         collisions = pd.DataFrame(collision_rows, columns=["trial", "time_s", "a", "b", "source", "involves_ego"])
@@ -252,10 +250,38 @@ def run_scenario(scenario: Scenario, controller: str, trials: int | Sequence[int
         if planning_rows:  # planners that log their decisions (MTPnav: modes, probabilities, costs)
             planning = pd.DataFrame(planning_rows)
             _atomic_write(out_dir / "planning.parquet", lambda p: planning.to_parquet(p, index=False))
+        else:
+            (out_dir / "planning.parquet").unlink(missing_ok=True)  # an earlier run's in this folder
         traj = (pd.concat(traj_frames, ignore_index=True) if traj_frames else pd.DataFrame(
             columns=["trial", "time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]))
         _atomic_write(out_dir / "trajectories.parquet", lambda p: traj.to_parquet(p, index=False))
+        _atomic_write(out_dir / RUN_RECORD, lambda p: Path(p).write_text(json.dumps(record, indent=2) + "\n"))
     return results
+
+
+#: the run's record (scenario, controller, trials, seed), written after every other output of the run
+RUN_RECORD = "run.json"
+
+
+def run_record(scenario: Scenario, controller: str, numbers: Sequence[int], seed: int) -> dict:
+    """What ``run.json`` holds for a run of these trial numbers (:func:`trial_numbers`)."""
+    record = {"scenario": scenario.model_dump(mode="json"), "controller": controller, "trials": len(numbers),
+              "seed": seed}
+    if list(numbers) != list(range(len(numbers))):
+        record["trial_numbers"] = list(numbers)
+    return record
+
+
+def finished_run(out_dir: Path, scenario: Scenario, controller: str, trials: int | Sequence[int], seed: int) -> bool:
+    """Whether ``out_dir`` holds every output of this very run (its ``run.json`` written last, and equal to
+    :func:`run_record`'s): what ``mtp-sumo benchmark --resume`` keeps."""
+    path = Path(out_dir) / RUN_RECORD
+    try:
+        held = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    expected = json.loads(json.dumps(run_record(scenario, controller, trial_numbers(trials), seed)))
+    return held == expected and (Path(out_dir) / "results.csv").is_file()
 
 
 def _error_result(spec, controller: str, exc: BaseException) -> TrialResult:
