@@ -49,14 +49,14 @@ def _check_copies(copies: int | None, runs, gui: bool = False) -> None:
 
 
 def _trial_list(text: str) -> list[int]:
-    """``--only 3,17``: trial numbers, each at least 0 (one error line otherwise)."""
+    """``--only 3,17``: the trial numbers (``run_scenario``'s rule, :func:`trial_numbers`; one error line)."""
+    from mtp_sumo.experiments.run import trial_numbers
+
     try:
-        numbers = [int(part) for part in text.split(",") if part.strip()]
+        return trial_numbers([int(part) for part in text.split(",") if part.strip()])
     except ValueError:
-        raise ConfigError("--only", f"trial numbers separated by commas, e.g. 3,17; got {text!r}") from None
-    if not numbers or min(numbers) < 0:
-        raise ConfigError("--only", f"trial numbers from 0 up, e.g. 3,17; got {text!r}")
-    return numbers
+        raise ConfigError("--only", f"trial numbers from 0 up, separated by commas, e.g. 3,17; got {text!r}"
+                          ) from None
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
