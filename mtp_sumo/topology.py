@@ -39,6 +39,7 @@ winding signs ``w_ij = sgn(lambda_ij)`` for the unordered pairs ``i < j`` in
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from typing import Sequence
@@ -197,6 +198,7 @@ def enumerate_modes(
     ]
 
 
+@functools.lru_cache(maxsize=8192)  # MTPnav names every predicted mode at every call; the modes recur
 def mode_to_key(mode: Mode) -> str:
     """Compact string key, e.g. ``"S=0,1,2;D=1,2,3;W=+-+"`` (Parquet-friendly)."""
     s = ",".join(map(str, mode.origins))

@@ -47,7 +47,9 @@ def headings_from_positions(xy: np.ndarray, initial_heading: np.ndarray | float,
     """
     xy = np.asarray(xy, dtype=float)
     lead = xy.shape[:-2]
-    init = np.broadcast_to(np.asarray(initial_heading, dtype=float), lead)
+    init = np.asarray(initial_heading, dtype=float)
+    if init.shape != lead:
+        init = np.broadcast_to(init, lead)
     rows = np.ascontiguousarray(xy.reshape((-1,) + xy.shape[-2:]))
     return _headings(rows, np.ascontiguousarray(init.reshape(-1)), float(min_step_m)).reshape(xy.shape[:-1])
 

@@ -14,6 +14,7 @@ profile along the ego's path for the tracker.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from typing import Protocol, Sequence
 
@@ -61,8 +62,9 @@ def _without_missing_arms(pred, arms: set[int]):
 
 
 def _driven_along_path(obs: Observation, speeds_mps: np.ndarray) -> np.ndarray:
-    """Centre positions (T, 2) of the ego driving its path from now at ``speeds_mps`` (T,), one per step."""
-    return obs.ego_movement.position(obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(speeds_mps) * obs.step_s)
+    """Centre positions (..., T, 2) of the ego driving its path from now at ``speeds_mps`` (..., T), one per
+    step (the speeds of several plans at once: one per row)."""
+    return obs.ego_movement.position(obs.ego.s_m - 0.5 * CAR_LENGTH_M + np.cumsum(speeds_mps, axis=-1) * obs.step_s)
 
 
 def commit_s(obs: Observation, margin_m: float = 1.0) -> float:
@@ -239,11 +241,14 @@ class MTPnav(Planner):
         steps = pred.trajectories.shape[2]
         t_s = obs.step_s * np.arange(1, steps + 1)
         xys, weights = [], []
+        destinations = [mode.destinations for mode in pred.modes or ()]
+        probabilities = np.asarray(pred.probabilities).tolist()  # Python floats: float(p) of each
         for k in range(1, len(origins)):
             pos, speed = history[k, -1, :2], max(float(history[k, -1, 3]), 0.0)
+            x, y = float(pos[0]), float(pos[1])
             p_dest: dict[int, float] = {}
-            for mode, p in zip(pred.modes or (), pred.probabilities):
-                p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
+            for dests, p in zip(destinations, probabilities):
+                p_dest[dests[k]] = p_dest.get(dests[k], 0.0) + p
             # the same speed profile on every path the agent may be on
             v = np.minimum(speed + self.non_yielding_accel * t_s, max(speed, self.non_yielding_max_speed))
             ahead_m = np.cumsum(v) * obs.step_s
@@ -251,9 +256,10 @@ class MTPnav(Planner):
                 if o != origins[k]:
                     continue
                 s_now = float(path.project(pos))
-                if np.linalg.norm(path.position(s_now) - pos) > 1.5:  # not on this path (any more)
+                points = path.position(np.concatenate(([s_now], s_now + ahead_m)))  # now, then ahead
+                if math.hypot(points[0, 0] - x, points[0, 1] - y) > 1.5:  # not on this path (any more)
                     continue
-                xys.append(path.position(s_now + ahead_m))
+                xys.append(points[1:])
                 weights.append(p_dest.get(d, 0.0) if p_dest else 1.0)
         if not xys:
             return np.zeros((0, steps, 2)), np.zeros(0)
@@ -268,8 +274,9 @@ class MTPnav(Planner):
         v_max = float(obs.ego_params.target_speed_mps)
         out = np.array(plans_xy, dtype=float)
         _s, v = _speed_profile_along(obs.ego_movement, out, obs.step_s)  # every mode at once: (M, T)
-        for k in np.flatnonzero(v.max(axis=-1) > v_max + 1e-6):
-            out[k] = _driven_along_path(obs, np.clip(v[k], 0.0, v_max))
+        fast = np.flatnonzero(v.max(axis=-1) > v_max + 1e-6)
+        if len(fast):  # the too-fast modes retimed at once (row by row the same sums as one at a time)
+            out[fast] = _driven_along_path(obs, np.clip(v[fast], 0.0, v_max))
         return out
 
     def _accelerated(self, obs: Observation, plan_xy: np.ndarray) -> np.ndarray | None:
