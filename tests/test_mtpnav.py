@@ -328,3 +328,32 @@ def test_footprints_collide_gives_the_full_nine_pair_test():
     hits = group_hits(a[:, 0, 0], ha[:, 0, 0], b[0], hb[0], 0.3)
     assert hits.shape == (10, 6, 25) and np.array_equal(hits, full.any(axis=2))
     assert not group_hits(a[:, 0, 0], ha[:, 0, 0], b[0, :0], hb[0, :0], 0.3).any()  # no groups: (10, 0, 25)
+
+
+@pytest.mark.parametrize("scenario_path, trials", [("scenarios/three_agent_hard.yaml", 3),
+                                                   ("scenarios/real/drt_t_junction.yaml", 2)])
+def test_compiled_non_yielding_hypotheses_match_their_definition(monkeypatch, scenario_path, trials):
+    """MTPnav's non-yielding hypotheses (one compiled call over the packed paths) against their numpy and
+    Python definition at every planning call of real trials, on the cross and on a real T junction (paths
+    from three arms only): the same trajectories and weights, bit for bit; and without modes (weights 1)."""
+    import dataclasses
+
+    from mtp_sumo.config import load_scenario
+    from mtp_sumo.experiments.run import run_scenario
+    from mtp_sumo.plan.mtpnav import MTPnav
+
+    compiled, calls = MTPnav._non_yielding, []
+
+    def checked(self, obs, history, origins, pred):
+        out = compiled(self, obs, history, origins, pred)
+        for p in (pred, dataclasses.replace(pred, modes=None)):
+            got, want = compiled(self, obs, history, origins, p), self._non_yielding_numpy(obs, history, origins, p)
+            assert got[0].shape == want[0].shape and np.array_equal(got[0], want[0])
+            assert np.array_equal(got[1], want[1])
+        calls.append(len(out[1]))
+        return out
+
+    monkeypatch.setattr(MTPnav, "_non_yielding", checked)
+    run_scenario(load_scenario(ROOT / scenario_path), "mtpnav", trials, 11, None, progress=False,
+                 echo=lambda _line: None)
+    assert len(calls) > 100 and max(calls) >= 2 and min(calls) < max(calls)  # agents on one or more paths

@@ -362,6 +362,38 @@ class ConflictZone:
 
 
 @dataclass(frozen=True, eq=False)
+class PackedPaths:
+    """Movements' polylines in flat arrays, so that compiled code can visit several paths in one call:
+    path ``p`` (in the intersection's movement order) has segments ``seg[p]:seg[p + 1]`` of
+    :meth:`Movement.project`'s arrays and knots ``knot[p]:knot[p + 1]`` of :meth:`Movement.position`'s."""
+
+    origins: np.ndarray  #: (P,) origin arm per path
+    destinations: np.ndarray  #: (P,) destination arm per path
+    seg: np.ndarray  #: (P + 1,) segment offsets
+    starts: np.ndarray  #: (S, 2) segment starts (m)
+    vectors: np.ndarray  #: (S, 2) segment vectors (m)
+    len2: np.ndarray  #: (S,) squared segment lengths (m^2)
+    lengths: np.ndarray  #: (S,) segment lengths (m)
+    knot: np.ndarray  #: (P + 1,) knot offsets
+    s: np.ndarray  #: (K,) arc length at each knot (m)
+    x: np.ndarray  #: (K,) knot x (m)
+    y: np.ndarray  #: (K,) knot y (m)
+
+    @staticmethod
+    def of(movements: list["Movement"]) -> "PackedPaths":
+        segments = [m._segments for m in movements]
+        return PackedPaths(
+            np.array([m.origin for m in movements], np.int64), np.array([m.destination for m in movements], np.int64),
+            np.cumsum([0] + [len(a) for a, _, _, _ in segments]).astype(np.int64),
+            np.ascontiguousarray(np.concatenate([a for a, _, _, _ in segments])),
+            np.ascontiguousarray(np.concatenate([d for _, d, _, _ in segments])),
+            np.concatenate([l2 for _, _, l2, _ in segments]), np.concatenate([ln for _, _, _, ln in segments]),
+            np.cumsum([0] + [len(m.s) for m in movements]).astype(np.int64),
+            np.concatenate([m.s for m in movements]), np.concatenate([m._x for m in movements]),
+            np.concatenate([m._y for m in movements]))
+
+
+@dataclass(frozen=True, eq=False)
 class Intersection:
     net_file: Path
     junction_id: str
@@ -394,6 +426,11 @@ class Intersection:
 
     def conflict(self, a: tuple[int, int], b: tuple[int, int]) -> ConflictZone | None:
         return self.conflicts.get((a, b))
+
+    @cached_property
+    def packed_paths(self) -> "PackedPaths":
+        """Every movement's polyline in flat arrays (:class:`PackedPaths`), built once."""
+        return PackedPaths.of(list(self.movements.values()))
 
     # ------------------------------------------------------------ the intersection frame
     @property

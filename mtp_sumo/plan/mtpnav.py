@@ -19,11 +19,13 @@ import math
 from typing import Protocol, Sequence
 
 import numpy as np
+from numba import njit
 
 from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
 from mtp_sumo.plan.costs import CostWeights, collision_term, headings_from_positions, mode_costs
+from mtp_sumo.network.geometry import _positions, _project_points
 from mtp_sumo.state import CAR_LENGTH_M
-from mtp_sumo.topology import mode_to_key
+from mtp_sumo.topology import N_ARMS, mode_to_key
 
 
 class ModePredictor(Protocol):
@@ -46,6 +48,40 @@ def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarra
     step = s_centre[..., 1:2] - first if s_centre.shape[-1] > 1 else np.zeros_like(first)
     speeds = np.diff(s_centre, axis=-1, prepend=first - step) / dt
     return s_centre + 0.5 * CAR_LENGTH_M, speeds
+
+
+@njit(cache=True)
+def _non_yielding_paths(pos, speeds, origins, dest_prob, has_modes, accel, max_speed, step_s, steps, origin_of,
+                        destination_of, seg, starts, vectors, len2, lengths, knot, knot_s, knot_x, knot_y):
+    """:meth:`MTPnav._non_yielding`'s hypotheses in one compiled call: for each agent k (``pos (K, 2)`` m, ``speeds
+    (K,)`` m/s, ``origins (K,)``), in order, and each path of its origin arm (:class:`PackedPaths` order) that
+    it is on (within 1.5 m of its nearest point), its trajectory (steps, 2) speeding up at ``accel`` to at most
+    ``max_speed`` (or its own speed), weighted by ``dest_prob[k, destination]`` (1 where there are no modes).
+    The calls and operations of :meth:`Movement.project` and :meth:`Movement.position`, so the same bits."""
+    n_paths = origin_of.shape[0]
+    out = np.empty((pos.shape[0] * n_paths, steps, 2))
+    weights = np.empty(pos.shape[0] * n_paths)
+    t_s = step_s * np.arange(1, steps + 1)
+    h = 0
+    for k in range(pos.shape[0]):
+        speed = speeds[k]
+        v = np.minimum(speed + accel * t_s, max(speed, max_speed))
+        ahead_m = np.cumsum(v) * step_s
+        for p in range(n_paths):
+            if origin_of[p] != origins[k]:
+                continue
+            a, b, c, e = seg[p], seg[p + 1], knot[p], knot[p + 1]
+            s_now = _project_points(pos[k:k + 1], starts[a:b], vectors[a:b], len2[a:b], lengths[a:b], knot_s[c:e])[0]
+            at = np.empty(steps + 1)
+            at[0] = s_now
+            at[1:] = s_now + ahead_m
+            points = _positions(at, knot_s[c:e], knot_x[c:e], knot_y[c:e])
+            if math.hypot(points[0, 0] - pos[k, 0], points[0, 1] - pos[k, 1]) > 1.5:  # not on this path
+                continue
+            out[h] = points[1:]
+            weights[h] = dest_prob[k, destination_of[p]] if has_modes else 1.0
+            h += 1
+    return out[:h], weights[:h]
 
 
 def _without_missing_arms(pred, arms: set[int]):
@@ -239,16 +275,33 @@ class MTPnav(Planner):
         whose path it is on now): from its current speed, speeding up at ``non_yielding_accel_mps2``, weighted
         by the modes' probability of that destination: trajectories (H, T, 2) and weights (H,)."""
         steps = pred.trajectories.shape[2]
+        others = len(origins) - 1
+        # each destination's probability per agent, summed over the modes in their order
+        dest_prob = np.zeros((others, N_ARMS))
+        probabilities = np.asarray(pred.probabilities).tolist()  # Python floats: float(p) of each
+        for mode, p in zip(pred.modes or (), probabilities):
+            for k in range(others):
+                d = mode.destinations[k + 1]
+                dest_prob[k, d] = dest_prob[k, d] + p
+        paths = obs.intersection.packed_paths
+        return _non_yielding_paths(
+            np.ascontiguousarray(history[1:, -1, :2], dtype=float),
+            np.maximum(np.asarray(history[1:, -1, 3], dtype=float), 0.0), np.asarray(origins[1:], dtype=np.int64),
+            dest_prob, bool(pred.modes), float(self.non_yielding_accel), float(self.non_yielding_max_speed),
+            float(obs.step_s), int(steps), paths.origins, paths.destinations, paths.seg, paths.starts, paths.vectors,
+            paths.len2, paths.lengths, paths.knot, paths.s, paths.x, paths.y)
+
+    def _non_yielding_numpy(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_non_yielding` in numpy and Python: the definition its compiled kernel is tested against."""
+        steps = pred.trajectories.shape[2]
         t_s = obs.step_s * np.arange(1, steps + 1)
         xys, weights = [], []
-        destinations = [mode.destinations for mode in pred.modes or ()]
-        probabilities = np.asarray(pred.probabilities).tolist()  # Python floats: float(p) of each
         for k in range(1, len(origins)):
             pos, speed = history[k, -1, :2], max(float(history[k, -1, 3]), 0.0)
-            x, y = float(pos[0]), float(pos[1])
             p_dest: dict[int, float] = {}
-            for dests, p in zip(destinations, probabilities):
-                p_dest[dests[k]] = p_dest.get(dests[k], 0.0) + p
+            for mode, p in zip(pred.modes or (), pred.probabilities):
+                p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
             # the same speed profile on every path the agent may be on
             v = np.minimum(speed + self.non_yielding_accel * t_s, max(speed, self.non_yielding_max_speed))
             ahead_m = np.cumsum(v) * obs.step_s
@@ -256,10 +309,9 @@ class MTPnav(Planner):
                 if o != origins[k]:
                     continue
                 s_now = float(path.project(pos))
-                points = path.position(np.concatenate(([s_now], s_now + ahead_m)))  # now, then ahead
-                if math.hypot(points[0, 0] - x, points[0, 1] - y) > 1.5:  # not on this path (any more)
+                if np.linalg.norm(path.position(s_now) - pos) > 1.5:  # not on this path (any more)
                     continue
-                xys.append(points[1:])
+                xys.append(path.position(s_now + ahead_m))
                 weights.append(p_dest.get(d, 0.0) if p_dest else 1.0)
         if not xys:
             return np.zeros((0, steps, 2)), np.zeros(0)
