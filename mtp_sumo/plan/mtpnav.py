@@ -21,9 +21,9 @@ from typing import Protocol, Sequence
 import numpy as np
 from numba import njit
 
+from mtp_sumo.network.geometry import _positions, _project_points
 from mtp_sumo.plan.base import Observation, OverlayLine, PlannedTrajectory, Planner
 from mtp_sumo.plan.costs import CostWeights, collision_term, headings_from_positions, mode_costs
-from mtp_sumo.network.geometry import _positions, _project_points
 from mtp_sumo.state import CAR_LENGTH_M
 from mtp_sumo.topology import N_ARMS, mode_to_key
 
@@ -54,7 +54,7 @@ def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarra
 def _non_yielding_paths(pos, speeds, origins, dest_prob, has_modes, accel, max_speed, step_s, steps, origin_of,
                         destination_of, seg, starts, vectors, len2, lengths, knot, knot_s, knot_x, knot_y):
     """:meth:`MTPnav._non_yielding`'s hypotheses in one compiled call: for each agent k (``pos (K, 2)`` m, ``speeds
-    (K,)`` m/s, ``origins (K,)``), in order, and each path of its origin arm (:class:`PackedPaths` order) that
+    (K,)`` m/s, ``origins (K,)``), in order, and each path of its origin arm (the order of :class:`~mtp_sumo.network.geometry.PackedPaths`) that
     it is on (within 1.5 m of its nearest point), its trajectory (steps, 2) speeding up at ``accel`` to at most
     ``max_speed`` (or its own speed), weighted by ``dest_prob[k, destination]`` (1 where there are no modes).
     The calls and operations of :meth:`Movement.project` and :meth:`Movement.position`, so the same bits."""
