@@ -91,3 +91,18 @@ def test_trial_copies_script_times_each_number_of_trials_side_by_side(capsys):
     figures = _last_json(capsys)
     assert set(figures["ms_per_trial"]) == {"1", "2"} and figures["best"] in (1, 2)
     assert all(len(v) == 1 and v[0] > 0 for v in figures["ms_per_trial"].values())
+
+
+def test_planner_replay_script_fingerprints_the_planner_on_recorded_calls(capsys):
+    from benchmarks import planner_replay
+    from mtp_sumo.plan import mtpnav
+    from mtp_sumo.predict import Predictor
+
+    before = mtpnav.MTPnav.compute_trajectory, Predictor.predict
+    args = ["--scenario", str(ROOT / "scenarios/two_agent_hard.yaml"), "--trials", "1", "--repeats", "1"]
+    assert planner_replay.main(args) == 0
+    first = _last_json(capsys)
+    assert first["calls"] > 10 and first["own_work_ms"] > 0 and len(first["fingerprint"]) == 16
+    assert (mtpnav.MTPnav.compute_trajectory, Predictor.predict) == before  # the recording wrappers are gone
+    assert planner_replay.main(args) == 0
+    assert _last_json(capsys)["fingerprint"] == first["fingerprint"]  # the same calls, the same plans
