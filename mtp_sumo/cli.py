@@ -100,7 +100,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ConfigError("--workers", f"must be at least 1, got {args.workers}")
     reference = args.reference or ("mtpnav" if "mtpnav" in controllers else controllers[-1])
-    _check_copies(args.copies, [(load_scenario(p), c) for p in args.scenarios for c in controllers])
+    scenarios = [load_scenario(p) for p in args.scenarios]
+    _check_copies(args.copies, [(s, c) for s in scenarios for c in controllers])
     summary = run_benchmark([Path(p) for p in args.scenarios], controllers, args.trials, args.seed,
                             Path(args.out), workers=args.workers, reference=reference, progress=not args.quiet,
                             executor=args.executor, ray_address=args.ray_address, copies=args.copies,

@@ -178,16 +178,16 @@ def run_benchmark(scenario_paths: list[Path], controllers: list[str], trials: in
     names = [s.name for s in scenarios]
     from mtp_sumo.plan import controller_names
 
-    jobs = [_Job(str(Path(p).resolve()), c, trials, seed, str((out_dir / s.name / controller_names(c)).resolve()),
-                 copies) for p, s in zip(scenario_paths, scenarios) for c in controllers]
+    planned = [(s, _Job(str(Path(p).resolve()), c, trials, seed,
+                        str((out_dir / s.name / controller_names(c)).resolve()), copies))
+               for p, s in zip(scenario_paths, scenarios) for c in controllers]
     runs: dict[tuple[str, str], Path] = {}
-    if resume:
-        kept = [job for job in jobs if finished_run(Path(job.out_dir), load_scenario(job.scenario_path),
-                                                    job.controller, job.trials, job.seed)]
-        for job in kept:
-            runs[(load_scenario(job.scenario_path).name, controller_names(job.controller))] = Path(job.out_dir)
-        jobs = [job for job in jobs if job not in kept]
-        echo(f"resume: kept {len(kept)} finished runs in {out_dir}, running {len(jobs)}")
+    if resume:  # the finished runs are kept (their scenario is the one loaded above: the worker loads the same)
+        for s, job in planned:
+            if finished_run(Path(job.out_dir), s, job.controller, job.trials, job.seed):
+                runs[(s.name, controller_names(job.controller))] = Path(job.out_dir)
+        echo(f"resume: kept {len(runs)} finished runs in {out_dir}, running {len(planned) - len(runs)}")
+    jobs = [job for s, job in planned if (s.name, controller_names(job.controller)) not in runs]
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="benchmark", unit="run", disable=not progress)
     if workers <= 1 and executor == "local":
