@@ -217,16 +217,33 @@ class LocalExecutor(Executor):
             self._pool = None
 
     def terminate(self) -> None:
-        """Stop the worker processes now (after Ctrl-C), without waiting for their tasks."""
-        if self._pool is not None:
-            processes = list(getattr(self._pool, "_processes", {}).values())
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            for p in processes:
-                if p.is_alive():
-                    p.terminate()
-            for p in processes:
+        """Stop the worker processes now (after Ctrl-C), without waiting for their tasks.
+
+        A worker stopped while it is sending a result leaves half a message in the result pipe, and the
+        pool's manager thread would wait for the rest for ever (the parent holds the pipe's other write
+        end), which hangs the interpreter's exit, since it joins that thread. So once the workers are
+        gone, the parent's write end is closed too: the manager thread's read then ends, the pool counts
+        itself broken and its thread exits, as after any dead worker.
+        """
+        if self._pool is None:
+            return
+        pool, self._pool = self._pool, None
+        processes = list(getattr(pool, "_processes", {}).values())
+        manager = getattr(pool, "_executor_manager_thread", None)
+        result_queue = getattr(pool, "_result_queue", None)  # shutdown() drops the pool's reference
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in processes:
+            if p.is_alive():
+                p.terminate()
+        for p in processes:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
                 p.join(timeout=5)
-            self._pool = None
+        if result_queue is not None:
+            result_queue._writer.close()
+        if manager is not None:
+            manager.join(timeout=10)
 
 
 class _RayWorkerImpl:

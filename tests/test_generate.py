@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -507,6 +508,51 @@ def test_a_task_that_kills_its_worker_fails_alone_and_the_rest_complete(kind, tm
             cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
     assert isinstance(results.pop(3), TaskFailed)
     assert results == {x: x * 10 for x in range(12) if x != 3}  # 5 recovered, bystanders unharmed
+
+
+def _half_sent_result(_):
+    """Writes the first bytes of a result message into the pool's result pipe, then stays busy: a worker
+    stopped at that moment (Ctrl-C while it sends a finished chunk) leaves half a message there."""
+    import struct
+
+    frame = sys._getframe()
+    while frame.f_code.co_name != "_process_worker":  # concurrent.futures' worker loop holds the pipe
+        frame = frame.f_back
+    os.write(frame.f_locals["result_queue"]._writer.fileno(), struct.pack("!i", 1 << 20) + b"half a result")
+    time.sleep(120)
+
+
+def _frames_of(thread) -> list[str]:
+    frame, names = sys._current_frames().get(thread.ident), []
+    while frame is not None:
+        names.append(frame.f_code.co_name)
+        frame = frame.f_back
+    return names
+
+
+def test_stopping_workers_while_one_sends_its_result_leaves_no_thread_behind():
+    """The CI hang of the Ctrl-C test: the pool's manager thread waited for the rest of a message that a
+    stopped worker never sent, and the interpreter's exit waits for that thread. After terminate() it is gone."""
+    from mtp_sumo.parallel import LocalExecutor
+
+    ex = LocalExecutor(1)
+    ex.warmup(len, "x")
+    pool = ex._get_pool()
+    future = pool.submit(_half_sent_result, None)
+    manager, result_pipe = pool._executor_manager_thread, pool._result_queue._writer
+    try:
+        deadline = time.monotonic() + 60
+        while "_recv_bytes" not in _frames_of(manager):  # the manager thread is reading the half message
+            assert time.monotonic() < deadline and not future.done(), "the half message never reached the parent"
+            time.sleep(0.01)
+        t0 = time.monotonic()
+        ex.terminate()
+        assert not manager.is_alive(), f"the pool's manager thread still waits: {_frames_of(manager)}"
+        assert time.monotonic() - t0 < 10
+        assert isinstance(future.exception(timeout=5), BrokenProcessPool)
+    finally:  # were it still waiting, pytest's own exit would hang: release it
+        ex.terminate()
+        result_pipe.close()
 
 
 def test_decentralized_episodes_draw_each_agents_driver_from_its_seed():
