@@ -357,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"mtp-sumo: error: {' '.join(str(exc).split())}", file=sys.stderr)
     except KeyboardInterrupt:
-        resume = "; rerun the same command to resume" if args.command == "generate" else ""
+        resume = {"generate": "; rerun the same command to resume",
+                  "benchmark": "; rerun it with --resume to keep the runs it finished"}.get(args.command, "")
         print(f"mtp-sumo: interrupted{resume}", file=sys.stderr)
         return 130
     return 2

@@ -96,3 +96,16 @@ def test_resume_keeps_the_finished_runs_and_runs_the_rest(tmp_path, capsys):
     # another trial count or seed is another run: nothing is kept
     assert main([*args[:-5], "--seed", "7", "--out", str(out), "--quiet", "--resume"]) == 0
     assert "kept 0 finished runs" in capsys.readouterr().out
+
+
+def test_ctrl_c_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    """Ctrl-C during a benchmark: exit status 130 and one line naming --resume."""
+    import mtp_sumo.experiments.navigation as navigation
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(navigation, "run_benchmark", interrupted)
+    assert main(["benchmark", str(ROOT / "scenarios/two_agent_hard.yaml"), "--out", str(tmp_path), "--quiet"]) == 130
+    assert capsys.readouterr().err.splitlines() == [
+        "mtp-sumo: interrupted; rerun it with --resume to keep the runs it finished"]
