@@ -109,8 +109,12 @@ class Executor(ABC):
     def __enter__(self) -> "Executor":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        # an error or Ctrl-C: stop now, rather than wait for the tasks in flight whose results nobody reads
+        if exc_type is None:
+            self.close()
+        else:
+            self.terminate()
 
 
 def _warm(fn: Callable[[Any], Any], arg: Any, hold_s: float) -> int:
@@ -123,6 +127,12 @@ def _worker_init(parent_pid: int) -> None:
     """In each local worker: leave Ctrl-C to the parent (it stops the pool), and exit when the
     parent is gone (killed with SIGKILL, a worker would otherwise wait on its queue forever)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # a worker draws no progress bar beside other processes: a thread lock is enough for tqdm, whose
+    # default (a multiprocessing lock, a semaphore) a stopped worker would leave to the resource tracker,
+    # which then warns of "leaked semaphore objects" after a Ctrl-C
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
 
     def watch() -> None:
         while True:

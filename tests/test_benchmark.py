@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -109,3 +114,42 @@ def test_ctrl_c_says_how_to_resume(tmp_path, capsys, monkeypatch):
     assert main(["benchmark", str(ROOT / "scenarios/two_agent_hard.yaml"), "--out", str(tmp_path), "--quiet"]) == 130
     assert capsys.readouterr().err.splitlines() == [
         "mtp-sumo: interrupted; rerun it with --resume to keep the runs it finished"]
+
+
+def test_ctrl_c_stops_a_benchmark_at_once_and_resume_keeps_what_finished(tmp_path):
+    """Ctrl-C to the whole process group of a two-worker benchmark: it exits at once with 130 and one
+    line (no waiting for the runs in flight, no warnings from the stopped workers), and --resume then
+    keeps the runs that had finished."""
+    out = tmp_path / "bench"
+    cmd = [sys.executable, "-m", "mtp_sumo.cli", "benchmark", str(ROOT / "scenarios/two_agent_hard.yaml"),
+           str(ROOT / "scenarios/three_agent_hard.yaml"), "--trials", "8", "--controllers", "autopilot,mpc",
+           "--workers", "2", "--seed", "4", "--out", str(out), "--quiet"]
+    # as in tests/test_generate.py: a terminal's default for SIGINT, whoever started pytest
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 180
+        while not list(out.glob("*/*/run.json")):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no run finished"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        t0 = time.monotonic()
+        _, stderr = proc.communicate(timeout=60)
+        stopped_s = time.monotonic() - t0
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert proc.returncode == 130, stderr
+    assert stderr.splitlines() == ["mtp-sumo: interrupted; rerun it with --resume to keep the runs it finished"]
+    assert stopped_s < 30  # about 0.5 s here; before, it waited for every run in flight to finish
+    finished = sorted(p.parent for p in out.glob("*/*/run.json"))
+    assert 1 <= len(finished) < 4
+    stamps = {d: (d / "results.csv").stat().st_mtime_ns for d in finished}
+    done = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert f"kept {len(finished)} finished runs" in done.stdout
+    assert {d: (d / "results.csv").stat().st_mtime_ns for d in finished} == stamps
+    assert len(list(out.glob("*/*/run.json"))) == 4

@@ -352,7 +352,9 @@ def test_killed_run_resumes_to_exactly_the_clean_runs_content(long_clean_run, tm
     finally:
         _kill_group(proc)
     if how == "ctrl-c":
-        assert proc.returncode == 130, proc.stderr.read()
+        stderr = proc.stderr.read()
+        assert proc.returncode == 130, stderr
+        assert stderr.splitlines() == ["mtp-sumo: interrupted; rerun the same command to resume"]
     else:
         assert proc.returncode == -signal.SIGKILL
     written = sorted(p.name for p in (out / "shards").glob("shard-*.parquet"))
@@ -508,6 +510,25 @@ def test_a_task_that_kills_its_worker_fails_alone_and_the_rest_complete(kind, tm
             cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
     assert isinstance(results.pop(3), TaskFailed)
     assert results == {x: x * 10 for x in range(12) if x != 3}  # 5 recovered, bystanders unharmed
+
+
+def _slow(x):
+    time.sleep(0.05 if x == 0 else 120)
+    return x
+
+
+def test_ctrl_c_in_a_with_block_stops_the_workers_at_once():
+    """Leaving ``with make_executor(...)`` on an exception (Ctrl-C in a benchmark) does not wait for the
+    tasks in flight: they would sleep two minutes here."""
+    from mtp_sumo.parallel import make_executor
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        with make_executor("local", workers=2) as ex:
+            for _, result in ex.imap_unordered(_slow, range(4)):
+                assert result == 0
+                raise KeyboardInterrupt
+    assert time.monotonic() - t0 < 60
 
 
 def _half_sent_result(_):
