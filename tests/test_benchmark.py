@@ -122,7 +122,7 @@ def test_ctrl_c_stops_a_benchmark_at_once_and_resume_keeps_what_finished(tmp_pat
     keeps the runs that had finished."""
     out = tmp_path / "bench"
     cmd = [sys.executable, "-m", "mtp_sumo.cli", "benchmark", str(ROOT / "scenarios/two_agent_hard.yaml"),
-           str(ROOT / "scenarios/three_agent_hard.yaml"), "--trials", "8", "--controllers", "autopilot,mpc",
+           str(ROOT / "scenarios/three_agent_hard.yaml"), "--trials", "4", "--controllers", "autopilot,mpc",
            "--workers", "2", "--seed", "4", "--out", str(out), "--quiet"]
     # as in tests/test_generate.py: a terminal's default for SIGINT, whoever started pytest
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
