@@ -250,8 +250,9 @@ class LocalExecutor(Executor):
             if p.is_alive():
                 p.kill()
                 p.join(timeout=5)
-        if result_queue is not None:
-            result_queue._writer.close()
+        writer = getattr(result_queue, "_writer", None)  # private too: a Python without it keeps the old exit
+        if writer is not None:
+            writer.close()
         if manager is not None:
             manager.join(timeout=10)
 
