@@ -20,8 +20,9 @@ give the equations), computed with less work: linear maps that follow each other
 once when the weights are copied (an embedding into the first layer of the update after it), G_de
 computes only what its node head reads, the mode's part of every first layer is looked up per class
 once per call, G_en runs on all history steps in one batch and, for the modes of one scene, once per
-edge or node *variant* rather than once per mode (:func:`_variants`), and small layers run as compiled
-loops instead of BLAS calls ("Fused weights" below). The only differences are float64 arithmetic and the
+edge or node *variant* rather than once per mode (:func:`_variants`) ("Fused weights" below), and every
+linear layer runs in register-blocked vector kernels of our own instead of BLAS calls (:func:`_linear`:
+each output one chain of fused multiply-adds, so the same bits whatever the batch). The only differences are float64 arithmetic and the
 order of the sums, so outputs agree with the float32 torch modules to float32 rounding (tested: <= 1e-5 m
 from the float64 torch model; the same sampled classes as torch on 10,000 samples per bundled model).
 Training never uses this module; the torch modules stay the single definition of the model.
@@ -39,7 +40,10 @@ from __future__ import annotations
 from collections import namedtuple
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from torch import nn
 
 from mtp_sumo.model.graph import GraphDecoder, GraphEncoder, GraphNetBlock, RecurrentGraphBlock
@@ -73,15 +77,150 @@ DTYPE = np.float64  #: the arithmetic: float64 is closer to exact and, at these 
 
 # ---------------------------------------------------------------- primitives (rows x features) ---
 
-#: below this many multiply-adds (or with at most this many inputs) a layer runs as a compiled loop:
-#: a BLAS call costs about 2 us before it multiplies anything, more than the whole product of a small layer
-SMALL_GEMM_MACS = 24_000
-SMALL_GEMM_INPUTS = 8
+# The products of the linear layers: register-blocked micro-kernels written in LLVM's vector IR (numba's
+# ``@intrinsic``). A kernel computes a block of ``rows`` (1-4) output rows by ``4 * vectors`` (4, 8 or 12)
+# output columns, keeping the block's sums in vector registers over the whole input: per input column it
+# loads ``vectors`` 4-wide pieces of a weight row, broadcasts each row's input and does one fused
+# multiply-add per piece and row. OpenBLAS's gemm (numba's ``np.dot``, used before) costs about 1.4 us a
+# call before it multiplies anything and packs its operands; numba does not keep a loop's sums in
+# registers (it loads and stores the output for every input column). Measured on the model's shapes
+# (``(48, 30) @ (30, 60)``, ``(240, 20) @ (20, 60)``, ...): 36-42 GFLOP/s against OpenBLAS's 24-28 and the
+# compiled loop's 11-16.
+#
+# Every output element is one chain ``acc = b_j; acc = fma(x_ik, w_kj, acc)`` for k = 0, 1, ... in order,
+# whichever kernel computes it: a layer's result does not depend on how its rows and columns are cut
+# into blocks, nor on the batch size, and it is the same on every x86-64 CPU (llvm.fma is exact by
+# definition). :func:`_gemm_loop` (the compiled loop used before for the small layers, kept for layers
+# with fewer than 4 outputs) gives the same bits.
+
+_V4 = ir.VectorType(ir.DoubleType(), 4)
+_I64 = ir.IntType(64)
+
+
+def _block_kernel(rows: int, vectors: int):
+    """An intrinsic ``kernel(out, x, wt, b, i, j)``: ``out[i:i+rows, j:j+4*vectors] = b[j:...] + x[i:i+rows] @
+    wt[:, j:...]``, for float64 arrays whose rows are contiguous (any row stride). Does not check bounds."""
+
+    @intrinsic
+    def kernel(typingctx, out, x, wt, b, i, j):
+        sig = types.void(out, x, wt, b, types.intp, types.intp)
+
+        def codegen(context, builder, signature, args):
+            o, xa, w, bias = (cgutils.create_struct_proxy(signature.args[k])(context, builder, value=args[k])
+                              for k in range(4))
+            i0, j0 = args[4], args[5]
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
+            dbl = ir.DoubleType().as_pointer()
+            eight = ir.Constant(_I64, 8)
+            x_ptr, w_ptr, o_ptr, b_ptr = (builder.bitcast(a.data, dbl) for a in (xa, w, o, bias))
+            # row strides in elements
+            x_row, w_row, o_row = (builder.sdiv(builder.extract_value(a.strides, 0), eight) for a in (xa, w, o))
+            d_in = builder.extract_value(xa.shape, 1)
+
+            def vec_at(ptr, index):
+                return builder.bitcast(builder.gep(ptr, [index]), _V4.as_pointer())
+
+            def const(v):
+                return ir.Constant(_I64, v)
+
+            first = [builder.load(vec_at(b_ptr, builder.add(j0, const(4 * c))), align=8) for c in range(vectors)]
+            x_rows = [builder.mul(builder.add(i0, const(r)), x_row) for r in range(rows)]
+            entry = builder.block
+            loop, done = builder.append_basic_block("k_loop"), builder.append_basic_block("k_done")
+            builder.cbranch(builder.icmp_signed(">", d_in, const(0)), loop, done)
+
+            builder.position_at_end(loop)
+            k = builder.phi(_I64)
+            k.add_incoming(const(0), entry)
+            acc = []
+            for r in range(rows):
+                for c in range(vectors):
+                    phi = builder.phi(_V4)
+                    phi.add_incoming(first[c], entry)
+                    acc.append(phi)
+            w_k = builder.add(builder.mul(k, w_row), j0)
+            pieces = [builder.load(vec_at(w_ptr, builder.add(w_k, const(4 * c))), align=8) for c in range(vectors)]
+            undef = ir.Constant(_V4, ir.Undefined)
+            splat = ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0])
+            nxt = []
+            for r in range(rows):
+                a = builder.load(builder.gep(x_ptr, [builder.add(x_rows[r], k)]))
+                a4 = builder.shuffle_vector(builder.insert_element(undef, a, ir.Constant(ir.IntType(32), 0)), undef, splat)
+                nxt += [builder.call(fma, [a4, pieces[c], acc[r * vectors + c]]) for c in range(vectors)]
+            k_next = builder.add(k, const(1))
+            body_end = builder.block
+            k.add_incoming(k_next, body_end)
+            for phi, value in zip(acc, nxt):
+                phi.add_incoming(value, body_end)
+            builder.cbranch(builder.icmp_signed("<", k_next, d_in), loop, done)
+
+            builder.position_at_end(done)
+            sums = []
+            for q in range(rows * vectors):
+                phi = builder.phi(_V4)
+                phi.add_incoming(first[q % vectors], entry)
+                phi.add_incoming(nxt[q], body_end)
+                sums.append(phi)
+            for r in range(rows):
+                o_r = builder.add(builder.mul(builder.add(i0, const(r)), o_row), j0)
+                for c in range(vectors):
+                    builder.store(sums[r * vectors + c], vec_at(o_ptr, builder.add(o_r, const(4 * c))), align=8)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return kernel
+
+
+_K1x1, _K1x2, _K1x3 = _block_kernel(1, 1), _block_kernel(1, 2), _block_kernel(1, 3)
+_K2x1, _K2x2, _K2x3 = _block_kernel(2, 1), _block_kernel(2, 2), _block_kernel(2, 3)
+_K3x1, _K3x2, _K3x3 = _block_kernel(3, 1), _block_kernel(3, 2), _block_kernel(3, 3)
+_K4x1, _K4x2, _K4x3 = _block_kernel(4, 1), _block_kernel(4, 2), _block_kernel(4, 3)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _row_block(out, x, wt, b, i, rows):
+    """Output rows ``i:i+rows`` (1-4) of ``x @ wt + b``, 12 columns at a time, then 8, then 4; the last 4
+    columns overlap those before where the width is not a multiple of 4 (the same values again)."""
+    d_out = wt.shape[1]
+    j = 0
+    while j < d_out:
+        if j + 12 <= d_out:
+            if rows == 4:
+                _K4x3(out, x, wt, b, i, j)
+            elif rows == 3:
+                _K3x3(out, x, wt, b, i, j)
+            elif rows == 2:
+                _K2x3(out, x, wt, b, i, j)
+            else:
+                _K1x3(out, x, wt, b, i, j)
+            j += 12
+        elif j + 8 <= d_out:
+            if rows == 4:
+                _K4x2(out, x, wt, b, i, j)
+            elif rows == 3:
+                _K3x2(out, x, wt, b, i, j)
+            elif rows == 2:
+                _K2x2(out, x, wt, b, i, j)
+            else:
+                _K1x2(out, x, wt, b, i, j)
+            j += 8
+        else:
+            j = min(j, d_out - 4)
+            if rows == 4:
+                _K4x1(out, x, wt, b, i, j)
+            elif rows == 3:
+                _K3x1(out, x, wt, b, i, j)
+            elif rows == 2:
+                _K2x1(out, x, wt, b, i, j)
+            else:
+                _K1x1(out, x, wt, b, i, j)
+            j += 4
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
-def _gemm_small(x, wt, b):
-    """``x @ wt + b`` as a loop nest, four rows at a time (each weight row loaded once per four rows)."""
+def _gemm_loop(x, wt, b):
+    """``x @ wt + b`` as a loop nest, four rows at a time: for layers with fewer than 4 outputs."""
     rows, d_in = x.shape
     d_out = wt.shape[1]
     out = np.empty((rows, d_out), DTYPE)
@@ -117,14 +256,6 @@ def _gemm_small(x, wt, b):
 # array expressions cost several times a plain loop at these sizes.
 
 @njit(cache=True, error_model="numpy")
-def _add_row(x, row):
-    """``x (R, D) += row (D)`` in place."""
-    for r in range(x.shape[0]):
-        for j in range(x.shape[1]):
-            x[r, j] += row[j]
-
-
-@njit(cache=True, error_model="numpy")
 def _add(a, b):
     """``a + b`` for two arrays of the same shape (R, D), as a new array."""
     out = np.empty((a.shape[0], a.shape[1]), DTYPE)
@@ -134,47 +265,34 @@ def _add(a, b):
     return out
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _on_blas(x, wt):
-    """Whether ``x @ wt`` runs as a BLAS gemm rather than a compiled loop (:data:`SMALL_GEMM_MACS`)."""
-    return x.shape[1] > SMALL_GEMM_INPUTS and x.shape[0] * x.shape[1] * wt.shape[1] > SMALL_GEMM_MACS
-
-
 @njit(cache=True, error_model="numpy")
 def _linear(x, layer):
-    """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: one BLAS gemm (numba's ``np.dot``, through
-    SciPy's BLAS) for the larger layers, a compiled loop for the small ones (:func:`_on_blas`)."""
+    """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: the block kernels above (rows of ``x``
+    contiguous, as every array here), or :func:`_gemm_loop` for fewer than 4 outputs."""
     wt, b = layer
-    if x.shape[1] == 0:  # a zero-width input (no conditioning): the bias alone
-        out = np.empty((x.shape[0], wt.shape[1]), DTYPE)
-        out[:] = b
-        return out
-    if not _on_blas(x, wt):
-        return _gemm_small(x, wt, b)
-    out = np.dot(x, wt)
-    _add_row(out, b)
+    rows, d_out = x.shape[0], wt.shape[1]
+    if x.shape[1] != wt.shape[0] or b.shape[0] != d_out:
+        raise ValueError("_linear: the input's width and the layer's do not match")
+    if d_out < 4:
+        return _gemm_loop(x, wt, b)
+    if (x.shape[1] > 1 and x.strides[1] != 8) or (wt.shape[0] > 0 and wt.strides[1] != 8) or b.strides[0] != 8:
+        raise ValueError("_linear: the kernels read rows of contiguous float64")
+    out = np.empty((rows, d_out), DTYPE)
+    i = 0
+    while i < rows:
+        n = min(4, rows - i)
+        _row_block(out, x, wt, b, i, n)
+        i += n
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _product(x, layer):
-    """:func:`_linear` with its bias pass left to the caller: ``(y, pending)`` such that ``y + pending``
-    (row-wise, as one addition per element) is ``_linear(x, layer)`` bit for bit. A BLAS layer returns its
-    product and its bias; a compiled loop, which starts from the bias, returns its result and zeros.
-    Callers add ``pending`` in the loop that reads ``y`` anyway, saving a pass over the output."""
-    wt, b = layer
-    if not _on_blas(x, wt):
-        return _linear(x, layer), np.zeros(wt.shape[1], DTYPE)
-    return np.dot(x, wt), b
-
-
-@njit(cache=True, error_model="numpy")
 def _add_linear(a, x, layer):
-    """``a + _linear(x, layer)`` with the bias added in the same pass (the same bits)."""
-    y, pending = _product(x, layer)
+    """``a + _linear(x, layer)``, in place of the layer's output."""
+    y = _linear(x, layer)
     for r in range(y.shape[0]):
         for j in range(y.shape[1]):
-            y[r, j] = a[r, j] + (y[r, j] + pending[j])
+            y[r, j] = a[r, j] + y[r, j]
     return y
 
 
@@ -264,7 +382,7 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
     term ``c_edge (B * E, d)`` (its part of the linear layer, precomputed per call)."""
     n, senders, receivers = topo
     e = senders.shape[0]
-    x, pending = _product(edges, edge_layer)
+    x = _linear(edges, edge_layer)
     d = x.shape[1]
     pv = _linear(nodes, node_layer)  # (B * N, 2d): sender part, receiver part
     pu = _linear(globals_, glob_layer)
@@ -272,19 +390,18 @@ def _edge_input(edges, nodes, globals_, c_edge, edge_layer, node_layer, glob_lay
         for k in range(e):
             row, s_row, r_row = b * e + k, b * n + senders[k], b * n + receivers[k]
             for j in range(d):
-                x[row, j] = (x[row, j] + pending[j]) + (pv[s_row, j] + pv[r_row, d + j] + pu[b, j] + c_edge[row, j])
+                x[row, j] = x[row, j] + (pv[s_row, j] + pv[r_row, d + j] + pu[b, j] + c_edge[row, j])
     return x
 
 
 @njit(cache=True, error_model="numpy")
-def _add_per_node(product, per_graph, c_node, n):
-    """``x (B * N, d) + per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)`` for
-    ``product = _product(...)`` = (x less its bias, the bias), in place of the product."""
-    x, pending = product
+def _add_per_node(x, per_graph, c_node, n):
+    """``x (B * N, d) + per_graph (B, d)`` (each graph's row on its N nodes) ``+ c_node (B * N, d)``, in
+    place of x."""
     for r in range(x.shape[0]):
         g = r // n
         for j in range(x.shape[1]):
-            x[r, j] = (x[r, j] + pending[j]) + (per_graph[g, j] + c_node[r, j])
+            x[r, j] = x[r, j] + (per_graph[g, j] + c_node[r, j])
     return x
 
 
@@ -295,7 +412,7 @@ def _block(nodes, edges, globals_, c_edge, c_node, w, topo):
     n = topo[0]
     x = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
     edges2 = _add_linear(edges, _ln_relu(x, w.e_ln), w.e_out)
-    h = _add_per_node(_product(_cat(_aggregate(edges2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
+    h = _add_per_node(_linear(_cat(_aggregate(edges2, topo), nodes), w.v_in), _linear(globals_, w.v_glob), c_node, n)
     nodes2 = _add_linear(nodes, _ln_relu(h, w.v_ln), w.v2)
     glob_in = _cat(_cat(_mean_rows(edges2, topo[1].shape[0]), _mean_rows(nodes2, n)), globals_)
     globals2 = _add(globals_, _mlp(glob_in, w.u1, w.u_ln, w.u2))
@@ -336,17 +453,16 @@ def _tanh(x):
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
-def _gru(gates_in, hidden_product, h):
-    """GRU update from input gates ``(rows, 3R)`` and the hidden gates as ``_product(h, W_hh)`` (product,
-    pending bias), in r, z, n order (torch's GRUCell)."""
-    gates_h, pending = hidden_product
+def _gru(gates_in, gates_h, h):
+    """GRU update from input gates ``(rows, 3R)`` and the hidden gates ``_linear(h, W_hh)``, in r, z, n
+    order (torch's GRUCell)."""
     rows, size = h.shape
     out = np.empty_like(h)
     for r in range(rows):
         for j in range(size):
-            rg = _sigmoid(gates_in[r, j] + (gates_h[r, j] + pending[j]))
-            zg = _sigmoid(gates_in[r, size + j] + (gates_h[r, size + j] + pending[size + j]))
-            cand = _tanh(gates_in[r, 2 * size + j] + rg * (gates_h[r, 2 * size + j] + pending[2 * size + j]))
+            rg = _sigmoid(gates_in[r, j] + gates_h[r, j])
+            zg = _sigmoid(gates_in[r, size + j] + gates_h[r, size + j])
+            cand = _tanh(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j])
             out[r, j] = cand + zg * (h[r, j] - cand)
     return out
 
@@ -358,7 +474,7 @@ def _core_inputs(nodes, edges, globals_, c_edge, c_node, w, topo):
     ``(graphs, 3R)``, the latter two without their parts from the new hidden edges / nodes. Any number
     of graphs at once (a whole history's steps in one batch)."""
     gi = _edge_input(edges, nodes, globals_, c_edge, w.e_edge, w.e_node, w.e_glob, topo)
-    gv = _add_per_node(_product(nodes, w.v_node), _linear(globals_, w.v_glob), c_node, topo[0])
+    gv = _add_per_node(_linear(nodes, w.v_node), _linear(globals_, w.v_glob), c_node, topo[0])
     return gi, gv, _linear(globals_, w.u_glob)
 
 
@@ -367,10 +483,10 @@ def _core_step(gi, gv, gu, hv, he, hu, w, topo):
     """One G_re step from :func:`_core_inputs`' parts: the edge GRU, then the node and global GRUs with
     their parts from the new hidden edges (mean incoming per node) and nodes added."""
     n = topo[0]
-    he2 = _gru(gi, _product(he, w.e_hh), he)
-    hv2 = _gru(_add_linear(gv, _aggregate(he2, topo), w.v_agg), _product(hv, w.v_hh), hv)
+    he2 = _gru(gi, _linear(he, w.e_hh), he)
+    hv2 = _gru(_add_linear(gv, _aggregate(he2, topo), w.v_agg), _linear(hv, w.v_hh), hv)
     gu2 = _add_linear(gu, _cat(_mean_rows(he2, topo[1].shape[0]), _mean_rows(hv2, n)), w.u_in)
-    hu2 = _gru(gu2, _product(hu, w.u_hh), hu)
+    hu2 = _gru(gu2, _linear(hu, w.u_hh), hu)
     return hv2, he2, hu2
 
 
@@ -414,7 +530,7 @@ def _decode(nodes, edges, globals_, c_edge, c_node, w, topo):
     n = topo[0]
     x = _edge_input(edges, nodes, globals_, c_edge, w.x_e, w.x_v, w.x_u, topo)
     r = _ln_relu(x, w.e_ln)
-    h = _product(_cat(_cat(_aggregate(edges, topo), _aggregate(r, topo)), nodes), w.v_in)
+    h = _linear(_cat(_cat(_aggregate(edges, topo), _aggregate(r, topo)), nodes), w.v_in)
     h = _add_per_node(h, _linear(globals_, w.v_glob), c_node, n)
     return _linear(_cat(nodes, _ln_relu(h, w.v_ln)), w.head)
 
@@ -574,11 +690,11 @@ def _encode_history(node_attr, edge_attr, steps, scene, variants, enc_e, enc_v, 
             for c in range(4):
                 na[row, c] = node_attr[t * n_scenes * n + v_keys[v], c]
     _scale(agg, 1.0 / (n - 1))
-    h, pending = _product(_cat(agg, na), w.v1)
+    h = _linear(_cat(agg, na), w.v1)
     for t in range(steps):
         for v in range(nw):
             for j in range(h.shape[1]):
-                h[t * nw + v, j] = (h[t * nw + v, j] + pending[j]) + enc_v[v_dest[v], j]
+                h[t * nw + v, j] = h[t * nw + v, j] + enc_v[v_dest[v], j]
     nodes = _add_linear(_linear(na, w.embed_v), _ln_relu(h, w.v_ln), w.v2)
     # per mode: the means of its edges and nodes -> phi_u (the global input is zero)
     mean_e = np.zeros((steps * nb, de), DTYPE)
@@ -658,7 +774,7 @@ def _history(past_xy, scene, edge_classes, destinations, enc_tables, core_terms,
     hu = np.zeros((nb, r), DTYPE)
     # what G_re reads of the latent graphs, for every step at once (as _core_inputs; its edge and node
     # layers on the variants); only the GRU updates go step by step
-    xe, pe = _product(e_var, core.e_edge)
+    xe = _linear(e_var, core.e_edge)
     d = xe.shape[1]
     pv = _linear(v_var, core.e_node)
     pu = _linear(u_all, core.e_glob)
@@ -670,9 +786,9 @@ def _history(past_xy, scene, edge_classes, destinations, enc_tables, core_terms,
                 row, src = g * e + k, t * nv + e_row[b * e + k]
                 s_row, r_row = t * nw + v_row[b * n + senders[k]], t * nw + v_row[b * n + receivers[k]]
                 for j in range(d):
-                    gi_all[row, j] = (xe[src, j] + pe[j]) + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j]
+                    gi_all[row, j] = xe[src, j] + (pv[s_row, j] + pv[r_row, d + j] + pu[g, j]
                                                              + ce_core[b * e + k, j])
-    xv, pxv = _product(v_var, core.v_node)
+    xv = _linear(v_var, core.v_node)
     pg = _linear(u_all, core.v_glob)
     gv_all = np.empty((steps * nb * n, xv.shape[1]), DTYPE)
     for t in range(steps):
@@ -681,7 +797,7 @@ def _history(past_xy, scene, edge_classes, destinations, enc_tables, core_terms,
             for i in range(n):
                 row, src = g * n + i, t * nw + v_row[b * n + i]
                 for j in range(xv.shape[1]):
-                    gv_all[row, j] = (xv[src, j] + pxv[j]) + (pg[g, j] + cv_core[b * n + i, j])
+                    gv_all[row, j] = xv[src, j] + (pg[g, j] + cv_core[b * n + i, j])
     gu_all = _linear(u_all, core.u_glob)
     for s in range(steps):
         hv, he, hu = _core_step(gi_all[s * nb * e:(s + 1) * nb * e], gv_all[s * nb * n:(s + 1) * nb * n],
