@@ -125,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         predictor = Predictor(path, samples=args.samples, seed=args.seed, fast=args.backend == "numba",
                               latent_temperature=args.latent_temperature).warm_up()
         setup_ms = (time.perf_counter() - t0) * 1e3
-        # the BLAS pools too (the compiled path's gemms run in scipy's OpenBLAS, one thread per core by
-        # default), now that warm_up has loaded them: "one thread" means one thread
+        # the BLAS pools too (numpy's and scipy's OpenBLAS start a thread per core by default; the compiled
+        # path's layers no longer call them, torch may), now that warm_up has loaded them: "one thread" means one thread
         threadpool_limits(args.threads)
         scenes = data_scenes(args.data, n, 200, args.seed) if args.data else synthetic_scenes(n, 200, args.seed)
         r = measure(predictor, scenes, args.calls, args.warmup)

@@ -74,8 +74,8 @@ def controller_names(name: str) -> str:
 
 def one_thread() -> None:
     """Run this process's numerical libraries on one thread each: torch, and every BLAS and OpenMP
-    pool loaded so far (numpy's and scipy's OpenBLAS: the compiled predictor's gemms go through
-    scipy's). Call it after the libraries are loaded (after :meth:`Predictor.warm_up`), since a pool
+    pool loaded so far (numpy's and scipy's OpenBLAS; the compiled predictor's layers went through
+    scipy's until they got kernels of their own). Call it after the libraries are loaded (after :meth:`Predictor.warm_up`), since a pool
     that loads later keeps its default.
 
     OpenBLAS otherwise starts a thread per core: with two planner processes on two cores, their
