@@ -412,6 +412,7 @@ def test_compiled_layers_compute_every_output_as_one_fused_chain_whatever_the_sh
     from mtp_sumo.model import fast
 
     rng = np.random.default_rng(0)
+    assert fast._linear(np.zeros((0, 5)), (np.ones((5, 30)), np.ones(30))).shape == (0, 30)
     for rows in (1, 2, 3, 4, 5, 7, 9, 13, 50):
         for d_in in (0, 1, 2, 20, 31):
             for d_out in (1, 2, 3, 4, 5, 8, 11, 12, 13, 20, 30, 60, 121):

@@ -275,6 +275,8 @@ def _linear(x, layer):
         raise ValueError("_linear: the input's width and the layer's do not match")
     if d_out < 4:
         return _gemm_loop(x, wt, b)
+    if rows == 0:
+        return np.empty((0, d_out), DTYPE)
     if (x.shape[1] > 1 and x.strides[1] != 8) or (wt.shape[0] > 0 and wt.strides[1] != 8) or b.strides[0] != 8:
         raise ValueError("_linear: the kernels read rows of contiguous float64")
     out = np.empty((rows, d_out), DTYPE)
