@@ -106,3 +106,13 @@ def test_planner_replay_script_fingerprints_the_planner_on_recorded_calls(capsys
     assert (mtpnav.MTPnav.compute_trajectory, Predictor.predict) == before  # the recording wrappers are gone
     assert planner_replay.main(args) == 0
     assert _last_json(capsys)["fingerprint"] == first["fingerprint"]  # the same calls, the same plans
+
+
+def test_layer_kernels_script_checks_each_way_and_prints_the_speedups(capsys):
+    from benchmarks import layer_kernels
+
+    assert layer_kernels.main(["--quick"]) == 0
+    figures = _last_json(capsys)
+    assert len(figures["shapes"]) == len(layer_kernels.QUICK)
+    assert all(row["kernels_us"] > 0 and row["openblas_us"] > 0 and row["loop_us"] > 0 for row in figures["shapes"])
+    assert figures["speedup_vs_openblas"] > 0 and figures["speedup_vs_loop"] > 0
