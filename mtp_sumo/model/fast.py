@@ -72,7 +72,7 @@ Cond = namedtuple("Cond", "enc_e enc_v core_e core_v dec_e dec_v")
 Topology = namedtuple("Topology", "n senders receivers")
 
 LN_EPS = 1e-5  #: torch.nn.LayerNorm's default, checked when weights are copied
-DTYPE = np.float64  #: the arithmetic: float64 is closer to exact and, at these sizes, only about 15% slower than float32 here
+DTYPE = np.float64  #: the arithmetic: float32 (measured 5-15% faster before the vector kernels) breaks the 1e-5 m agreement
 
 
 # ---------------------------------------------------------------- primitives (rows x features) ---
@@ -84,8 +84,7 @@ DTYPE = np.float64  #: the arithmetic: float64 is closer to exact and, at these 
 # multiply-add per piece and row. OpenBLAS's gemm (numba's ``np.dot``, used before) costs about 1.4 us a
 # call before it multiplies anything and packs its operands; numba does not keep a loop's sums in
 # registers (it loads and stores the output for every input column). Measured on the model's shapes
-# (``(48, 30) @ (30, 60)``, ``(240, 20) @ (20, 60)``, ...): 36-42 GFLOP/s against OpenBLAS's 24-28 and the
-# compiled loop's 11-16.
+# (``benchmarks/layer_kernels.py``): 29-43 GFLOP/s against OpenBLAS's 14-30 and the compiled loop's 10-15.
 #
 # Every output element is one chain ``acc = b_j; acc = fma(x_ik, w_kj, acc)`` for k = 0, 1, ... in order,
 # whichever kernel computes it: a layer's result does not depend on how its rows and columns are cut
