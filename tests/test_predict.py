@@ -404,8 +404,8 @@ def test_compiled_sampling_gives_the_torch_decoders_classes(n):
 
 
 def test_compiled_layers_compute_every_output_as_one_fused_chain_whatever_the_shapes():
-    """``fast._linear`` (the register-blocked kernels of 1-4 rows by 4, 8 or 12 columns, the last columns
-    overlapping): within 1e-12 of numpy on every shape around the block sizes (0 inputs, 1-3 outputs, row
+    """``fast._linear`` (the register-blocked kernels of 4 rows by 4, 8 or 12 columns, the last rows and
+    columns overlapping, a batch of fewer rows repeating its last): within 1e-12 of numpy on every shape around the block sizes (0 inputs, 1-3 outputs, row
     slices of a larger array included), and bit for bit the compiled loop ``_gemm_loop`` that the small
     layers used before, whose sums are the same fused chains; a row's result does not depend on the rows
     computed with it (so not on how many modes a call has)."""

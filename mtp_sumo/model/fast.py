@@ -78,8 +78,8 @@ DTYPE = np.float64  #: the arithmetic: float32 (measured 5-15% faster before the
 # ---------------------------------------------------------------- primitives (rows x features) ---
 
 # The products of the linear layers: register-blocked micro-kernels written in LLVM's vector IR (numba's
-# ``@intrinsic``). A kernel computes a block of ``rows`` (1-4) output rows by ``4 * vectors`` (4, 8 or 12)
-# output columns, keeping the block's sums in vector registers over the whole input: per input column it
+# ``@intrinsic``). A kernel computes a block of 4 output rows by ``4 * vectors`` (4, 8 or 12) output
+# columns, keeping the block's sums in vector registers over the whole input: per input column it
 # loads ``vectors`` 4-wide pieces of a weight row, broadcasts each row's input and does one fused
 # multiply-add per piece and row. OpenBLAS's gemm (numba's ``np.dot``, used before) costs about 1.4 us a
 # call before it multiplies anything and packs its operands; numba does not keep a loop's sums in
@@ -96,18 +96,21 @@ _V4 = ir.VectorType(ir.DoubleType(), 4)
 _I64 = ir.IntType(64)
 
 
-def _block_kernel(rows: int, vectors: int):
-    """An intrinsic ``kernel(out, x, wt, b, i, j)``: ``out[i:i+rows, j:j+4*vectors] = b[j:...] + x[i:i+rows] @
-    wt[:, j:...]``, for float64 arrays whose rows are contiguous (any row stride). Does not check bounds."""
+def _block_kernel(vectors: int):
+    """An intrinsic ``kernel(out, x, wt, b, i, j, last)``: rows ``i, i+1, i+2, i+3`` of ``out[:, j:j+4*vectors] =
+    b[j:...] + x @ wt[:, j:...]``, a row past ``last`` read and written as row ``last`` (the same values
+    again, so that a batch of fewer than 4 rows needs no kernel of its own), for float64 arrays whose rows
+    are contiguous (any row stride). Does not check bounds."""
+    rows = 4
 
     @intrinsic
-    def kernel(typingctx, out, x, wt, b, i, j):
-        sig = types.void(out, x, wt, b, types.intp, types.intp)
+    def kernel(typingctx, out, x, wt, b, i, j, last):
+        sig = types.void(out, x, wt, b, types.intp, types.intp, types.intp)
 
         def codegen(context, builder, signature, args):
             o, xa, w, bias = (cgutils.create_struct_proxy(signature.args[k])(context, builder, value=args[k])
                               for k in range(4))
-            i0, j0 = args[4], args[5]
+            i0, j0, last_row = args[4], args[5], args[6]
             fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
             dbl = ir.DoubleType().as_pointer()
             eight = ir.Constant(_I64, 8)
@@ -122,8 +125,12 @@ def _block_kernel(rows: int, vectors: int):
             def const(v):
                 return ir.Constant(_I64, v)
 
+            def row(r):  # min(i + r, last)
+                index = builder.add(i0, const(r))
+                return builder.select(builder.icmp_signed("<", index, last_row), index, last_row)
+
             first = [builder.load(vec_at(b_ptr, builder.add(j0, const(4 * c))), align=8) for c in range(vectors)]
-            x_rows = [builder.mul(builder.add(i0, const(r)), x_row) for r in range(rows)]
+            x_rows = [builder.mul(row(r), x_row) for r in range(rows)]
             entry = builder.block
             loop, done = builder.append_basic_block("k_loop"), builder.append_basic_block("k_done")
             builder.cbranch(builder.icmp_signed(">", d_in, const(0)), loop, done)
@@ -161,7 +168,7 @@ def _block_kernel(rows: int, vectors: int):
                 phi.add_incoming(nxt[q], body_end)
                 sums.append(phi)
             for r in range(rows):
-                o_r = builder.add(builder.mul(builder.add(i0, const(r)), o_row), j0)
+                o_r = builder.add(builder.mul(row(r), o_row), j0)
                 for c in range(vectors):
                     builder.store(sums[r * vectors + c], vec_at(o_ptr, builder.add(o_r, const(4 * c))), align=8)
             return context.get_dummy_value()
@@ -171,49 +178,26 @@ def _block_kernel(rows: int, vectors: int):
     return kernel
 
 
-_K1x1, _K1x2, _K1x3 = _block_kernel(1, 1), _block_kernel(1, 2), _block_kernel(1, 3)
-_K2x1, _K2x2, _K2x3 = _block_kernel(2, 1), _block_kernel(2, 2), _block_kernel(2, 3)
-_K3x1, _K3x2, _K3x3 = _block_kernel(3, 1), _block_kernel(3, 2), _block_kernel(3, 3)
-_K4x1, _K4x2, _K4x3 = _block_kernel(4, 1), _block_kernel(4, 2), _block_kernel(4, 3)
+_K4, _K8, _K12 = _block_kernel(1), _block_kernel(2), _block_kernel(3)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _row_block(out, x, wt, b, i, rows):
-    """Output rows ``i:i+rows`` (1-4) of ``x @ wt + b``, 12 columns at a time, then 8, then 4; the last 4
-    columns overlap those before where the width is not a multiple of 4 (the same values again)."""
+def _row_block(out, x, wt, b, i, last):
+    """Output rows ``i..i+3`` (those past ``last`` as row ``last``) of ``x @ wt + b``, 12 columns at a time,
+    then 8, then 4; the last 4 columns overlap those before where the width is not a multiple of 4 (the
+    same values again)."""
     d_out = wt.shape[1]
     j = 0
     while j < d_out:
         if j + 12 <= d_out:
-            if rows == 4:
-                _K4x3(out, x, wt, b, i, j)
-            elif rows == 3:
-                _K3x3(out, x, wt, b, i, j)
-            elif rows == 2:
-                _K2x3(out, x, wt, b, i, j)
-            else:
-                _K1x3(out, x, wt, b, i, j)
+            _K12(out, x, wt, b, i, j, last)
             j += 12
         elif j + 8 <= d_out:
-            if rows == 4:
-                _K4x2(out, x, wt, b, i, j)
-            elif rows == 3:
-                _K3x2(out, x, wt, b, i, j)
-            elif rows == 2:
-                _K2x2(out, x, wt, b, i, j)
-            else:
-                _K1x2(out, x, wt, b, i, j)
+            _K8(out, x, wt, b, i, j, last)
             j += 8
         else:
             j = min(j, d_out - 4)
-            if rows == 4:
-                _K4x1(out, x, wt, b, i, j)
-            elif rows == 3:
-                _K3x1(out, x, wt, b, i, j)
-            elif rows == 2:
-                _K2x1(out, x, wt, b, i, j)
-            else:
-                _K1x1(out, x, wt, b, i, j)
+            _K4(out, x, wt, b, i, j, last)
             j += 4
 
 
@@ -280,10 +264,10 @@ def _linear(x, layer):
         raise ValueError("_linear: the kernels read rows of contiguous float64")
     out = np.empty((rows, d_out), DTYPE)
     i = 0
-    while i < rows:
-        n = min(4, rows - i)
-        _row_block(out, x, wt, b, i, n)
-        i += n
+    while i < rows:  # 4 rows at a time; the last block overlaps the one before it (the same values again)
+        start = min(i, max(rows - 4, 0))
+        _row_block(out, x, wt, b, start, rows - 1)
+        i = start + 4
     return out
 
 
