@@ -10,7 +10,9 @@ by the trajectory model in one batch (``mtp_sumo.predict.Predictor.predict``).
     python benchmarks/prediction_latency.py --latent-temperature 2.5  # as MTPnav samples (more modes)
     python benchmarks/prediction_latency.py --backend torch        # eager PyTorch only
 
-Prints p50 / p95 / mean (ms) and the mean number of modes per agent count, for the compiled path
+Prints p50 / p95 / mean (ms), the number of modes per call (mean, p95, max) and a least-squares fit of
+the call time as a fixed part plus a part per mode (``fit_fixed_ms``, ``fit_per_mode_ms``: the p95
+calls are those with the most modes) per agent count, for the compiled path
 (``mtp_sumo.model.fast``, the default) and, as the reference measured in the same run on the same
 scenes, eager PyTorch (``--reference-calls 0`` skips it); ``speedup_p95`` is reference p95 / p95. The
 last line is one JSON object (``results["3"]["p95_ms"]``), with the machine's 1-minute load average
@@ -91,10 +93,15 @@ def measure(predictor: Predictor, scenes, calls: int, warmup: int) -> dict:
         if k >= warmup:
             times.append(dt * 1e3)
             modes.append(len(out))
-    t = np.array(times)
-    return {"p50_ms": round(float(np.percentile(t, 50)), 2), "p95_ms": round(float(np.percentile(t, 95)), 2),
-            "mean_ms": round(float(t.mean()), 2), "max_ms": round(float(t.max()), 2),
-            "modes_mean": round(float(np.mean(modes)), 2), "modes_max": int(np.max(modes)), "calls": calls}
+    t, m = np.array(times), np.array(modes, dtype=float)
+    out = {"p50_ms": round(float(np.percentile(t, 50)), 2), "p95_ms": round(float(np.percentile(t, 95)), 2),
+           "mean_ms": round(float(t.mean()), 2), "max_ms": round(float(t.max()), 2),
+           "modes_mean": round(float(m.mean()), 2), "modes_p95": round(float(np.percentile(m, 95)), 1),
+           "modes_max": int(m.max()), "calls": calls}
+    if np.ptp(m) > 0:  # the call time as a fixed part plus a part per mode (least squares)
+        per_mode, fixed = np.polyfit(m, t, 1)
+        out["fit_fixed_ms"], out["fit_per_mode_ms"] = round(float(fixed), 3), round(float(per_mode), 3)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,8 +141,10 @@ def main(argv: list[str] | None = None) -> int:
         r["setup_ms"] = round(setup_ms, 1)
         r["checkpoint"] = str(path)
         line = (f"{n} agents ({r['backend']}): p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  "
-                f"mean {r['mean_ms']:.2f} ms  modes {r['modes_mean']:.1f} (max {r['modes_max']})  "
+                f"mean {r['mean_ms']:.2f} ms  modes {r['modes_mean']:.1f} (p95 {r['modes_p95']:g}, max {r['modes_max']})  "
                 f"setup {setup_ms:.0f} ms")
+        if "fit_per_mode_ms" in r:
+            line += f"  time ~ {r['fit_fixed_ms']:.2f} + {r['fit_per_mode_ms']:.3f} ms/mode"
         if args.reference_calls > 0 and r["backend"] != "torch":
             eager = Predictor(path, samples=args.samples, seed=args.seed, fast=False,
                               latent_temperature=args.latent_temperature)

@@ -22,6 +22,7 @@ def test_prediction_latency_script_runs_the_compiled_path_on_one_blas_thread(cap
     figures = _last_json(capsys)
     r = figures["results"]["2"]
     assert r["backend"] == "numba" and r["calls"] == 5 and 0 < r["p50_ms"] <= r["p95_ms"]
+    assert 1 <= r["modes_mean"] <= r["modes_p95"] <= r["modes_max"]
     assert figures["blas_threads"] == [1] and figures["threads"] == 1
 
 
