@@ -361,26 +361,37 @@ def test_two_checkpoints_of_the_same_file_name_get_distinct_table_names(tmp_path
 
 
 def test_compiled_activations_match_numpy():
-    """The compiled path's exp / sigmoid / tanh (polynomial, so that its loops vectorise) against numpy's,
-    over and beyond the clamped range."""
+    """The compiled path's exp / sigmoid (polynomial, so that its loops vectorise) and its GRU update
+    (one division for z and n) against numpy's, over and beyond the clamped range."""
     from numba import njit
 
     from mtp_sumo.model import fast
 
     @njit
     def apply(x):
-        out = np.empty((3, x.shape[0]))
+        out = np.empty((2, x.shape[0]))
         for i in range(x.shape[0]):
             out[0, i] = fast._exp(min(max(x[i], -20.0), 20.0))
             out[1, i] = fast._sigmoid(x[i])
-            out[2, i] = fast._tanh(x[i])
         return out
 
     x = np.linspace(-30.0, 30.0, 60001)
     got = apply(x)
     assert np.max(np.abs(got[0] / np.exp(np.clip(x, -20.0, 20.0)) - 1.0)) < 1e-10
     assert np.max(np.abs(got[1] - 1.0 / (1.0 + np.exp(-x)))) < 1e-8
-    assert np.max(np.abs(got[2] - np.tanh(x))) < 1e-8
+
+    rng = np.random.default_rng(0)
+    rows, size = 500, 30
+    gates_in, gates_h = rng.uniform(-30.0, 30.0, (2, rows, 3 * size))
+    gates_in[:100] *= 0.1  # and many in the range where no clamp acts
+    h = rng.uniform(-1.5, 1.5, (rows, size))
+    got = fast._gru(gates_in, gates_h, h)
+    for clamp in (True, False):  # the clamps' own error (< 2.1e-9 per gate, times |W_hn h| <= 30 for r)
+        lim = (lambda v, c: np.clip(v, -c, c)) if clamp else (lambda v, c: v)
+        r = 1.0 / (1.0 + np.exp(-lim(gates_in[:, :size] + gates_h[:, :size], 20.0)))
+        z = 1.0 / (1.0 + np.exp(-lim(gates_in[:, size:2 * size] + gates_h[:, size:2 * size], 20.0)))
+        n = np.tanh(lim(gates_in[:, 2 * size:] + r * gates_h[:, 2 * size:], 10.0))
+        assert np.max(np.abs(got - ((1.0 - z) * n + z * h))) < (1e-12 if clamp else 1e-7)
 
 
 @pytest.mark.parametrize("n", [2, 3, 4])

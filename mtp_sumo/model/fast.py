@@ -431,24 +431,25 @@ def _sigmoid(x):
     return 1.0 / (1.0 + _exp(-x))
 
 
-@njit(cache=True, error_model="numpy", fastmath=True, inline="always")
-def _tanh(x):
-    x = np.minimum(np.maximum(x, -10.0), 10.0)  # beyond, tanh is -1 or 1 to within 5e-9
-    return 1.0 - 2.0 / (_exp(2.0 * x) + 1.0)
-
-
 @njit(cache=True, error_model="numpy", fastmath=True)
 def _gru(gates_in, gates_h, h):
     """GRU update from input gates ``(rows, 3R)`` and the hidden gates ``_linear(h, W_hh)``, in r, z, n
-    order (torch's GRUCell)."""
+    order (torch's GRUCell): ``h' = n + z (h - n)`` with ``z = 1 / (1 + e_z)``, ``n = (e_n - 1) / (e_n + 1)``
+    (the gates clamped as in :func:`_sigmoid`; the candidate's input to [-10, 10], beyond which tanh is -1
+    or 1 to within 5e-9), taken over one division as
+    ``((e_n - 1) e_z + h (e_n + 1)) / ((1 + e_z)(e_n + 1))``: two divisions per element instead of three,
+    about 5% of a four-agent reconstruction; the outputs were bit for bit those of the three-division
+    form on the 600 calls of ``benchmarks/prediction_latency.py`` (the change is below the positions'
+    rounding). ``e_z <= e^20`` and ``e_n <= e^20``, so nothing overflows."""
     rows, size = h.shape
     out = np.empty_like(h)
     for r in range(rows):
         for j in range(size):
             rg = _sigmoid(gates_in[r, j] + gates_h[r, j])
-            zg = _sigmoid(gates_in[r, size + j] + gates_h[r, size + j])
-            cand = _tanh(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j])
-            out[r, j] = cand + zg * (h[r, j] - cand)
+            ez = _exp(-np.minimum(np.maximum(gates_in[r, size + j] + gates_h[r, size + j], -20.0), 20.0))
+            en = _exp(2.0 * np.minimum(np.maximum(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j],
+                                                  -10.0), 10.0))
+            out[r, j] = ((en - 1.0) * ez + h[r, j] * (en + 1.0)) / ((1.0 + ez) * (en + 1.0))
     return out
 
 
