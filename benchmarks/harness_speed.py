@@ -27,7 +27,11 @@ Variants, each timed ``--episodes`` times, with the order rotated every round:
 * ``side_by_side_autopilot`` (a phase of its own after the others: libsumo runs one SUMO per process):
   ``--copies`` copies of the same autopilot episode at once on a network with that many copies of the
   junction (``run_trials_side_by_side``, what ``mtp-sumo run`` and ``benchmark`` do by default), the time
-  of a batch divided by ``--copies``; then ``bare`` once more (``bare_after``), to show the machine's drift.
+  of a batch divided by ``--copies``. The phase alternates, in ``--blocks`` blocks, between batches side by
+  side (on the network of copies) and ``bare`` episodes (``bare_between``, on the plain network; SUMO
+  restarted for each block), so that a slow spell of the machine (on the shared machines they last tens of
+  seconds and once made a phase of its own read 1.39x instead of 0.78x) weighs on both alike:
+  ``ratio_side_by_side_autopilot_vs_bare_between`` is the same-window ratio.
 
 An episode's time includes reset and insertion, for bare SUMO too. "loop" figures subtract the median
 bare setup time (the same reset + add_vehicle calls) to give the per-step cost of the loop alone.
@@ -254,6 +258,37 @@ def side_by_side_episodes(scenario, intersection, spec, n_steps: int, copies: in
     return out
 
 
+def bare_episodes(scenario, intersection, spec, n_steps: int, episodes: int, warmup: int
+                  ) -> list[tuple[float, float]]:
+    """(wall, CPU) ms of ``episodes`` timed ``bare`` episodes in a session of their own."""
+    session = trial_session(intersection, scenario.simulation.step_s, scenario.all_profiles())
+    out = []
+    try:
+        for rnd in range(warmup + episodes):
+            gc.collect()
+            setup, stepping = bare_episode(session, spec, n_steps)
+            if rnd >= warmup:
+                out.append((setup[0] + stepping[0], setup[1] + stepping[1]))
+    finally:
+        session.close()
+    return out
+
+
+def alternating_side_by_side(scenario, intersection, spec, n_steps: int, copies: int, batches: int, warmup: int,
+                             blocks: int) -> tuple[list[tuple[float, float]], list[tuple[float, float]]]:
+    """``batches`` timed side-by-side batches and as many ``bare`` episodes, in ``blocks`` alternating blocks
+    (each block's SUMO restarted, its first ``warmup`` rounds untimed). Returns (side by side, bare) samples."""
+    side, bare = [], []
+    per_block = -(-batches // max(blocks, 1))
+    done = 0
+    while done < batches:
+        k = min(per_block, batches - done)
+        side += side_by_side_episodes(scenario, intersection, spec, n_steps, copies, k, warmup)
+        bare += bare_episodes(scenario, intersection, spec, n_steps, k, warmup)
+        done += k
+    return side, bare
+
+
 def median(xs):
     return statistics.median(xs)
 
@@ -273,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=2, help="untimed rounds first (default 2)")
     ap.add_argument("--copies", type=int, default=DEFAULT_TRIAL_COPIES,
                     help=f"episodes side by side in the side_by_side_autopilot phase (default {DEFAULT_TRIAL_COPIES})")
+    ap.add_argument("--blocks", type=int, default=6,
+                    help="blocks of the side-by-side phase, alternating with bare episodes (default 6)")
     args = ap.parse_args(argv)
     load_start = os.getloadavg()
 
@@ -323,18 +360,8 @@ def main(argv: list[str] | None = None) -> int:
                         planning.append(sum(result.planning_runtimes_s) * 1e3)
     finally:
         session.close()
-    side = side_by_side_episodes(scenario, intersection, spec, n_steps, args.copies, args.episodes, args.warmup)
-    session = trial_session(intersection, step_s, scenario.all_profiles())
-    try:
-        bare_after = [[], []]
-        for rnd in range(args.warmup + args.episodes):
-            gc.collect()
-            setup, stepping = bare_episode(session, spec, n_steps)
-            if rnd >= args.warmup:
-                for c in range(2):
-                    bare_after[c].append(setup[c] + stepping[c])
-    finally:
-        session.close()
+    side, between = alternating_side_by_side(scenario, intersection, spec, n_steps, args.copies, args.episodes,
+                                             min(args.warmup, 1), args.blocks)
     load_end = os.getloadavg()
 
     def us_step(ms: float) -> float:
@@ -379,13 +406,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'  mpc: planner time':27s} {plan_ms:9.2f}   (harness_mpc minus planner: {mpc_wo:.2f} ms, "
               f"{mpc_wo / wall['med']['bare']:.2f} x bare)")
     side_wall, side_cpu = median([w for w, _ in side]), median([c for _, c in side])
-    after_wall, after_cpu = median(bare_after[0]), median(bare_after[1])
-    print(f"{'side_by_side_autopilot':27s} {side_wall:9.2f} {'':17s}{us_step(side_wall):8.1f} "
+    side_lo, side_hi = quartiles([w for w, _ in side])
+    between_wall, between_cpu = median([w for w, _ in between]), median([c for _, c in between])
+    between_lo, between_hi = quartiles([w for w, _ in between])
+    print(f"{'side_by_side_autopilot':27s} {side_wall:9.2f} [{side_lo:6.2f}, {side_hi:6.2f}] {us_step(side_wall):8.1f} "
           f"{side_wall / wall['med']['bare']:7.2f} {side_cpu:8.2f} {side_cpu / cpu['med']['bare']:7.2f}"
           f"   ({args.copies} episodes at once on {args.copies} network copies; per episode)")
-    print(f"{'bare_after':27s} {after_wall:9.2f} {'':17s}{us_step(after_wall):8.1f} "
-          f"{after_wall / wall['med']['bare']:7.2f} {after_cpu:8.2f} {after_cpu / cpu['med']['bare']:7.2f}"
-          f"   (bare again, after the side-by-side phase)")
+    print(f"{'bare_between':27s} {between_wall:9.2f} [{between_lo:6.2f}, {between_hi:6.2f}] "
+          f"{us_step(between_wall):8.1f} {between_wall / wall['med']['bare']:7.2f} {between_cpu:8.2f} "
+          f"{between_cpu / cpu['med']['bare']:7.2f}   (bare, alternating with the side-by-side batches in "
+          f"{args.blocks} blocks)")
+    print(f"{'  side by side vs bare_between':27s} {side_wall / between_wall:9.2f} x wall, "
+          f"{side_cpu / between_cpu:.2f} x cpu   (the same window)")
     print()
     print("x bare: episode time over bare SUMO's (the same reset + insert + steps); cpu = this thread's CPU "
           "time (robust to other processes);")
@@ -423,8 +455,11 @@ def main(argv: list[str] | None = None) -> int:
     figures["side_by_side_autopilot_ms_per_episode_cpu"] = round(side_cpu, 4)
     figures["ratio_side_by_side_autopilot"] = round(side_wall / wall["med"]["bare"], 4)
     figures["ratio_side_by_side_autopilot_cpu"] = round(side_cpu / cpu["med"]["bare"], 4)
-    figures["bare_after_ms_per_episode"] = round(after_wall, 4)
-    figures["ratio_side_by_side_autopilot_vs_bare_after"] = round(side_wall / after_wall, 4)
+    figures["side_by_side_blocks"] = args.blocks
+    figures["bare_between_ms_per_episode"] = round(between_wall, 4)
+    figures["bare_between_ms_per_episode_cpu"] = round(between_cpu, 4)
+    figures["ratio_side_by_side_autopilot_vs_bare_between"] = round(side_wall / between_wall, 4)
+    figures["ratio_side_by_side_autopilot_vs_bare_between_cpu"] = round(side_cpu / between_cpu, 4)
     figures["speedup_compiled_vs_python"] = round(wall["med"]["harness_autopilot_python"]
                                                   / wall["med"]["harness_autopilot"], 4)
     figures["mpc_planning_ms_per_episode"] = round(plan_ms, 4)

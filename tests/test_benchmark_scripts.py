@@ -76,13 +76,14 @@ def test_env_speed_script_times_both_paths_on_the_same_episodes(capsys):
 def test_harness_speed_script_times_every_variant_and_the_side_by_side_phase(capsys):
     from benchmarks import harness_speed
 
-    assert harness_speed.main(["--episodes", "2", "--warmup", "0", "--copies", "3"]) == 0
+    assert harness_speed.main(["--episodes", "2", "--warmup", "0", "--copies", "3", "--blocks", "2"]) == 0
     figures = _last_json(capsys)
-    assert figures["steps"] == 300 and figures["side_by_side_copies"] == 3
+    assert figures["steps"] == 300 and figures["side_by_side_copies"] == 3 and figures["side_by_side_blocks"] == 2
     for key in ("bare_ms_per_episode", "harness_autopilot_ms_per_episode", "harness_autopilot_python_ms_per_episode",
-                "harness_mpc_ms_per_episode", "side_by_side_autopilot_ms_per_episode", "bare_after_ms_per_episode"):
+                "harness_mpc_ms_per_episode", "side_by_side_autopilot_ms_per_episode", "bare_between_ms_per_episode"):
         assert figures[key] > 0, key
     assert figures["ratio_side_by_side_autopilot"] > 0 and figures["replay_max_speed_diff_mps"] == 0
+    assert figures["ratio_side_by_side_autopilot_vs_bare_between"] > 0
 
 
 def test_trial_copies_script_times_each_number_of_trials_side_by_side(capsys):
