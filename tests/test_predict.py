@@ -383,7 +383,8 @@ def test_compiled_activations_match_numpy():
     rng = np.random.default_rng(0)
     rows, size = 500, 30
     gates_in, gates_h = rng.uniform(-30.0, 30.0, (2, rows, 3 * size))
-    gates_in[:100] *= 0.1  # and many in the range where no clamp acts
+    gates_in[:100] *= 0.1  # and many in the range where no clamp acts (inputs within +-6)
+    gates_h[:100] *= 0.1
     h = rng.uniform(-1.5, 1.5, (rows, size))
     got = fast._gru(gates_in, gates_h, h)
     for clamp in (True, False):  # the clamps' own error (< 2.1e-9 per gate, times |W_hn h| <= 30 for r)
