@@ -437,6 +437,8 @@ class _CompiledTrial:
         self.traj = np.zeros((loop.n_steps, n, 4))
         self.hist = np.zeros((n, 2 * HISTORY_STEPS, 4))  # the history ring, each entry twice (trial_step)
         self.out = np.zeros((3, max(n * (n - 1) // 2, n)), np.int64)
+        self.vals = np.zeros((n, 6))  #: trial_step's ``vals``, refilled every step (it reads them during the call only)
+        self.vals_flat = self.vals.reshape(-1)
         self.times: list[float] = []
         self.present_log: list = []  # per step: the presence flags (None: every car)
         self.by = tuple(self.session.controlled_by(vid) for vid in self.ids)  # who drives each car now
@@ -512,14 +514,16 @@ class _CompiledTrial:
         return obs
 
     def _values(self, got: list) -> np.ndarray:
-        """The kernel's ``vals``: per car SUMO's values and its lane code (looked up once per SUMO lane id)."""
-        codes, n = self.lane_codes, self.n
+        """The kernel's ``vals``: per car SUMO's values and its lane code (looked up once per SUMO lane id),
+        written into the same array every step (a new one per step: about 1.5 us a step more in a lone trial)."""
+        codes = self.lane_codes
         values: list[float] = []
         try:
             for position, angle, speed, dist, lane in map(_VALUES, got):  # a plain loop: the fastest way here
                 values += position
                 values += (angle, speed, dist, codes[lane])
-            return np.array(values).reshape(n, 6)
+            self.vals_flat[:] = values
+            return self.vals
         except KeyError:  # a lane not seen before
             for r in got:
                 lane = r[_LANE]

@@ -289,7 +289,8 @@ class SumoSession:
         self._controlled_by[spec.vehicle_id] = "driver"
 
     def step(self) -> None:
-        self.sumo.simulationStep()
+        # simulation.step is what simulationStep does, less libsumo's pass over step listeners (none are added)
+        self.sumo.simulation.step()
         self.time_s = self.sumo.simulation.getTime()
         sim = self.sumo.simulation.getSubscriptionResults()
         for vid in sim.get(tc.VAR_DEPARTED_VEHICLES_IDS, ()):
