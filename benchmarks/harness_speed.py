@@ -13,8 +13,8 @@ the autopilot nor the MPC ego collides is used; every timed episode is checked t
 Variants, each timed ``--episodes`` times, with the order rotated every round:
 
 * ``bare``: ``SumoSession.reset`` (SUMO reloaded with the trial's seed) + ``add_vehicle`` for the same
-  four vehicles (same net, vTypes, seed), then ``libsumo.simulationStep()`` for the same number of steps
-  and nothing else: one episode of plain SUMO, the reference of every ``x bare``;
+  four vehicles (same net, vTypes, seed), then ``libsumo.simulation.step()`` (the harness's own call) for the
+  same number of steps and nothing else: one episode of plain SUMO, the reference of every ``x bare``;
 * ``bare_snapshot``: the same with the reset the trials use, the t = 0 snapshot restored
   (``SnapshotSession``, chosen by ``trial_session`` for profiles that draw nothing from SUMO);
 * ``harness_autopilot``: ``run_trial(..., "autopilot", record=True)`` (the whole closed loop, on the
@@ -101,7 +101,7 @@ def bare_episode(session: SnapshotSession, spec, n_steps: int, schedule=None, re
         session.reset(spec.seed)
     for vehicle in spec.vehicles:
         session.add_vehicle(vehicle)
-    step = session.sumo.simulationStep
+    step = session.sumo.simulation.step
     t1 = _now()
     if schedule is None:
         for _ in range(n_steps):
@@ -137,6 +137,20 @@ class _RecordingVehicle:
         return logged
 
 
+class _RecordingSimulation:
+    """Forwards to libsumo.simulation, counting the steps (``SumoSession.step`` calls ``simulation.step``)."""
+
+    def __init__(self, real, owner):
+        self._real, self._owner = real, owner
+
+    def step(self, *args):
+        self._real.step(*args)
+        self._owner.steps += 1
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
 class _RecordingSumo:
     """Stands in for the libsumo module during one harness run: counts steps, logs vehicle commands."""
 
@@ -145,8 +159,9 @@ class _RecordingSumo:
         self.steps = 0
         self.log: list = []
         self.vehicle = _RecordingVehicle(real.vehicle, self)
+        self.simulation = _RecordingSimulation(real.simulation, self)
 
-    def simulationStep(self, *args):
+    def simulationStep(self, *args):  # the snapshot reset's settling step
         self._real.simulationStep(*args)
         self.steps += 1
 
@@ -182,7 +197,7 @@ def replay_check(session: SumoSession, spec, schedule, result) -> tuple[int, flo
     for commands in schedule:
         for fn, args, kwargs in commands:
             fn(*args, **kwargs)
-        sumo.simulationStep()
+        sumo.simulation.step()
         t = round(sumo.simulation.getTime(), 3)
         ids = sumo.vehicle.getIDList()
         total += len(ids)
@@ -199,7 +214,7 @@ def bare_vehicle_steps(session: SumoSession, spec, n_steps: int) -> int:
         session.add_vehicle(vehicle)
     total = 0
     for _ in range(n_steps):
-        session.sumo.simulationStep()
+        session.sumo.simulation.step()
         total += session.sumo.vehicle.getIDCount()
     return total
 
