@@ -14,7 +14,7 @@ The episodes: the first ``--episodes`` ids of the dataset's ``--limit`` selectio
   start-up, about 1-2 s, is reported apart as ``startup_s``) to the manifest being written.
 * ``bare``: in this process, for each of the same episodes, ``SumoSession.reset(seed)`` (a libsumo
   ``load``), ``add_vehicle`` for the same agents (same net, vTypes, start positions and speeds),
-  then ``simulationStep()`` as many times as the generator recorded steps for that episode, and
+  then ``simulation.step()`` (the generator's own call) as many times as the generator recorded steps for that episode, and
   nothing else (no drivers: the agents do not yield, which SUMO does not care about).
 * ``bare_2p``: the same split over two processes (what the machine itself scales to).
 * ``inside_sumo``: the generator's worker code (``--copies`` side by side) in this process with every
@@ -73,7 +73,7 @@ def _bare(config, items) -> tuple[float, float]:
         for v in vs:
             session.add_vehicle(v)
         for _ in range(T):
-            sumo.simulationStep()
+            sumo.simulation.step()
     wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
     session.close()
     return wall, cpu
@@ -114,7 +114,7 @@ def _inside_sumo(config, ids, copies: int) -> dict:
                 spent[0] += time.perf_counter() - t
         return call
 
-    patched = [(libsumo, "simulationStep", libsumo.simulationStep)]
+    patched = []  # every call into SUMO (the step is simulation.step) is one of these domains' functions
     for domain in (libsumo.simulation, libsumo.vehicle, libsumo.vehicletype):
         patched += [(domain, name, value) for name, value in vars(domain).items()
                     if isinstance(value, staticmethod) and not name.startswith("_")]

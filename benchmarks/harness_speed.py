@@ -161,10 +161,6 @@ class _RecordingSumo:
         self.vehicle = _RecordingVehicle(real.vehicle, self)
         self.simulation = _RecordingSimulation(real.simulation, self)
 
-    def simulationStep(self, *args):  # the snapshot reset's settling step
-        self._real.simulationStep(*args)
-        self.steps += 1
-
     def __getattr__(self, name):
         return getattr(self._real, name)
 

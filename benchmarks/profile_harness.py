@@ -11,7 +11,7 @@ ego's arrival check off). Prints four parts:
 2. **sections**: ``run_trial`` itself with its ``stage_times`` laps (a ``perf_counter_ns`` reading
    after each stage), no profiler: µs per step of each stage, for the compiled step (its kernel one
    stage) and, for the autopilot, the Python path of every step (``compiled=False``) too;
-3. **SUMO ladder**: bare ``simulationStep`` -> ``SumoSession.step`` (vehicle subscriptions) ->
+3. **SUMO ladder**: bare ``simulation.step`` -> ``SumoSession.step`` (vehicle subscriptions) ->
    ``+ states()``, µs per step, to split SUMO-side subscription cost from Python-side conversion;
 4. **leaf costs**: ``timeit`` of the per-vehicle / per-pair functions on states recorded from the episode.
 
@@ -149,14 +149,14 @@ def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
         gc.collect()
         t0 = time.perf_counter_ns()
         if kind == "bare":
-            step = session.sumo.simulationStep
+            step = session.sumo.simulation.step
             for _ in range(n_steps):
                 step()
         elif kind == "bare+subscribed":
             # vehicle subscriptions, results never read: SUMO-side cost of the subscriptions only
             import traci.constants as tc
             from mtp_sumo.sim import session as sess
-            step = session.sumo.simulationStep
+            step = session.sumo.simulation.step
             sub = session.sumo.vehicle.subscribe
             res = session.sumo.simulation.getSubscriptionResults
             for _ in range(n_steps):

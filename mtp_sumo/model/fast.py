@@ -426,9 +426,14 @@ def _exp(x):
 
 
 @njit(cache=True, error_model="numpy", fastmath=True, inline="always")
+def _clamp(x, bound):
+    """x limited to [-bound, bound]: the range where :func:`_exp` is used."""
+    return np.minimum(np.maximum(x, -bound), bound)
+
+
+@njit(cache=True, error_model="numpy", fastmath=True, inline="always")
 def _sigmoid(x):
-    x = np.minimum(np.maximum(x, -20.0), 20.0)  # beyond, sigmoid is 0 or 1 to within 2e-9
-    return 1.0 / (1.0 + _exp(-x))
+    return 1.0 / (1.0 + _exp(-_clamp(x, 20.0)))  # beyond +-20, sigmoid is 0 or 1 to within 2e-9
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
@@ -446,9 +451,8 @@ def _gru(gates_in, gates_h, h):
     for r in range(rows):
         for j in range(size):
             rg = _sigmoid(gates_in[r, j] + gates_h[r, j])
-            ez = _exp(-np.minimum(np.maximum(gates_in[r, size + j] + gates_h[r, size + j], -20.0), 20.0))
-            en = _exp(2.0 * np.minimum(np.maximum(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j],
-                                                  -10.0), 10.0))
+            ez = _exp(-_clamp(gates_in[r, size + j] + gates_h[r, size + j], 20.0))
+            en = _exp(2.0 * _clamp(gates_in[r, 2 * size + j] + rg * gates_h[r, 2 * size + j], 10.0))
             out[r, j] = ((en - 1.0) * ez + h[r, j] * (en + 1.0)) / ((1.0 + ez) * (en + 1.0))
     return out
 

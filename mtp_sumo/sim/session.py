@@ -289,7 +289,8 @@ class SumoSession:
         self._controlled_by[spec.vehicle_id] = "driver"
 
     def step(self) -> None:
-        # simulation.step is what simulationStep does, less libsumo's pass over step listeners (none are added)
+        # simulation.step (here and in the snapshot reset) is what simulationStep does, less libsumo's pass
+        # over step listeners (none are added)
         self.sumo.simulation.step()
         self.time_s = self.sumo.simulation.getTime()
         sim = self.sumo.simulation.getSubscriptionResults()
@@ -508,7 +509,7 @@ class SnapshotSession(SumoSession):
                 self.sumo.vehicle.unsubscribe(vid)
                 self.sumo.vehicle.remove(vid)
             if vids or self.removed_since_step:
-                self.sumo.simulationStep()
+                self.sumo.simulation.step()
             self.removed_since_step = False
             self.sumo.simulation.loadState(self._snapshot)
             # loadState drops subscriptions: SumoSession.step reads departures from this one
