@@ -118,3 +118,20 @@ def test_layer_kernels_script_checks_each_way_and_prints_the_speedups(capsys):
     assert len(figures["shapes"]) == len(layer_kernels.QUICK)
     assert all(row["kernels_us"] > 0 and row["openblas_us"] > 0 and row["loop_us"] > 0 for row in figures["shapes"])
     assert figures["speedup_vs_openblas"] > 0 and figures["speedup_vs_loop"] > 0
+
+
+def test_fast_ab_script_alternates_processes_and_checks_the_bits(capsys, tmp_path):
+    import pytest
+
+    from benchmarks import fast_ab
+
+    in_use = ROOT / "mtp_sumo/model/fast.py"  # the code in use against itself: the same bits, a ratio near 1
+    assert fast_ab.main([str(in_use), "--agents", "2", "--calls", "4", "--rounds", "2", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0].startswith("round 1: reference") and out[1].startswith("round 2: variant")  # the order swaps
+    r = json.loads(out[-1])["results"]["2"]
+    assert r["identical_calls"] == r["calls"] == r["reference_identical_calls"] == 4 and r["max_abs_diff_m"] == 0.0
+    assert len(r["reference_mean_ms"]) == len(r["variant_mean_ms"]) == 2 and r["ratio_mean"] > 0
+    with pytest.raises(SystemExit):
+        fast_ab.main([str(tmp_path / "missing.py")])
+    assert "no such file" in capsys.readouterr().err
