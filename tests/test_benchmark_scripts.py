@@ -126,12 +126,13 @@ def test_fast_ab_script_alternates_processes_and_checks_the_bits(capsys, tmp_pat
     from benchmarks import fast_ab
 
     in_use = ROOT / "mtp_sumo/model/fast.py"  # the code in use against itself: the same bits, a ratio near 1
-    assert fast_ab.main([str(in_use), "--agents", "2", "--calls", "4", "--rounds", "2", "--repeats", "1"]) == 0
+    assert fast_ab.main([str(in_use), "--agents", "2", "--calls", "4", "--rounds", "2", "--repeats", "2"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
-    assert out[0].startswith("round 1: reference") and out[1].startswith("round 2: variant")  # the order swaps
+    assert out[0].startswith("round 1: 2 agents") and out[1].startswith("round 2: 2 agents")
     r = json.loads(out[-1])["results"]["2"]
     assert r["identical_calls"] == r["calls"] == r["reference_identical_calls"] == 4 and r["max_abs_diff_m"] == 0.0
     assert len(r["reference_mean_ms"]) == len(r["variant_mean_ms"]) == 2 and r["ratio_mean"] > 0
+    assert 0 <= r["variant_faster_share"] <= 1
     with pytest.raises(SystemExit):
         fast_ab.main([str(tmp_path / "missing.py")])
     assert "no such file" in capsys.readouterr().err
