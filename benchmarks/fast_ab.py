@@ -214,11 +214,14 @@ def main(argv: list[str] | None = None) -> int:
     versions = {"reference": args.reference, "variant": args.variant}
     with tempfile.TemporaryDirectory(prefix="fast_ab_") as tmp:
         calls_file = Path(tmp) / "calls.pkl"
+        print(f"recording {args.calls} predictions per agent count with the code in use ...", file=sys.stderr, flush=True)
         recorded = record_calls(args.agents, args.calls)
         calls_file.write_bytes(pickle.dumps(recorded))
         counts = {n: len(c) for n, c in recorded.items()}
         rounds = []
         for r in range(args.rounds):
+            print(f"round {r + 1}: starting the two workers (a copy not compiled yet takes about a minute) ...",
+                  file=sys.stderr, flush=True)
             times, checks = _round(versions, calls_file, counts, args.repeats, "reference" if r % 2 == 0 else "variant")
             rounds.append((times, checks))
             print(f"round {r + 1}: " + "; ".join(
