@@ -211,6 +211,13 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{path}: no such file")
     if min(args.rounds, args.calls, args.repeats) < 1:
         ap.error("--rounds, --calls and --repeats must be at least 1")
+    from mtp_sumo.model.checkpoint import CheckpointError, bundled_mtp
+
+    for n in args.agents:
+        try:
+            bundled_mtp(n)
+        except CheckpointError as exc:
+            ap.error(f"--agents {n}: {exc}")
     versions = {"reference": args.reference, "variant": args.variant}
     with tempfile.TemporaryDirectory(prefix="fast_ab_") as tmp:
         calls_file = Path(tmp) / "calls.pkl"
