@@ -443,9 +443,9 @@ def _gru(gates_in, gates_h, h):
     (the gates clamped as in :func:`_sigmoid`; the candidate's input to [-10, 10], beyond which tanh is -1
     or 1 to within 5e-9), taken over one division as
     ``((e_n - 1) e_z + h (e_n + 1)) / ((1 + e_z)(e_n + 1))``: two divisions per element instead of three,
-    about 5% of a four-agent reconstruction; the outputs were bit for bit those of the three-division
-    form on the 600 calls of ``benchmarks/prediction_latency.py`` (the change is below the positions'
-    rounding). ``e_z <= e^20`` and ``e_n <= e^20``, so nothing overflows."""
+    1.3% of a four-agent reconstruction (``benchmarks/fast_ab.py``); the outputs were bit for bit those of
+    the three-division form on the 600 calls of ``benchmarks/prediction_latency.py`` (the change is below
+    the positions' rounding). ``e_z <= e^20`` and ``e_n <= e^20``, so nothing overflows."""
     rows, size = h.shape
     out = np.empty_like(h)
     for r in range(rows):
