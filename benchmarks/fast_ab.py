@@ -53,8 +53,8 @@ def load_fast(path: Path):
     if path == IN_USE.resolve():
         return importlib.import_module("mtp_sumo.model.fast")
     name = path.stem
-    if not name.isidentifier() or (importlib.util.find_spec(name) is not None
-                                   and Path(importlib.util.find_spec(name).origin or "").resolve() != path):
+    taken = importlib.util.find_spec(name) if name.isidentifier() else None
+    if not name.isidentifier() or (taken is not None and Path(taken.origin or "").resolve() != path):
         raise SystemExit(f"{path}: its name {name!r} is not a module name of its own; rename the copy")
     sys.path.insert(0, str(path.parent))
     module = importlib.import_module(name)
@@ -104,7 +104,7 @@ def worker(path: Path, calls_file: Path) -> None:
     module = load_fast(path)
     calls = pickle.loads(calls_file.read_bytes())
     models, check = {}, {}
-    for n, recorded in calls.items():
+    for n in calls:
         ck = load_checkpoint(bundled_mtp(n))
         models[n] = module.FastMTP(ck.modules["mode"], ck.modules["trajectory"]).warm_up()
     threadpool_limits(1)
