@@ -7,7 +7,9 @@ and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from mtp_sumo.config import ConfigError, load_scenario
@@ -349,18 +351,58 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _CtrlCNoted:
+    """While a verb runs, Ctrl-C is noted before it raises KeyboardInterrupt as Python's own handler does.
+
+    A KeyboardInterrupt raised inside a library's callback can come out as that library's error: one that
+    lands in a pydantic serializer comes out as ``PydanticSerializationError`` (seen in CI, Ctrl-C during
+    ``generate``'s config hash). With the note, such a run still ends as an interrupt: exit status 130 and
+    one line, not a traceback. Only where Python's default handler is in place (not where SIGINT is
+    ignored, as in a background job) and only on the main thread (the only one that can set a handler).
+    """
+
+    def __init__(self) -> None:
+        self.pressed = False
+        self._previous = None
+
+    def _handle(self, signum, frame) -> None:
+        self.pressed = True
+        signal.default_int_handler(signum, frame)
+
+    def __enter__(self) -> "_CtrlCNoted":
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _interrupted(command: str) -> int:
+    resume = {"generate": "; rerun the same command to resume",
+              "benchmark": "; rerun it with --resume to keep the runs it finished"}.get(command, "")
+    print(f"mtp-sumo: interrupted{resume}", file=sys.stderr)
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except UserError as exc:
-        print(f"mtp-sumo: error: {' '.join(str(exc).split())}", file=sys.stderr)
-    except KeyboardInterrupt:
-        resume = {"generate": "; rerun the same command to resume",
-                  "benchmark": "; rerun it with --resume to keep the runs it finished"}.get(args.command, "")
-        print(f"mtp-sumo: interrupted{resume}", file=sys.stderr)
-        return 130
+    with _CtrlCNoted() as ctrl_c:
+        try:
+            return args.func(args)
+        except KeyboardInterrupt:
+            return _interrupted(args.command)
+        except UserError as exc:
+            if ctrl_c.pressed:
+                return _interrupted(args.command)
+            print(f"mtp-sumo: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        except Exception:
+            if ctrl_c.pressed:  # a KeyboardInterrupt a library wrapped into its own error
+                return _interrupted(args.command)
+            raise
     return 2
 
 

@@ -371,6 +371,44 @@ def test_killed_run_resumes_to_exactly_the_clean_runs_content(long_clean_run, tm
     assert _content(out) == _content(ref_out)
 
 
+def test_ctrl_c_that_a_library_wraps_into_its_own_error_still_exits_130(tmp_path, capsys, monkeypatch):
+    """Ctrl-C that lands inside a pydantic serializer comes out of pydantic as PydanticSerializationError
+    (CI saw it: Ctrl-C during generate's config hash, exit 1 and a traceback). The CLI notes the Ctrl-C
+    itself, so the run still exits 130 with its one line."""
+    import pydantic
+    import pydantic_core
+
+    import mtp_sumo.data.generate as generate_module
+    from mtp_sumo.cli import main
+
+    class Hashed(pydantic.BaseModel):
+        x: int = 0
+
+        @pydantic.model_serializer(mode="wrap")
+        def _dump(self, handler):
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C, delivered between this callback's bytecodes
+            for _ in range(1000):
+                pass
+            return handler(self)
+
+    def generate_interrupted_in_a_serializer(*args, **kwargs):
+        Hashed().model_dump(mode="json")
+        raise AssertionError("the Ctrl-C never arrived")
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # a terminal's, even under `make test &`
+    try:
+        with pytest.raises(pydantic_core.PydanticSerializationError, match="KeyboardInterrupt"):
+            Hashed().model_dump(mode="json")  # what pydantic makes of it, outside the CLI
+        monkeypatch.setattr(generate_module, "generate", generate_interrupted_in_a_serializer)
+        code = main(["generate", str(_write_config(tmp_path / "small.yaml")), "--out", str(tmp_path / "ds"),
+                     "--quiet"])
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the CLI put it back
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert code == 130
+    assert capsys.readouterr().err.splitlines() == ["mtp-sumo: interrupted; rerun the same command to resume"]
+
+
 # ----------------------------------------------------------------------------- bad shards
 def test_corrupt_shard_is_a_clear_error_on_resume_and_on_open(clean_run, tmp_path):
     import shutil
