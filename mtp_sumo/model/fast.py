@@ -184,15 +184,19 @@ _K4, _K8, _K12 = _block_kernel(1), _block_kernel(2), _block_kernel(3)
 @njit(cache=True, error_model="numpy", inline="always")
 def _row_block(out, x, wt, b, i, last):
     """Output rows ``i..i+3`` (those past ``last`` as row ``last``) of ``x @ wt + b``, 12 columns at a time,
-    then 8, then 4; the last 4 columns overlap those before where the width is not a multiple of 4 (the
-    same values again)."""
+    then the 5-8 columns left in one kernel of 8, 1-4 in one of 4, overlapping the columns before where
+    fewer are left (the same values again). Why 8 for the last 5-8: a kernel's sums are chains of fused
+    multiply-adds, one per 4 columns and row, and the 4-column kernel's 4 chains cannot fill the two
+    FMA pipes (on Zen 3 an FMA takes 4 cycles); a 30-wide layer done as 12 + 12 + 8 rather than
+    12 + 12 + 4 + 4 made four-agent reconstructions 1.7% faster (``benchmarks/fast_ab.py``, bit for bit)."""
     d_out = wt.shape[1]
     j = 0
     while j < d_out:
         if j + 12 <= d_out:
             _K12(out, x, wt, b, i, j, last)
             j += 12
-        elif j + 8 <= d_out:
+        elif j + 4 < d_out and d_out >= 8:  # 5-8 columns left: one kernel of 8, overlapping those before
+            j = min(j, d_out - 8)
             _K8(out, x, wt, b, i, j, last)
             j += 8
         else:
