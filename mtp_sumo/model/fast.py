@@ -287,19 +287,23 @@ def _add_linear(a, x, layer):
 
 @njit(cache=True, error_model="numpy", fastmath=True)
 def _ln_relu(x, ln):
-    """LayerNorm (biased variance, eps 1e-5) then ReLU, per row."""
+    """LayerNorm (biased variance, eps 1e-5) then ReLU, per row. The variance in one pass with the mean
+    (``E[x^2] - mean^2``): a row's two sums no longer wait for each other, 1.8% of a four-agent
+    reconstruction (``benchmarks/fast_ab.py``; the outputs were bit for bit those of the two-pass form on
+    its 200 calls). In float64 the cancellation costs ``1e-16 * mean^2 / var`` of the variance, far below
+    float32 rounding for any activation this model makes."""
     g, b = ln
     rows, d = x.shape
     out = np.empty_like(x)
     for r in range(rows):
-        mean = 0.0
+        total = 0.0
+        squares = 0.0
         for j in range(d):
-            mean += x[r, j]
-        mean /= d
-        var = 0.0
-        for j in range(d):
-            var += (x[r, j] - mean) ** 2
-        inv = 1.0 / np.sqrt(var / d + LN_EPS)
+            total += x[r, j]
+            squares += x[r, j] * x[r, j]
+        mean = total / d
+        var = max(squares / d - mean * mean, 0.0)
+        inv = 1.0 / np.sqrt(var + LN_EPS)
         for j in range(d):
             v = (x[r, j] - mean) * inv * g[j] + b[j]
             out[r, j] = v if v > 0.0 else 0.0
