@@ -104,6 +104,22 @@ def measure(predictor: Predictor, scenes, calls: int, warmup: int) -> dict:
     return out
 
 
+def cpu_name() -> str:
+    """The CPU's model as Linux names it (e.g. "AMD EPYC, family 25 model 1, x86_64"), else the machine type:
+    figures from two machines differ by more than most changes, so the JSON says which one ran."""
+    fields: dict[str, str] = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    if "model name" not in fields:
+        return platform.processor() or platform.machine()
+    family = f", family {fields['cpu family']} model {fields.get('model', '?')}" if "cpu family" in fields else ""
+    return f"{fields['model name']}{family}, {platform.machine()}"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[2, 3, 4])
@@ -160,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     out = {"benchmark": "prediction_latency", "threads": args.threads, "samples": args.samples,
            "backend": args.backend, "latent_temperature": args.latent_temperature,
            "histories": str(args.data) if args.data else "synthetic",
-           "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
+           "torch": torch.__version__, "cpu": cpu_name(),
            "blas_threads": sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}),
            # other work on the machine inflates p95 most: the 1-minute load average before and after
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}
