@@ -395,6 +395,34 @@ def test_compiled_activations_match_numpy():
         assert np.max(np.abs(got - ((1.0 - z) * n + z * h))) < (1e-12 if clamp else 1e-7)
 
 
+def test_compiled_layernorm_in_one_pass_matches_numpy_far_beyond_the_models_rows():
+    """The compiled LayerNorm takes the variance in one pass (``E[x^2] - mean^2``), which loses about
+    ``1e-16 * mean^2 / var`` of it: against numpy's two-pass LayerNorm then ReLU, to 1e-13 on rows with
+    mean^2 / var up to 2 (the bundled models' rows have at most about 1.2) and to 1e-10 (float32 rounding
+    is 6e-8) up to 1e4; a constant row (variance 0, where the one-pass form can go just below zero) gives
+    the bias, not NaN."""
+    from mtp_sumo.model import fast
+
+    rng = np.random.default_rng(1)
+    rows, d = 400, 30
+    x = rng.normal(0.0, 1.0, (rows, d)) * rng.uniform(0.01, 3.0, (rows, 1))
+    shift = rng.uniform(-1.0, 1.0, (rows, 1)) * x.std(axis=1, keepdims=True)
+    x[rows // 2:] += 100.0 * shift[rows // 2:]  # half the rows with mean / std up to 100, half up to 1
+    x[:rows // 2] += shift[:rows // 2]
+    x[0] = 0.7  # a constant row
+    g, b = rng.uniform(0.5, 1.5, d), rng.normal(0.0, 0.3, d)
+    got = fast._ln_relu(x, (g, b))
+    mean = x.mean(axis=1, keepdims=True)
+    want = np.maximum((x - mean) / np.sqrt(x.var(axis=1, keepdims=True) + fast.LN_EPS) * g + b, 0.0)
+    ratio = (mean[1:, 0] ** 2) / x[1:].var(axis=1)
+    err = np.abs(got - want)[1:].max(axis=1)
+    ordinary = ratio <= 2.0
+    assert ordinary.sum() >= 100 and ratio.max() > 1e3
+    assert err[ordinary].max() < 1e-13
+    assert err.max() < 1e-10
+    np.testing.assert_allclose(got[0], np.maximum(b, 0.0), rtol=0, atol=1e-12)  # no NaN from a variance < 0
+
+
 @pytest.mark.parametrize("n", [2, 3, 4])
 def test_compiled_sampling_gives_the_torch_decoders_classes(n):
     """The compiled path samples and decodes the latent modes itself (``FastMTP.sample_classes``); on the

@@ -290,8 +290,9 @@ def _ln_relu(x, ln):
     """LayerNorm (biased variance, eps 1e-5) then ReLU, per row. The variance in one pass with the mean
     (``E[x^2] - mean^2``): a row's two sums no longer wait for each other, 1.8% of a four-agent
     reconstruction (``benchmarks/fast_ab.py``; the outputs were bit for bit those of the two-pass form on
-    its 200 calls). In float64 the cancellation costs ``1e-16 * mean^2 / var`` of the variance, far below
-    float32 rounding for any activation this model makes."""
+    its 200 calls). In float64 the cancellation costs about ``1e-16 * mean^2 / var`` of the variance, and
+    ``mean^2 / var`` was at most 1.2 over the bundled models' LayerNorm rows (60 synthetic predictions
+    per agent count, measured with forward hooks on the torch modules)."""
     g, b = ln
     rows, d = x.shape
     out = np.empty_like(x)
