@@ -140,7 +140,8 @@ def sections(session, scenario, intersection, spec, controller: str, episodes: i
 
 # ------------------------------------------------------------------------------------------------ 3. ladder
 def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
-    """µs/step: bare step; SumoSession.step (with vehicle subscriptions); + states(); + getAll only."""
+    """µs/step: bare step; SumoSession.step (with vehicle subscriptions); + states(); + getAll only; and the
+    floor of any harness that reads SUMO through subscriptions: the positions alone, read every step."""
 
     def run(kind: str) -> float:
         session.reset(spec.seed)
@@ -163,6 +164,17 @@ def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
                 step()
                 for vid in res().get(tc.VAR_DEPARTED_VEHICLES_IDS, ()):
                     sub(vid, sess._SUBSCRIBED)
+        elif kind == "bare+positions read":
+            import traci.constants as tc
+            step = session.sumo.simulation.step
+            sub = session.sumo.vehicle.subscribe
+            res = session.sumo.simulation.getSubscriptionResults
+            get_all = session.sumo.vehicle.getAllSubscriptionResults
+            for _ in range(n_steps):
+                step()
+                for vid in res().get(tc.VAR_DEPARTED_VEHICLES_IDS, ()):
+                    sub(vid, [tc.VAR_POSITION])
+                get_all()
         elif kind == "session.step":
             for _ in range(n_steps):
                 session.step()
@@ -177,7 +189,8 @@ def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
                 session.states()
         return (time.perf_counter_ns() - t0) / 1e3 / n_steps
 
-    kinds = ["bare", "bare+subscribed", "session.step", "session.step+getAll", "session.step+states"]
+    ladder_kinds = ["bare", "bare+subscribed", "session.step", "session.step+getAll", "session.step+states"]
+    kinds = ladder_kinds + ["bare+positions read"]
     out = {k: [] for k in kinds}
     for rep in range(episodes):
         for k in kinds[rep % len(kinds):] + kinds[:rep % len(kinds)]:
@@ -185,10 +198,13 @@ def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
     med = {k: statistics.median(v) for k, v in out.items()}
     print(f"\n== 3. SUMO ladder: {episodes} episodes each, µs per step (median; vehicles do not yield here) ==")
     prev = None
-    for k in kinds:
+    for k in ladder_kinds:
         extra = "" if prev is None else f"   (+{med[k] - med[prev]:.2f})"
         print(f"{k:24s} {med[k]:8.2f}{extra}")
         prev = k
+    floor = med["bare+positions read"]
+    print(f"floor of a harness that reads SUMO by subscription (positions only, read every step): {floor:.2f} "
+          f"µs/step, {floor / med['bare']:.2f}x bare")
     return med
 
 
