@@ -153,19 +153,12 @@ def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
             step = session.sumo.simulation.step
             for _ in range(n_steps):
                 step()
-        elif kind == "bare+subscribed":
-            # vehicle subscriptions, results never read: SUMO-side cost of the subscriptions only
+        elif kind in ("bare+subscribed", "bare+positions read"):
+            # vehicle subscriptions straight on SUMO: the harness's variables never read (SUMO's side of
+            # their cost), or the positions alone read every step (the floor of any harness reading SUMO so)
             import traci.constants as tc
             from mtp_sumo.sim import session as sess
-            step = session.sumo.simulation.step
-            sub = session.sumo.vehicle.subscribe
-            res = session.sumo.simulation.getSubscriptionResults
-            for _ in range(n_steps):
-                step()
-                for vid in res().get(tc.VAR_DEPARTED_VEHICLES_IDS, ()):
-                    sub(vid, sess._SUBSCRIBED)
-        elif kind == "bare+positions read":
-            import traci.constants as tc
+            variables, read = (sess._SUBSCRIBED, False) if kind == "bare+subscribed" else ([tc.VAR_POSITION], True)
             step = session.sumo.simulation.step
             sub = session.sumo.vehicle.subscribe
             res = session.sumo.simulation.getSubscriptionResults
@@ -173,8 +166,9 @@ def ladder(session, spec, n_steps: int, episodes: int) -> dict[str, float]:
             for _ in range(n_steps):
                 step()
                 for vid in res().get(tc.VAR_DEPARTED_VEHICLES_IDS, ()):
-                    sub(vid, [tc.VAR_POSITION])
-                get_all()
+                    sub(vid, variables)
+                if read:
+                    get_all()
         elif kind == "session.step":
             for _ in range(n_steps):
                 session.step()
