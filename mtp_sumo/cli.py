@@ -395,14 +395,12 @@ def main(argv: list[str] | None = None) -> int:
             return args.func(args)
         except KeyboardInterrupt:
             return _interrupted(args.command)
-        except UserError as exc:
-            if ctrl_c.pressed:
-                return _interrupted(args.command)
-            print(f"mtp-sumo: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        except Exception:
+        except Exception as exc:
             if ctrl_c.pressed:  # a KeyboardInterrupt a library wrapped into its own error
                 return _interrupted(args.command)
-            raise
+            if not isinstance(exc, UserError):
+                raise
+            print(f"mtp-sumo: error: {' '.join(str(exc).split())}", file=sys.stderr)
     return 2
 
 

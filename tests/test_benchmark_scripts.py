@@ -4,6 +4,7 @@ are measured outside the tests)."""
 from __future__ import annotations
 
 import json
+import platform
 import sys
 from pathlib import Path
 
@@ -24,8 +25,6 @@ def test_prediction_latency_script_runs_the_compiled_path_on_one_blas_thread(cap
     assert r["backend"] == "numba" and r["calls"] == 5 and 0 < r["p50_ms"] <= r["p95_ms"]
     assert 1 <= r["modes_mean"] <= r["modes_p95"] <= r["modes_max"]
     assert figures["blas_threads"] == [1] and figures["threads"] == 1
-    import platform
-
     assert figures["cpu"].endswith(platform.machine())  # which machine ran: its model where Linux names it
 
 
