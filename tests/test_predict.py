@@ -444,18 +444,21 @@ def test_compiled_sampling_gives_the_torch_decoders_classes(n):
 
 
 def test_compiled_layers_compute_every_output_as_one_fused_chain_whatever_the_shapes():
-    """``fast._linear`` (the register-blocked kernels of 4 rows by 4, 8 or 12 columns, the last rows and
-    columns overlapping, a batch of fewer rows repeating its last): within 1e-12 of numpy on every shape around the block sizes (0 inputs, 1-3 outputs, row
+    """``fast._linear`` (the register-blocked kernels of 4 rows by 4, 8 or 12 columns of 4-wide vectors, or
+    8 or 16 of 8-wide ones, the last rows and columns overlapping, a batch of fewer rows repeating its
+    last), with either vector width on any machine (8-wide ones are pairs of 4-wide operations without
+    AVX-512): within 1e-12 of numpy on every shape around the block sizes (0 inputs, 1-3 outputs, row
     slices of a larger array included), and bit for bit the compiled loop ``_gemm_loop`` that the small
     layers used before, whose sums are the same fused chains; a row's result does not depend on the rows
     computed with it (so not on how many modes a call has)."""
     from mtp_sumo.model import fast
 
     rng = np.random.default_rng(0)
+    assert fast.LANES in (4, 8)
     assert fast._linear(np.zeros((0, 5)), (np.ones((5, 30)), np.ones(30))).shape == (0, 30)
     for rows in (1, 2, 3, 4, 5, 7, 9, 13, 50):
         for d_in in (0, 1, 2, 20, 31):
-            for d_out in (1, 2, 3, 4, 5, 8, 11, 12, 13, 20, 30, 60, 121):
+            for d_out in (1, 2, 3, 4, 5, 7, 8, 9, 11, 12, 13, 15, 16, 17, 20, 30, 60, 121):
                 big = rng.standard_normal((rows + 3, d_in))
                 x = big[2:2 + rows]  # a row slice: rows contiguous, the row stride that of `big`
                 wt, b = rng.standard_normal((d_in, d_out)), rng.standard_normal(d_out)
@@ -464,6 +467,8 @@ def test_compiled_layers_compute_every_output_as_one_fused_chain_whatever_the_sh
                 np.testing.assert_allclose(got, x @ wt + b, rtol=0, atol=1e-12 * max(1, d_in))
                 np.testing.assert_array_equal(got, fast._gemm_loop(np.ascontiguousarray(x), wt, b))
                 np.testing.assert_array_equal(got[-1:], fast._linear(x[-1:], (wt, b)))
+                for lanes in (4, 8):
+                    np.testing.assert_array_equal(fast._linear_lanes(x, (wt, b), lanes), got)
     with pytest.raises(ValueError, match="contiguous"):
         fast._linear(rng.standard_normal((6, 8))[:, ::2], (rng.standard_normal((4, 8)), np.zeros(8)))
     with pytest.raises(ValueError, match="width"):

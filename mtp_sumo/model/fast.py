@@ -78,10 +78,13 @@ DTYPE = np.float64  #: the arithmetic: float32 (measured 5-15% faster before the
 # ---------------------------------------------------------------- primitives (rows x features) ---
 
 # The products of the linear layers: register-blocked micro-kernels written in LLVM's vector IR (numba's
-# ``@intrinsic``). A kernel computes a block of 4 output rows by ``4 * vectors`` (4, 8 or 12) output
-# columns, keeping the block's sums in vector registers over the whole input: per input column it
-# loads ``vectors`` 4-wide pieces of a weight row, broadcasts each row's input and does one fused
-# multiply-add per piece and row. OpenBLAS's gemm (numba's ``np.dot``, used before) costs about 1.4 us a
+# ``@intrinsic``). A kernel computes a block of 4 output rows by ``lanes * vectors`` output columns
+# (4, 8 or 12 with 4-wide vectors; 8 or 16 with 8-wide ones), keeping the block's sums in vector
+# registers over the whole input: per input column it loads ``vectors`` pieces of a weight row,
+# broadcasts each row's input and does one fused multiply-add per piece and row. 8-wide vectors
+# (AVX-512's registers) are used where numba compiles for a CPU that has them (:data:`LANES`): on an AMD
+# EPYC of family 26 (Zen 5) they made four-agent reconstructions 15% faster, bit for bit
+# (``benchmarks/fast_ab.py``). OpenBLAS's gemm (numba's ``np.dot``, used before) costs about 1.4 us a
 # call before it multiplies anything and packs its operands; numba does not keep a loop's sums in
 # registers (it loads and stores the output for every input column). Measured on the model's shapes
 # (``benchmarks/layer_kernels.py``): 29-43 GFLOP/s against OpenBLAS's 14-30 and the compiled loop's 10-15.
@@ -89,19 +92,37 @@ DTYPE = np.float64  #: the arithmetic: float32 (measured 5-15% faster before the
 # Every output element is one chain ``acc = b_j; acc = fma(x_ik, w_kj, acc)`` for k = 0, 1, ... in order,
 # whichever kernel computes it: a layer's result does not depend on how its rows and columns are cut
 # into blocks, nor on the batch size, and it is the same on every x86-64 CPU (llvm.fma is exact by
-# definition). :func:`_gemm_loop` (the compiled loop used before for the small layers, kept for layers
-# with fewer than 4 outputs) gives the same bits.
+# definition), whatever the vectors' width. :func:`_gemm_loop` (the compiled loop used before for the
+# small layers, kept for layers with fewer than 4 outputs) gives the same bits.
 
-_V4 = ir.VectorType(ir.DoubleType(), 4)
 _I64 = ir.IntType(64)
 
 
-def _block_kernel(vectors: int):
-    """An intrinsic ``kernel(out, x, wt, b, i, j, last)``: rows ``i, i+1, i+2, i+3`` of ``out[:, j:j+4*vectors] =
+def _compiles_for_avx512() -> bool:
+    """Whether numba compiles for a CPU with AVX-512 (``NUMBA_CPU_FEATURES`` / ``NUMBA_CPU_NAME`` if set, as
+    numba reads them, else the host's features). Elsewhere an 8-wide kernel would still be right, as
+    pairs of 4-wide operations, but no faster."""
+    import llvmlite.binding as llvm
+    from numba.core import config
+
+    if config.CPU_FEATURES is not None:
+        return "+avx512f" in config.CPU_FEATURES.split(",")
+    if config.CPU_NAME not in (None, "host"):
+        return False
+    return bool(llvm.get_host_cpu_features().get("avx512f", False))
+
+
+#: doubles per vector in the layer kernels: 8 where numba compiles for AVX-512, else 4 (AVX2)
+LANES = 8 if _compiles_for_avx512() else 4
+
+
+def _block_kernel(vectors: int, lanes: int = 4):
+    """An intrinsic ``kernel(out, x, wt, b, i, j, last)``: rows ``i, i+1, i+2, i+3`` of ``out[:, j:j+lanes*vectors] =
     b[j:...] + x @ wt[:, j:...]``, a row past ``last`` read and written as row ``last`` (the same values
     again, so that a batch of fewer than 4 rows needs no kernel of its own), for float64 arrays whose rows
     are contiguous (any row stride). Does not check bounds."""
     rows = 4
+    vec = ir.VectorType(ir.DoubleType(), lanes)
 
     @intrinsic
     def kernel(typingctx, out, x, wt, b, i, j, last):
@@ -111,7 +132,7 @@ def _block_kernel(vectors: int):
             o, xa, w, bias = (cgutils.create_struct_proxy(signature.args[k])(context, builder, value=args[k])
                               for k in range(4))
             i0, j0, last_row = args[4], args[5], args[6]
-            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V4, [_V4] * 3), "llvm.fma.v4f64")
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * 3), f"llvm.fma.v{lanes}f64")
             dbl = ir.DoubleType().as_pointer()
             eight = ir.Constant(_I64, 8)
             x_ptr, w_ptr, o_ptr, b_ptr = (builder.bitcast(a.data, dbl) for a in (xa, w, o, bias))
@@ -120,7 +141,7 @@ def _block_kernel(vectors: int):
             d_in = builder.extract_value(xa.shape, 1)
 
             def vec_at(ptr, index):
-                return builder.bitcast(builder.gep(ptr, [index]), _V4.as_pointer())
+                return builder.bitcast(builder.gep(ptr, [index]), vec.as_pointer())
 
             def const(v):
                 return ir.Constant(_I64, v)
@@ -129,7 +150,7 @@ def _block_kernel(vectors: int):
                 index = builder.add(i0, const(r))
                 return builder.select(builder.icmp_signed("<", index, last_row), index, last_row)
 
-            first = [builder.load(vec_at(b_ptr, builder.add(j0, const(4 * c))), align=8) for c in range(vectors)]
+            first = [builder.load(vec_at(b_ptr, builder.add(j0, const(lanes * c))), align=8) for c in range(vectors)]
             x_rows = [builder.mul(row(r), x_row) for r in range(rows)]
             entry = builder.block
             loop, done = builder.append_basic_block("k_loop"), builder.append_basic_block("k_done")
@@ -141,13 +162,13 @@ def _block_kernel(vectors: int):
             acc = []
             for r in range(rows):
                 for c in range(vectors):
-                    phi = builder.phi(_V4)
+                    phi = builder.phi(vec)
                     phi.add_incoming(first[c], entry)
                     acc.append(phi)
             w_k = builder.add(builder.mul(k, w_row), j0)
-            pieces = [builder.load(vec_at(w_ptr, builder.add(w_k, const(4 * c))), align=8) for c in range(vectors)]
-            undef = ir.Constant(_V4, ir.Undefined)
-            splat = ir.Constant(ir.VectorType(ir.IntType(32), 4), [0, 0, 0, 0])
+            pieces = [builder.load(vec_at(w_ptr, builder.add(w_k, const(lanes * c))), align=8) for c in range(vectors)]
+            undef = ir.Constant(vec, ir.Undefined)
+            splat = ir.Constant(ir.VectorType(ir.IntType(32), lanes), [0] * lanes)
             nxt = []
             for r in range(rows):
                 a = builder.load(builder.gep(x_ptr, [builder.add(x_rows[r], k)]))
@@ -163,14 +184,14 @@ def _block_kernel(vectors: int):
             builder.position_at_end(done)
             sums = []
             for q in range(rows * vectors):
-                phi = builder.phi(_V4)
+                phi = builder.phi(vec)
                 phi.add_incoming(first[q % vectors], entry)
                 phi.add_incoming(nxt[q], body_end)
                 sums.append(phi)
             for r in range(rows):
                 o_r = builder.add(builder.mul(row(r), o_row), j0)
                 for c in range(vectors):
-                    builder.store(sums[r * vectors + c], vec_at(o_ptr, builder.add(o_r, const(4 * c))), align=8)
+                    builder.store(sums[r * vectors + c], vec_at(o_ptr, builder.add(o_r, const(lanes * c))), align=8)
             return context.get_dummy_value()
 
         return sig, codegen
@@ -179,18 +200,33 @@ def _block_kernel(vectors: int):
 
 
 _K4, _K8, _K12 = _block_kernel(1), _block_kernel(2), _block_kernel(3)
+_W8, _W16 = _block_kernel(1, 8), _block_kernel(2, 8)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _row_block(out, x, wt, b, i, last):
-    """Output rows ``i..i+3`` (those past ``last`` as row ``last``) of ``x @ wt + b``, 12 columns at a time,
-    then the 5-8 columns left in one kernel of 8, 1-4 in one of 4, overlapping the columns before where
-    fewer are left (the same values again). Why 8 for the last 5-8: a kernel's sums are chains of fused
+def _row_block(out, x, wt, b, i, last, lanes):
+    """Output rows ``i..i+3`` (those past ``last`` as row ``last``) of ``x @ wt + b``. With 8-wide vectors
+    (``lanes == 8``, at least 8 outputs): 16 columns at a time, the last 16 (or, for fewer than 16
+    outputs, 8) overlapping the columns before (the same values again); 16 rather than 24 columns a
+    kernel: 24 measured 1% faster, within the noise of ``benchmarks/fast_ab.py``. Else with 4-wide ones:
+    12 columns at a time, then the 5-8 columns left in one kernel of 8, 1-4 in one of 4, overlapping as
+    well. Why 8 for the last 5-8: a kernel's sums are chains of fused
     multiply-adds, one per 4 columns and row, and the 4-column kernel's 4 chains cannot fill the two
     FMA pipes (on Zen 3 an FMA takes 4 cycles); a 30-wide layer done as 12 + 12 + 8 rather than
     12 + 12 + 4 + 4 made four-agent reconstructions 1.7% faster (``benchmarks/fast_ab.py``, bit for bit)."""
     d_out = wt.shape[1]
     j = 0
+    if lanes == 8 and d_out >= 8:
+        while j < d_out:
+            if d_out >= 16:
+                j = min(j, d_out - 16)
+                _W16(out, x, wt, b, i, j, last)
+                j += 16
+            else:
+                j = min(j, d_out - 8)
+                _W8(out, x, wt, b, i, j, last)
+                j += 8
+        return
     while j < d_out:
         if j + 12 <= d_out:
             _K12(out, x, wt, b, i, j, last)
@@ -254,8 +290,14 @@ def _add(a, b):
 
 @njit(cache=True, error_model="numpy")
 def _linear(x, layer):
-    """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: the block kernels above (rows of ``x``
-    contiguous, as every array here), or :func:`_gemm_loop` for fewer than 4 outputs."""
+    """``x @ W^T + b`` with ``layer = (W^T (d_in, d_out), b)``: the block kernels above with :data:`LANES`-wide
+    vectors (rows of ``x`` contiguous, as every array here), or :func:`_gemm_loop` for fewer than 4 outputs."""
+    return _linear_lanes(x, layer, LANES)
+
+
+@njit(cache=True, error_model="numpy")
+def _linear_lanes(x, layer, lanes):
+    """:func:`_linear` with the kernels' vector width given (4 or 8; the same bits either way)."""
     wt, b = layer
     rows, d_out = x.shape[0], wt.shape[1]
     if x.shape[1] != wt.shape[0] or b.shape[0] != d_out:
@@ -270,7 +312,7 @@ def _linear(x, layer):
     i = 0
     while i < rows:  # 4 rows at a time; the last block overlaps the one before it (the same values again)
         start = min(i, max(rows - 4, 0))
-        _row_block(out, x, wt, b, start, rows - 1)
+        _row_block(out, x, wt, b, start, rows - 1, lanes)
         i = start + 4
     return out
 
