@@ -36,6 +36,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from mtp_sumo.model import fast  # noqa: E402
 from mtp_sumo.model.checkpoint import bundled_mtp  # noqa: E402
 from mtp_sumo.predict import Predictor  # noqa: E402
 
@@ -177,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
            "backend": args.backend, "latent_temperature": args.latent_temperature,
            "histories": str(args.data) if args.data else "synthetic",
            "torch": torch.__version__, "cpu": cpu_name(),
+           # the compiled path's layer kernels: 8-wide vectors (AVX-512) or 4-wide (AVX2), by the CPU
+           "kernel_lanes": fast.LANES,
            "blas_threads": sorted({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}),
            # other work on the machine inflates p95 most: the 1-minute load average before and after
            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)], "results": results}

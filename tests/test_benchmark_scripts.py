@@ -26,6 +26,7 @@ def test_prediction_latency_script_runs_the_compiled_path_on_one_blas_thread(cap
     assert 1 <= r["modes_mean"] <= r["modes_p95"] <= r["modes_max"]
     assert figures["blas_threads"] == [1] and figures["threads"] == 1
     assert figures["cpu"].endswith(platform.machine())  # which machine ran: its model where Linux names it
+    assert figures["kernel_lanes"] in (4, 8)  # and which layer kernels it ran
 
 
 def test_planning_latency_script_splits_prediction_from_the_rest(capsys):

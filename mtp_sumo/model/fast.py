@@ -99,17 +99,14 @@ _I64 = ir.IntType(64)
 
 
 def _compiles_for_avx512() -> bool:
-    """Whether numba compiles for a CPU with AVX-512 (``NUMBA_CPU_FEATURES`` / ``NUMBA_CPU_NAME`` if set, as
-    numba reads them, else the host's features). Elsewhere an 8-wide kernel would still be right, as
-    pairs of 4-wide operations, but no faster."""
-    import llvmlite.binding as llvm
+    """Whether numba compiles for a CPU with AVX-512: the features it compiles for, as its code generator
+    takes them (``NUMBA_CPU_FEATURES`` if set, else the host's, less AVX where ``NUMBA_ENABLE_AVX=0``).
+    Elsewhere an 8-wide kernel would still be right, as pairs of 4-wide operations, but no faster."""
     from numba.core import config
+    from numba.core.codegen import get_host_cpu_features
 
-    if config.CPU_FEATURES is not None:
-        return "+avx512f" in config.CPU_FEATURES.split(",")
-    if config.CPU_NAME not in (None, "host"):
-        return False
-    return bool(llvm.get_host_cpu_features().get("avx512f", False))
+    features = config.CPU_FEATURES if config.CPU_FEATURES is not None else get_host_cpu_features()
+    return "+avx512f" in features.split(",")
 
 
 #: doubles per vector in the layer kernels: 8 where numba compiles for AVX-512, else 4 (AVX2)
@@ -208,7 +205,8 @@ def _row_block(out, x, wt, b, i, last, lanes):
     """Output rows ``i..i+3`` (those past ``last`` as row ``last``) of ``x @ wt + b``. With 8-wide vectors
     (``lanes == 8``, at least 8 outputs): 16 columns at a time, the last 16 (or, for fewer than 16
     outputs, 8) overlapping the columns before (the same values again); 16 rather than 24 columns a
-    kernel: 24 measured 1% faster, within the noise of ``benchmarks/fast_ab.py``. Else with 4-wide ones:
+    kernel: with 24, four-agent reconstructions were 0.987 of the time in the mean but faster on only 52%
+    of the paired calls (``benchmarks/fast_ab.py`` on Zen 5), not a clear gain. Else with 4-wide ones:
     12 columns at a time, then the 5-8 columns left in one kernel of 8, 1-4 in one of 4, overlapping as
     well. Why 8 for the last 5-8: a kernel's sums are chains of fused
     multiply-adds, one per 4 columns and row, and the 4-column kernel's 4 chains cannot fill the two
