@@ -35,6 +35,7 @@ The last line is one JSON object with the figures.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import multiprocessing
 import os
@@ -94,12 +95,20 @@ def _bare_2p(path: Path, items) -> float:
         return time.perf_counter() - t0
 
 
+def sumo_functions() -> list[tuple[type, str, object]]:
+    """Every public function of the libsumo domains the generator calls, as ``(domain, name, attribute)``:
+    the static methods and the plain functions (libsumo's ``simulation.step`` is one of the latter)."""
+    import libsumo
+
+    return [(domain, name, value) for domain in (libsumo.simulation, libsumo.vehicle, libsumo.vehicletype)
+            for name, value in vars(domain).items()
+            if not name.startswith("_") and (isinstance(value, staticmethod) or inspect.isfunction(value))]
+
+
 def _inside_sumo(config, ids, copies: int) -> dict:
     """The generator's worker code (:func:`~mtp_sumo.data.generate.run_chunk`, ``copies`` side by side) on
     the episodes in this process, with every libsumo call timed: (wall s, s inside libsumo). The time
     inside SUMO is the floor under the generator's: what is left with a Python layer that costs nothing."""
-    import libsumo
-
     from mtp_sumo import parallel
     from mtp_sumo.data.generate import ChunkTask, run_chunk, warm_worker
 
@@ -114,10 +123,7 @@ def _inside_sumo(config, ids, copies: int) -> dict:
                 spent[0] += time.perf_counter() - t
         return call
 
-    patched = []  # every call into SUMO (the step is simulation.step) is one of these domains' functions
-    for domain in (libsumo.simulation, libsumo.vehicle, libsumo.vehicletype):
-        patched += [(domain, name, value) for name, value in vars(domain).items()
-                    if isinstance(value, staticmethod) and not name.startswith("_")]
+    patched = sumo_functions()  # every call into SUMO, the step (simulation.step) included
     try:
         for owner, name, value in patched:
             setattr(owner, name, staticmethod(timed(value.__func__)) if isinstance(value, staticmethod)

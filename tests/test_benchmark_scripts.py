@@ -46,7 +46,12 @@ def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(ca
 
     from benchmarks import generation
 
-    step, results = libsumo.simulationStep, libsumo.vehicle.getAllSubscriptionResults
+    # what the floor times: the step (a plain function in libsumo's simulation class, not a static
+    # method) and the reset (loadState) among them
+    timed = {(owner.__name__, name) for owner, name, _ in generation.sumo_functions()}
+    assert {("simulation", "step"), ("simulation", "loadState"), ("vehicle", "getAllSubscriptionResults"),
+            ("vehicle", "add"), ("vehicletype", "copy")} <= timed
+    step, results = libsumo.simulation.step, libsumo.vehicle.getAllSubscriptionResults
     assert generation.main(["--episodes", "8", "--rounds", "1", "--copies", "4"]) == 0
     figures = _last_json(capsys)
     assert figures["episodes"] == 8 and figures["kept"] + figures["pruned"] + figures["failed"] == 8
@@ -55,7 +60,7 @@ def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(ca
     assert figures["python_ms_per_episode"] > 0
     assert figures["ratio_ceiling"] > 0 and figures["grid_episodes"] == 1_296_000
     assert figures["grid_h_2w_floor"] > 0 and figures["grid_h_2w"] > 0
-    assert libsumo.simulationStep is step and libsumo.vehicle.getAllSubscriptionResults is results
+    assert libsumo.simulation.step is step and libsumo.vehicle.getAllSubscriptionResults is results
 
 
 def test_copies_scan_script_times_each_number_of_copies(capsys):
