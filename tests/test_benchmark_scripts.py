@@ -63,6 +63,17 @@ def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(ca
     assert libsumo.simulation.step is step and libsumo.vehicle.getAllSubscriptionResults is results
 
 
+def test_shard_encoding_script_compares_the_store_with_the_defaults_on_generated_rows(capsys):
+    from benchmarks import shard_encoding
+
+    assert shard_encoding.main(["--episodes", "12", "--repeats", "1"]) == 0
+    figures = _last_json(capsys)
+    assert figures["rows"] > 0 and figures["store_bytes"] > 0 and figures["default_bytes"] > 0
+    assert figures["write_ratio"] > 0 and figures["read_ratio"] > 0
+    # the step-by-step floats compress better split by byte than as overflowing dictionaries
+    assert figures["size_ratio"] < 1
+
+
 def test_copies_scan_script_times_each_number_of_copies(capsys):
     from benchmarks import copies_scan
 

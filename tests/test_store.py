@@ -17,8 +17,9 @@ from mtp_sumo.data.config import parse_dataset
 from mtp_sumo.data.episode import STATUS_OK, EpisodeResult
 from mtp_sumo.data.generate import generate
 from mtp_sumo.data.grid import EpisodeSpec
-from mtp_sumo.data.store import (META_KEY, SCHEMA, SCHEMA_VERSION, StoreError, atomic_write, episode_rows,
-                                 open_dataset, read_shard_info, remove_stale_temporaries, write_shard)
+from mtp_sumo.data.store import (BYTE_STREAM_SPLIT_COLUMNS, DICTIONARY_COLUMNS, META_KEY, SCHEMA, SCHEMA_VERSION,
+                                 StoreError, atomic_write, episode_rows, open_dataset, read_shard_info,
+                                 remove_stale_temporaries, write_shard)
 from mtp_sumo.topology import unordered_pairs
 
 EXPECTED_COLUMNS = {
@@ -92,6 +93,31 @@ def test_shard_metadata_round_trips_and_pages_are_checksummed(tmp_path):
     empty = tmp_path / "shards" / "shard-00001.parquet"
     write_shard(empty, episode_rows([]), {**_meta([5], 0, failed=[{"episode_id": 5, "reason": "x"}]), "shard": 1})
     assert read_shard_info(empty, verify_pages=True).rows == 0
+
+
+def test_shard_columns_are_encoded_as_chosen_and_read_back_exactly(tmp_path):
+    """Dictionaries only for the per-episode columns, BYTE_STREAM_SPLIT for the step-by-step floats; the
+    values read back are the ones written, bit for bit."""
+    rng = np.random.default_rng(1)
+    results = []
+    for eid in range(6):
+        r = _result(eid, T=40)
+        r.traj = rng.normal(scale=30.0, size=r.traj.shape)
+        results.append(r)
+    table = episode_rows(results)
+    path = tmp_path / "shard-00000.parquet"
+    write_shard(path, table, _meta(range(6), 6))
+    assert pq.read_table(path).replace_schema_metadata(None).equals(table)
+    chunks = pq.ParquetFile(path).metadata.row_group(0)
+    encodings = {chunks.column(i).path_in_schema.split(".")[0]: set(chunks.column(i).encodings)
+                 for i in range(chunks.num_columns)}
+    assert set(DICTIONARY_COLUMNS).isdisjoint(BYTE_STREAM_SPLIT_COLUMNS)
+    for name in BYTE_STREAM_SPLIT_COLUMNS:
+        assert "BYTE_STREAM_SPLIT" in encodings[name] and "RLE_DICTIONARY" not in encodings[name], name
+    for name in DICTIONARY_COLUMNS:  # a list's values by their leaf's path
+        assert "RLE_DICTIONARY" in encodings[name.split(".")[0]], name
+    for name in ("episode_id", "step", "seed", "windings"):
+        assert encodings[name].isdisjoint({"RLE_DICTIONARY", "BYTE_STREAM_SPLIT"}), name
 
 
 def test_flipped_bytes_inside_a_page_are_caught_by_the_page_checksum(tmp_path):

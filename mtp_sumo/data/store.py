@@ -96,6 +96,16 @@ SCHEMA = pa.schema([
     ("decel_mps2", pa.float32()), ("start_distance_m", pa.float32()), ("mode_key", pa.string()),
     ("windings", pa.list_(pa.float32())), ("winding_signs", pa.list_(pa.int8())), ("collided", pa.bool_()),
 ])
+#: How the shard's columns are encoded (the values read back are the same whatever the encoding).
+#: Dictionary encoding only where an episode's rows repeat a few values (its agents' settings, its mode);
+#: the step-by-step floats in BYTE_STREAM_SPLIT, which zstd compresses far better than their plain bytes
+#: or dictionary indices; the rest (ids, steps, the windings' lists, ``collided``, which Parquet stores as
+#: bits either way) plain. A list's values are named by their leaf's path. On a three-agent shard of
+#: 1,000 episodes (800,000 rows) that writes 3.8 MB in 0.58 of the time, against 8.0 MB for pyarrow's
+#: default (a dictionary for every column, which the positions and speeds overflow): README, "Datasets".
+DICTIONARY_COLUMNS = ["agent", "n_agents", "configuration", "origin", "destination", "target_speed_mps",
+                      "accel_mps2", "decel_mps2", "start_distance_m", "mode_key", "winding_signs.list.element"]
+BYTE_STREAM_SPLIT_COLUMNS = ["time_s", "x_m", "y_m", "heading_rad", "speed_mps"]
 
 
 class StoreError(UserError, ValueError):
@@ -240,7 +250,8 @@ def write_shard(path: Path, table: pa.Table, meta: dict) -> str:
 
     def write(tmp: str) -> None:
         pq.write_table(table, tmp, compression="zstd", compression_level=3, row_group_size=ROW_GROUP_ROWS,
-                       write_page_checksum=True, write_statistics=["episode_id"])
+                       write_page_checksum=True, write_statistics=["episode_id"], use_dictionary=DICTIONARY_COLUMNS,
+                       column_encoding=dict.fromkeys(BYTE_STREAM_SPLIT_COLUMNS, "BYTE_STREAM_SPLIT"))
 
     atomic_write(path, write)
     return sha256_file(path)
