@@ -49,6 +49,11 @@ keep in step::
      "pruned": [{"episode_id": 3012, "reason": "..."}], "failed": [{"episode_id": ..., "reason": ...}],
      "mode_counts": {"S=0,1,2;D=1,2,3;W=+-+": 17, ...}}
 
+Columns are compressed with zstd, the step-by-step floats split by byte (BYTE_STREAM_SPLIT) and the
+per-episode columns dictionary-encoded (:data:`DICTIONARY_COLUMNS`, :data:`BYTE_STREAM_SPLIT_COLUMNS`).
+Shards written before 2026-12-24 used pyarrow's default dictionaries for every column: the same values,
+other bytes (about twice as many); both read the same, and a resumed dataset may hold both.
+
 Every Parquet page carries a CRC (``write_page_checksum``) and is verified when read; the
 manifest keeps each shard's SHA-256. A shard whose footer or pages do not read, whose bytes do
 not match the manifest, or whose metadata names another config is a :class:`StoreError` naming
