@@ -106,7 +106,7 @@ SCHEMA = pa.schema([
 #: the step-by-step floats in BYTE_STREAM_SPLIT, which zstd compresses far better than their plain bytes
 #: or dictionary indices; the rest (ids, steps, the windings' lists, ``collided``, which Parquet stores as
 #: bits either way) plain. A list's values are named by their leaf's path. On a three-agent shard of
-#: 1,000 episodes (800,000 rows) that writes 3.8 MB in 0.58 of the time, against 8.0 MB for pyarrow's
+#: 1,000 episodes (800,000 rows) that writes 3.8 MB in 0.58-0.66 of the time, against 8.0 MB for pyarrow's
 #: default (a dictionary for every column, which the positions and speeds overflow): README, "Datasets".
 DICTIONARY_COLUMNS = ["agent", "n_agents", "configuration", "origin", "destination", "target_speed_mps",
                       "accel_mps2", "decel_mps2", "start_distance_m", "mode_key", "winding_signs.list.element"]
