@@ -27,7 +27,10 @@ Rates are episodes/s; "per worker" divides by the workers. ``ratio`` = generator
 ``copies_gain`` = generator (1 worker, ``--copies``) / generator (1 worker, one copy);
 ``scaling`` = generator 2 workers / 1 worker. CPU-time figures (``_cpu``: the workers' process time
 against this process's thread time for bare) are printed too: on a shared machine they are the
-robust ones. The best round of each variant is reported (the least disturbed by other load).
+robust ones. The best round of each variant is reported (the least disturbed by other load), and
+``ratio_per_round`` / ``scaling_per_round`` are the same ratios within each round, with their medians
+(``ratio_median_of_rounds``, ``scaling_median_of_rounds``): on a machine with slow spells the best-of
+figures can pair one variant's lucky round with the other's unlucky one.
 
 The last line is one JSON object with the figures.
 """
@@ -41,6 +44,7 @@ import multiprocessing
 import os
 import resource
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -252,6 +256,13 @@ def main(argv: list[str] | None = None) -> int:
         "grid_h_2w_floor": grid * sumo_ms / 1e3 / (bare["wall"] / bare2["wall"]) / 3600,
         "loadavg_start": load_start, "loadavg_end": os.getloadavg()[0],
     }
+    # the same two ratios within each round (its variants ran minutes apart, not hours): on a machine with
+    # slow spells the best-of figures above can pair a lucky round of one variant with an unlucky one of
+    # the other, where the rounds' own ratios and their median do not
+    figures["ratio_per_round"] = [b["wall"] / g["wall"] for b, g in zip(runs["bare"], runs["generator_1w"])]
+    figures["scaling_per_round"] = [a["wall"] / b["wall"] for a, b in zip(runs["generator_1w"], runs["generator_2w"])]
+    figures["ratio_median_of_rounds"] = statistics.median(figures["ratio_per_round"])
+    figures["scaling_median_of_rounds"] = statistics.median(figures["scaling_per_round"])
     print()
     print(f"{n} episodes of {figures['dataset']} ({figures['steps_per_episode']:.0f} steps each on average), "
           f"best of {args.rounds} rounds, load average {load_start:.2f} -> {figures['loadavg_end']:.2f}")
@@ -269,11 +280,15 @@ def main(argv: list[str] | None = None) -> int:
           f"({figures['generator_2w_eps_per_s_per_worker']:.1f} per worker)")
     print(f"  generator / bare   {figures['ratio_generator_vs_bare']:.2f} (CPU {figures['ratio_generator_vs_bare_cpu']:.2f}); "
           f"scaling 1 -> 2 workers x{figures['scaling_1_to_2_workers']:.2f}")
+    print(f"  within each round  generator / bare {', '.join(f'{v:.2f}' for v in figures['ratio_per_round'])} "
+          f"(median {figures['ratio_median_of_rounds']:.2f}); scaling "
+          f"{', '.join(f'{v:.2f}' for v in figures['scaling_per_round'])} (median {figures['scaling_median_of_rounds']:.2f})")
     print(f"  inside libsumo     {sumo_ms:.2f} ms of the generator's {1e3 * inside['wall'] / n:.2f} ms per episode "
           f"({100 * figures['sumo_share']:.0f}%): ratio ceiling {figures['ratio_ceiling']:.2f}")
     print(f"  full grid          {grid:,} episodes: {figures['grid_h_2w']:.2f} h on 2 workers; "
           f"{figures['grid_h_2w_floor']:.2f} h with the Python layer free (SUMO's calls alone)")
-    print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in figures.items()}))
+    print(json.dumps({k: round(v, 4) if isinstance(v, float) else [round(x, 4) for x in v] if isinstance(v, list) else v
+                      for k, v in figures.items()}))
     return 0
 
 

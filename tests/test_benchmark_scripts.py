@@ -60,6 +60,10 @@ def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(ca
     assert figures["python_ms_per_episode"] > 0
     assert figures["ratio_ceiling"] > 0 and figures["grid_episodes"] == 1_296_000
     assert figures["grid_h_2w_floor"] > 0 and figures["grid_h_2w"] > 0
+    # the ratios within each round, and their medians
+    assert len(figures["ratio_per_round"]) == len(figures["scaling_per_round"]) == 1
+    assert figures["scaling_median_of_rounds"] == figures["scaling_per_round"][0] > 0
+    assert figures["ratio_median_of_rounds"] == figures["ratio_per_round"][0] > 0
     assert libsumo.simulation.step is step and libsumo.vehicle.getAllSubscriptionResults is results
 
 
