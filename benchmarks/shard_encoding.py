@@ -40,12 +40,11 @@ sys.path.insert(0, str(ROOT))
 from mtp_sumo.data import store  # noqa: E402
 from mtp_sumo.data.windows import COLUMNS as WINDOW_COLUMNS  # noqa: E402
 
-COMMON = dict(compression="zstd", compression_level=3, row_group_size=store.ROW_GROUP_ROWS,
-              write_page_checksum=True, write_statistics=["episode_id"])
 SETTINGS = {
-    "store": dict(COMMON, use_dictionary=store.DICTIONARY_COLUMNS,
-                  column_encoding=dict.fromkeys(store.BYTE_STREAM_SPLIT_COLUMNS, "BYTE_STREAM_SPLIT")),
-    "default": dict(COMMON),  # what write_shard wrote until 2026-12-24: a dictionary for every column
+    "store": store.WRITE_OPTIONS,
+    # what write_shard wrote until 2026-12-24: the same options with pyarrow's encodings (a dictionary for
+    # every column)
+    "default": {k: v for k, v in store.WRITE_OPTIONS.items() if k not in ("use_dictionary", "column_encoding")},
 }
 
 

@@ -111,6 +111,11 @@ SCHEMA = pa.schema([
 DICTIONARY_COLUMNS = ["agent", "n_agents", "configuration", "origin", "destination", "target_speed_mps",
                       "accel_mps2", "decel_mps2", "start_distance_m", "mode_key", "winding_signs.list.element"]
 BYTE_STREAM_SPLIT_COLUMNS = ["time_s", "x_m", "y_m", "heading_rad", "speed_mps"]
+#: ``pq.write_table``'s options for a shard (``benchmarks/shard_encoding.py`` times them against pyarrow's
+#: default encodings)
+WRITE_OPTIONS = dict(compression="zstd", compression_level=3, row_group_size=ROW_GROUP_ROWS, write_page_checksum=True,
+                     write_statistics=["episode_id"], use_dictionary=DICTIONARY_COLUMNS,
+                     column_encoding=dict.fromkeys(BYTE_STREAM_SPLIT_COLUMNS, "BYTE_STREAM_SPLIT"))
 
 
 class StoreError(UserError, ValueError):
@@ -254,9 +259,7 @@ def write_shard(path: Path, table: pa.Table, meta: dict) -> str:
     table = table.replace_schema_metadata({META_KEY: json.dumps(meta, sort_keys=True).encode()})
 
     def write(tmp: str) -> None:
-        pq.write_table(table, tmp, compression="zstd", compression_level=3, row_group_size=ROW_GROUP_ROWS,
-                       write_page_checksum=True, write_statistics=["episode_id"], use_dictionary=DICTIONARY_COLUMNS,
-                       column_encoding=dict.fromkeys(BYTE_STREAM_SPLIT_COLUMNS, "BYTE_STREAM_SPLIT"))
+        pq.write_table(table, tmp, **WRITE_OPTIONS)
 
     atomic_write(path, write)
     return sha256_file(path)
