@@ -159,3 +159,18 @@ def test_fast_ab_script_alternates_processes_and_checks_the_bits(capsys, tmp_pat
     with pytest.raises(SystemExit):
         fast_ab.main([str(tmp_path / "missing.py")])
     assert "no such file" in capsys.readouterr().err
+
+
+def test_reset_costs_script_times_the_resets_and_finds_sumo_depends_on_the_start_time(capsys):
+    """The second part is why every trial restores the t = 0 snapshot: with SUMO 1.28 the first
+    four_agent_hard trial's cars move differently (in the last bits, from step 83 on) when they start
+    0.7 s later, so a reset that carried on at a later time would make a trial depend on those before it."""
+    from benchmarks import reset_costs
+
+    assert reset_costs.main(["--repeats", "2", "--trials", "1", "--offsets", "7", "--steps", "100"]) == 0
+    figures = _last_json(capsys)
+    assert set(figures["reset_ms"]) == {"load", "snapshot", "state", "state_no_rng", "state_minimal"}
+    assert all(ms > 0 for ms in figures["reset_ms"].values())
+    assert figures["compared_runs"] == 1 and figures["differing_runs"] == 1
+    assert figures["first_difference"] == {"trial": 0, "offset_steps": 7, "step": 83}
+    assert 0 < figures["max_speed_diff_mps"] < 1e-9
