@@ -125,8 +125,19 @@ def _pair_edges(n: int) -> np.ndarray:
 def distinct_classes(edge_classes: np.ndarray, destinations: np.ndarray, origins: np.ndarray,
                      ego_destination: np.ndarray, reverse: np.ndarray, ego_index: int = 0
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`distinct_classes_numpy` as one compiled loop (the same arrays out; tested): at a few hundred
-    samples numpy's per-call costs were most of its time."""
+    """Distinct, filtered modes of S sampled modes per scene, batched over scenes, in one compiled loop (at a
+    few hundred samples numpy's per-call costs were most of the time; the tests hold a numpy reference).
+
+    Args:
+        edge_classes ``(B, S, E)`` winding classes, destinations ``(B, S, N)`` arms (the argmax of each
+        sample's logits); origins ``(B, N)``; ego_destination ``(B,)`` arm or -1 (unknown: no ego
+        filter); reverse ``(E,)`` the edge (j, i) of each edge (i, j).
+    Returns:
+        window ``(M,)``, edge classes ``(M, E)``, destinations ``(M, N)``, probabilities ``(M,)`` (per
+        scene they sum to 1 over the surviving samples), kept samples per scene ``(B,)``. Scenes
+        with no surviving sample have no rows. Rows are grouped by scene, most probable first (ties:
+        in the order of their codes).
+    """
     ec = np.ascontiguousarray(edge_classes, dtype=np.int64)
     dn = np.ascontiguousarray(destinations, dtype=np.int64)
     return _distinct_classes(ec, dn, np.ascontiguousarray(origins, dtype=np.int64),
@@ -209,44 +220,6 @@ def _distinct_classes(ec, dn, origins, ego, reverse, ego_index):
         for a in range(n):
             dn_out[t, a] = (c // (4 ** a * node_weight)) % 4
     return w_out, ec_out, dn_out, p_out, kept
-
-
-def distinct_classes_numpy(edge_classes: np.ndarray, destinations: np.ndarray, origins: np.ndarray,
-                           ego_destination: np.ndarray, reverse: np.ndarray, ego_index: int = 0
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Distinct, filtered modes of S sampled modes per scene, batched over scenes (numpy; the definition
-    :func:`distinct_classes` is tested against).
-
-    Args:
-        edge_classes ``(B, S, E)`` winding classes, destinations ``(B, S, N)`` arms (the argmax of each
-        sample's logits); origins ``(B, N)``; ego_destination ``(B,)`` arm or -1 (unknown: no ego
-        filter); reverse ``(E,)`` the edge (j, i) of each edge (i, j).
-    Returns:
-        window ``(M,)``, edge classes ``(M, E)``, destinations ``(M, N)``, probabilities ``(M,)`` (per
-        scene they sum to 1 over the surviving samples), kept samples per scene ``(B,)``. Scenes
-        with no surviving sample have no rows. Rows are grouped by scene, most probable first (ties:
-        in the order of their codes).
-    """
-    ec, dn = np.asarray(edge_classes, np.int64), np.asarray(destinations, np.int64)
-    b, _, e = ec.shape
-    n = dn.shape[2]
-    origins = np.asarray(origins, np.int64)
-    ego = np.asarray(ego_destination, np.int64)[:, None]
-    valid = (ec == ec[..., reverse]).all(-1) & (dn != origins[:, None]).all(-1)
-    valid &= (ego < 0) | (dn[..., ego_index] == ego)
-    kept = valid.sum(1)
-    w_edge = 2 ** np.arange(e, dtype=np.int64)
-    w_node = 4 ** np.arange(n, dtype=np.int64) * (2 ** e)
-    code = ec @ w_edge + dn @ w_node  # (B, S)
-    base = 2 ** (e + 2 * n)
-    key = (np.arange(b, dtype=np.int64)[:, None] * base + code)[valid]
-    uniq, counts = np.unique(key, return_counts=True)
-    window = uniq // base
-    code = uniq % base
-    prob = counts.astype(np.float64) / kept[window].astype(np.float64)
-    order = np.lexsort((-prob, window))
-    window, code, prob = window[order], code[order], prob[order]
-    return window, (code[:, None] // w_edge) % 2, (code[:, None] // w_node) % 4, prob, kept
 
 
 def distinct_modes(edge_logits: Tensor, node_logits: Tensor, origins: Tensor, ego_destination: Tensor,

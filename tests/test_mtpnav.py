@@ -38,14 +38,14 @@ def test_compiled_headings_and_positions_match_their_numpy_definitions():
     """The planner's compiled ``headings_from_positions`` and ``Movement.position`` against their numpy
     definitions: held headings over standstills (exactly the previous value), any leading shape, an empty
     batch; positions at the knots, between them and clamped beyond both ends (the same bits)."""
-    from mtp_sumo.plan.costs import headings_from_positions_numpy
+    import reference
 
     rng = np.random.default_rng(3)
     for shape in ((12, 25, 2), (3, 4, 25, 2), (25, 2), (0, 25, 2)):
         xy = np.cumsum(rng.normal(0.3, 0.4, shape), axis=-2)
         xy[..., 5:9, :] = xy[..., 4:5, :]  # standing still for four steps
         init = rng.uniform(-3, 3, shape[:-2]) if len(shape) > 2 else 0.7
-        got, want = headings_from_positions(xy, init), headings_from_positions_numpy(xy, init)
+        got, want = headings_from_positions(xy, init), reference.headings_from_positions(xy, init)
         assert got.shape == want.shape == shape[:-1]
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)  # libm's atan2 either way
         assert (got[..., 5:9] == got[..., 4:5]).all()
@@ -53,9 +53,9 @@ def test_compiled_headings_and_positions_match_their_numpy_definitions():
     for m in inter.movements.values():
         s = np.concatenate([rng.uniform(-20, m.length_m + 20, 500), m.s])
         for arr in (s, s[:400].reshape(20, 20), float(s[0])):
-            got, want = m.position(arr), m.position_numpy(arr)
+            got, want = m.position(arr), reference.position(m, arr)
             assert got.shape == want.shape and np.array_equal(got, want)
-            got, want = m.heading(arr), m.heading_numpy(arr)
+            got, want = m.heading(arr), reference.heading(m, arr)
             assert got.shape == want.shape and np.array_equal(got, want)
 
 
@@ -377,6 +377,7 @@ def test_compiled_non_yielding_hypotheses_match_their_definition(monkeypatch, sc
 
     from mtp_sumo.config import load_scenario
     from mtp_sumo.experiments.run import run_scenario
+    import reference
     from mtp_sumo.plan.mtpnav import MTPnav
 
     compiled, calls = MTPnav._non_yielding, []
@@ -384,7 +385,7 @@ def test_compiled_non_yielding_hypotheses_match_their_definition(monkeypatch, sc
     def checked(self, obs, history, origins, pred):
         out = compiled(self, obs, history, origins, pred)
         for p in (pred, dataclasses.replace(pred, modes=None)):
-            got, want = compiled(self, obs, history, origins, p), self._non_yielding_numpy(obs, history, origins, p)
+            got, want = compiled(self, obs, history, origins, p), reference.non_yielding(self, obs, history, origins, p)
             assert got[0].shape == want[0].shape and np.array_equal(got[0], want[0])
             assert np.array_equal(got[1], want[1])
         calls.append(len(out[1]))

@@ -254,16 +254,18 @@ def test_bundled_paths_are_continuous_with_internal_lengths(intersection):
 
 
 def test_compiled_projection_gives_the_numpy_definitions_bits(intersection, tmp_path):
-    """``Movement.project`` (a compiled loop) returns exactly ``project_numpy``'s arc lengths: near the paths,
+    """``Movement.project`` (a compiled loop) returns exactly the numpy reference's arc lengths: near the paths,
     far off them, on segment ends (ties), for any input shape, on the bundled cross and on a turned net of
     split edges (many segments)."""
+    import reference
+
     rng = np.random.default_rng(11)
     nets = [intersection, resolve_intersection(write_split_cross(tmp_path), "X")]
     for inter in nets:
         for m in inter.movements.values():
             near = m.xy[rng.integers(0, len(m.xy), 400)] + rng.normal(0.0, 2.0, (400, 2))
             for xy in (near, rng.uniform(-150, 150, (400, 2)), m.xy, near.reshape(20, 20, 2), near[0]):
-                got, want = m.project(xy), m.project_numpy(xy)
+                got, want = m.project(xy), reference.project(m, xy)
                 assert got.shape == want.shape and np.array_equal(got, want)
     assert max(len(m.xy) for m in nets[1].movements.values()) > 6
 

@@ -72,10 +72,11 @@ def test_distinct_modes_batched_over_scenes():
 
 @pytest.mark.parametrize("n", [2, 3, 4])
 def test_compiled_distinct_classes_give_the_numpy_definitions_arrays(n):
-    """``distinct_classes`` (one compiled loop) returns exactly what ``distinct_classes_numpy`` does: the same
+    """``distinct_classes`` (one compiled loop) returns exactly what the numpy reference does: the same
     scenes, classes, destinations, probabilities (ties in code order) and kept counts, with and without an
     ego destination, including scenes where no sample survives."""
-    from mtp_sumo.predict import distinct_classes, distinct_classes_numpy
+    import reference
+    from mtp_sumo.predict import distinct_classes
 
     graph = CompleteGraph(n)
     reverse = np.asarray(graph.reverse)
@@ -88,7 +89,7 @@ def test_compiled_distinct_classes_give_the_numpy_definitions_arrays(n):
         dn = rng.integers(0, 4, (b, s, n))
         origins, ego = rng.integers(0, 4, (b, n)), rng.integers(-1, 4, b)
         got = distinct_classes(ec, dn, origins, ego, reverse)
-        want = distinct_classes_numpy(ec, dn, origins, ego, reverse)
+        want = reference.distinct_classes(ec, dn, origins, ego, reverse)
         for g, w in zip(got, want):
             assert g.shape == w.shape and np.array_equal(g, w)
 

@@ -93,7 +93,7 @@ def arm_index(name_or_index: str | int) -> int:
 def _project_points(xy, a, d, seg_len2, seg_len, s):
     """:meth:`Movement.project` for points ``xy (P, 2)``: per point, the segment whose nearest point is
     nearest (the first on a tie) and the arc length there. The same operations in the same order as
-    :meth:`Movement.project_numpy` (no fused multiply-adds), so the same bits, without its (P, S)
+    the numpy reference of the tests (no fused multiply-adds), so the same bits, without its (P, S)
     temporaries: the planner projects a few points at a time, where numpy's per-call cost dominated."""
     out = np.empty(xy.shape[0])
     for p in range(xy.shape[0]):
@@ -286,11 +286,6 @@ class Movement:
         s = np.asarray(s, dtype=float)
         return _positions(np.ascontiguousarray(s.reshape(-1)), self.s, self._x, self._y).reshape(s.shape + (2,))
 
-    def position_numpy(self, s: np.ndarray | float) -> np.ndarray:
-        """:meth:`position` in numpy (``np.interp`` per coordinate): the definition it is tested against."""
-        s = np.asarray(s, dtype=float)
-        return np.stack([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])], axis=-1)
-
     @cached_property
     def _x(self) -> np.ndarray:
         return np.ascontiguousarray(self.xy[:, 0])
@@ -301,17 +296,10 @@ class Movement:
 
     def heading(self, s: np.ndarray | float) -> np.ndarray:
         """Heading (rad, counterclockwise from +x) of the segment containing ``s``, any shape: each
-        segment's heading computed once (numpy's ``arctan2``, as :meth:`heading_numpy`), looked up in a
+        segment's heading computed once (numpy's ``arctan2``), looked up in a
         compiled loop (the MPC asks for thousands of points per call)."""
         s = np.asarray(s, dtype=float)
         return _headings_at(np.ascontiguousarray(s.reshape(-1)), self.s, self._segment_headings).reshape(s.shape)
-
-    def heading_numpy(self, s: np.ndarray | float) -> np.ndarray:
-        """:meth:`heading` in numpy: the definition it is tested against."""
-        s = np.asarray(s, dtype=float)
-        seg = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
-        d = self.xy[seg + 1] - self.xy[seg]
-        return np.arctan2(d[..., 1], d[..., 0])
 
     @cached_property
     def _segment_headings(self) -> np.ndarray:
@@ -334,18 +322,6 @@ class Movement:
         a, d, seg_len2, seg_len = self._segments  # (S, 2) segment starts and vectors
         flat = np.ascontiguousarray(xy.reshape(-1, 2))
         return _project_points(flat, a, d, seg_len2, seg_len, self.s).reshape(xy.shape[:-1])
-
-    def project_numpy(self, xy: np.ndarray) -> np.ndarray:
-        """:meth:`project` in numpy array operations: the definition its compiled loop is tested against."""
-        xy = np.asarray(xy, dtype=float)
-        a, d, seg_len2, seg_len = self._segments
-        rel = xy[..., None, :] - a  # (..., S, 2)
-        u = np.clip((rel * d).sum(axis=-1) / seg_len2, 0.0, 1.0)  # (..., S)
-        nearest = a + u[..., None] * d
-        dist2 = ((xy[..., None, :] - nearest) ** 2).sum(axis=-1)
-        k = dist2.argmin(axis=-1)
-        u_k = np.take_along_axis(u, k[..., None], axis=-1)[..., 0]
-        return self.s[k] + u_k * seg_len[k]
 
     @cached_property
     def _approach_profile(self) -> tuple[np.ndarray, np.ndarray]:

@@ -42,8 +42,8 @@ def headings_from_positions(xy: np.ndarray, initial_heading: np.ndarray | float,
     """(..., T, 2) positions -> (..., T) headings of the step into each point.
 
     The first point (and any step shorter than ``min_step_m``, where the direction is noise)
-    keeps the previous heading, starting from ``initial_heading`` (...,). A compiled loop; its
-    definition in array operations is :func:`headings_from_positions_numpy`.
+    keeps the previous heading, starting from ``initial_heading`` (...,). A compiled loop (the tests
+    hold its definition in array operations).
     """
     xy = np.asarray(xy, dtype=float)
     lead = xy.shape[:-2]
@@ -70,20 +70,6 @@ def _headings(xy, init, min_step_m):
                 last = math.atan2(dy, dx)
             out[r, t] = last
     return out
-
-
-def headings_from_positions_numpy(xy: np.ndarray, initial_heading: np.ndarray | float, min_step_m: float = 0.05
-                                  ) -> np.ndarray:
-    """:func:`headings_from_positions` in numpy array operations (the definition it is tested against)."""
-    d = np.diff(xy, axis=-2)
-    h = np.arctan2(d[..., 1], d[..., 0])
-    moving = np.hypot(d[..., 0], d[..., 1]) >= min_step_m
-    init = np.broadcast_to(np.asarray(initial_heading, dtype=float), h.shape[:-1])
-    h = np.concatenate([init[..., None], h], axis=-1)
-    valid = np.concatenate([np.ones(h.shape[:-1] + (1,), bool), moving], axis=-1)
-    idx = np.where(valid, np.arange(h.shape[-1]), 0)
-    idx = np.maximum.accumulate(idx, axis=-1)  # index of the last valid heading
-    return np.take_along_axis(h, idx, axis=-1)
 
 
 def smoothness(ego_xy: np.ndarray, dt: float, discount: float) -> np.ndarray:

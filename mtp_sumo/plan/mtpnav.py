@@ -435,32 +435,6 @@ class MTPnav(Planner):
                                            self.non_yielding_max_speed, steps)
         return xy, weights
 
-    def _non_yielding_numpy(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
-                            ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_non_yielding` in numpy and Python: the definition its compiled kernel is tested against."""
-        steps = pred.trajectories.shape[2]
-        t_s = obs.step_s * np.arange(1, steps + 1)
-        xys, weights = [], []
-        for k in range(1, len(origins)):
-            pos, speed = history[k, -1, :2], max(float(history[k, -1, 3]), 0.0)
-            p_dest: dict[int, float] = {}
-            for mode, p in zip(pred.modes or (), pred.probabilities):
-                p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
-            # the same speed profile on every path the agent may be on
-            v = np.minimum(speed + self.non_yielding_accel * t_s, max(speed, self.non_yielding_max_speed))
-            ahead_m = np.cumsum(v) * obs.step_s
-            for (o, d), path in obs.intersection.movements.items():
-                if o != origins[k]:
-                    continue
-                s_now = float(path.project(pos))
-                if np.linalg.norm(path.position(s_now) - pos) > 1.5:  # not on this path (any more)
-                    continue
-                xys.append(path.position(s_now + ahead_m))
-                weights.append(p_dest.get(d, 0.0) if p_dest else 1.0)
-        if not xys:
-            return np.zeros((0, steps, 2)), np.zeros(0)
-        return np.stack(xys), np.asarray(weights)
-
     @staticmethod
     def _within_target_speed(obs: Observation, plans_xy: np.ndarray) -> np.ndarray:
         """Each mode's predicted ego trajectory (M, T, 2), retimed along the ego's path where it is faster
