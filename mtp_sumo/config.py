@@ -309,6 +309,11 @@ class MTPnavConfig(_Frozen):
     constant_velocity_weight: Float = Field(0.3, ge=0.0, le=1.0)
     #: those drivers speed up at this rate (m/s^2) toward 12 m/s (0: they keep their speed)
     non_yielding_accel_mps2: Float = Field(2.0, ge=0.0, le=10.0)
+    #: "on": that hypothesis reads a driver's cues of giving way: one who is braking (speed falling faster
+    #: than 0.5 m/s^2) keeps its speed instead of speeding up, one who stands sets off only after 1 s;
+    #: "off": every driver speeds up at once; "auto" (default): "on" in a scenario with ``traffic``, else
+    #: "off" (the staged scenarios as they always ran)
+    yield_cues: str = Field("auto", pattern="^(auto|on|off)$")
     #: the latent samples' standard deviation times this (1: the model's own distribution, as in the
     #: paper's protocol; 2.5, the default, finds the rarer modes that a confident model under-samples)
     latent_temperature: Float = Field(2.5, gt=0.0, le=10.0)

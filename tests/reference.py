@@ -91,13 +91,18 @@ def non_yielding(planner, obs, history: np.ndarray, origins, pred) -> tuple[np.n
     steps = pred.trajectories.shape[2]
     t_s = obs.step_s * np.arange(1, steps + 1)
     xys, weights = [], []
+    from mtp_sumo.plan.mtpnav import STANDING_MPS, STANDING_START_S, braking
+
+    brakes = braking(history, obs.step_s)
     for k in range(1, len(origins)):
         pos, speed = history[k, -1, :2], max(float(history[k, -1, 3]), 0.0)
+        accel = 0.0 if planner.yield_cues and brakes[k] else planner.non_yielding_accel
+        delay = STANDING_START_S if planner.yield_cues and speed < STANDING_MPS else 0.0
         p_dest: dict[int, float] = {}
         for mode, p in zip(pred.modes or (), pred.probabilities):
             p_dest[mode.destinations[k]] = p_dest.get(mode.destinations[k], 0.0) + float(p)
         # the same speed profile on every path the agent may be on
-        v = np.minimum(speed + planner.non_yielding_accel * t_s, max(speed, planner.non_yielding_max_speed))
+        v = np.minimum(speed + accel * np.maximum(t_s - delay, 0.0), max(speed, planner.non_yielding_max_speed))
         ahead_m = np.cumsum(v) * obs.step_s
         for (o, d), path in obs.intersection.movements.items():
             if o != origins[k]:

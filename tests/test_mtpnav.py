@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -384,10 +385,15 @@ def test_compiled_non_yielding_hypotheses_match_their_definition(monkeypatch, sc
 
     def checked(self, obs, history, origins, pred):
         out = compiled(self, obs, history, origins, pred)
-        for p in (pred, dataclasses.replace(pred, modes=None)):
-            got, want = compiled(self, obs, history, origins, p), reference.non_yielding(self, obs, history, origins, p)
-            assert got[0].shape == want[0].shape and np.array_equal(got[0], want[0])
-            assert np.array_equal(got[1], want[1])
+        as_configured = self.yield_cues
+        for yield_cues in (False, True):  # braking drivers speeding up, or keeping their speed
+            self.yield_cues = yield_cues
+            for p in (pred, dataclasses.replace(pred, modes=None)):
+                got = compiled(self, obs, history, origins, p)
+                want = reference.non_yielding(self, obs, history, origins, p)
+                assert got[0].shape == want[0].shape and np.array_equal(got[0], want[0])
+                assert np.array_equal(got[1], want[1])
+        self.yield_cues = as_configured
         calls.append(len(out[1]))
         return out
 
@@ -438,3 +444,30 @@ def test_torch_backend_never_builds_the_compiled_path_and_decides_as_the_fast_on
     pd.testing.assert_frame_equal(res_t, res_f, check_exact=False, atol=1e-3, rtol=0)
     traj_t, traj_f = (pd.read_parquet(out[k] / "trajectories.parquet") for k in ("torch", "fast"))
     pd.testing.assert_frame_equal(traj_t, traj_f, check_exact=False, atol=1e-3, rtol=0)
+
+
+def test_a_braking_driver_keeps_its_speed_in_the_non_yielding_hypothesis():
+    """``braking``: a speed falling faster than 0.5 m/s^2 over the last 0.5 s is braking, a steady or rising one
+    (or a slow fall) is not, a one-step history is not; and with ``yield_cues`` the hypothesis of a braking
+    driver keeps its speed (it travels speed x time along its path) where without it the driver speeds up."""
+    from mtp_sumo.plan.mtpnav import _along_paths, braking
+
+    def history(speeds):
+        h = np.zeros((1, len(speeds), 4))
+        h[0, :, 3] = speeds
+        return h
+
+    assert braking(history(np.linspace(8.0, 6.0, 15)), 0.1)[0]  # -1.4 m/s^2
+    assert not braking(history(np.full(15, 8.0)), 0.1)[0]
+    assert not braking(history(np.linspace(8.0, 7.7, 15)), 0.1)[0]  # -0.2 m/s^2
+    assert not braking(history(np.linspace(6.0, 8.0, 15)), 0.1)[0]
+    assert not braking(history([5.0]), 0.1)[0]
+    inter = resolve_intersection(None, "C")
+    path = inter.movements[(2, 0)]  # north to south, straight
+    pos = path.position(path.stop_line_s - 30.0)[None]
+    obs = SimpleNamespace(intersection=inter, step_s=0.1)
+    kept, _w, _o = _along_paths(obs, pos, np.array([6.0]), [2], np.zeros((1, 4)), False, np.array([0.0]), 12.5, 25)
+    sped, _w, _o = _along_paths(obs, pos, np.array([6.0]), [2], np.zeros((1, 4)), False, np.array([2.0]), 12.5, 25)
+    straight = int(np.argmin([np.linalg.norm(xy[-1] - path.position(path.stop_line_s - 15.0)) for xy in kept]))
+    assert np.linalg.norm(kept[straight, -1] - path.position(path.stop_line_s - 15.0)) < 0.1  # 6 m/s x 2.5 s
+    assert np.linalg.norm(sped[straight, -1] - kept[straight, -1]) > 5.0  # + 0.5 x 2 x 2.5^2 = 6.25 m further

@@ -190,6 +190,8 @@ def make_controller(name: str, scenario, seed: int = 0) -> Controller | None:
                          accelerate=cfg.accelerate, constant_velocity_weight=cfg.constant_velocity_weight,
                          non_yielding_accel_mps2=cfg.non_yielding_accel_mps2,
                          non_yielding_max_speed_mps=fastest_target_speed_mps(scenario),
+                         yield_cues=(cfg.yield_cues == "on"
+                                         or (cfg.yield_cues == "auto" and scenario.traffic is not None)),
                          predictor_for=predictor_for if chosen else None, max_others=MAX_CHOSEN)
         return Controller(controller_names(name, scenario), planner, tracker)
     raise ValueError(f"unknown controller {name!r} (known: {', '.join(CONTROLLERS)})")

@@ -29,6 +29,23 @@ from mtp_sumo.state import CAR_LENGTH_M
 from mtp_sumo.topology import N_ARMS, mode_to_key
 
 
+#: m/s^2 over BRAKING_WINDOW_S: an agent whose speed fell faster than this is braking (see ``yield_cues``)
+BRAKING_MPS2 = 0.5
+BRAKING_WINDOW_S = 0.5
+#: m/s: an agent slower than this is standing; with ``yield_cues`` it sets off only STANDING_START_S from now
+STANDING_MPS = 0.5
+STANDING_START_S = 1.0
+
+
+def braking(history: np.ndarray, step_s: float) -> np.ndarray:
+    """Per agent of ``history (K, H, 4)`` (speed last), whether its speed fell faster than :data:`BRAKING_MPS2`
+    over the last :data:`BRAKING_WINDOW_S` (or over its history, if shorter)."""
+    back = max(1, min(int(round(BRAKING_WINDOW_S / step_s)), history.shape[1] - 1))
+    if history.shape[1] < 2:
+        return np.zeros(history.shape[0], bool)
+    return (history[:, -1 - back, 3] - history[:, -1, 3]) > BRAKING_MPS2 * back * step_s
+
+
 def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Project predicted centre positions (..., T, 2) onto the path: front-bumper arc length and speed per
     step, (..., T) each (speeds from the predicted points themselves, so an offset of the first point does
@@ -41,13 +58,13 @@ def _speed_profile_along(path, ego_xy: np.ndarray, dt: float) -> tuple[np.ndarra
 
 
 @njit(cache=True)
-def _non_yielding_paths(pos, speeds, origins, dest_prob, has_modes, accel, max_speed, step_s, steps, origin_of,
-                        destination_of, seg, starts, vectors, len2, lengths, knot, knot_s, knot_x, knot_y):
+def _non_yielding_paths(pos, speeds, origins, dest_prob, has_modes, accels, delays, max_speed, step_s, steps,
+                        origin_of, destination_of, seg, starts, vectors, len2, lengths, knot, knot_s, knot_x, knot_y):
     """:meth:`MTPnav._non_yielding`'s hypotheses in one compiled call: for each agent k (``pos (K, 2)`` m, ``speeds
     (K,)`` m/s, ``origins (K,)``), in order, and each path of its origin arm (the order of :class:`~mtp_sumo.network.geometry.PackedPaths`) that
-    it is on (within 1.5 m of its nearest point), its trajectory (steps, 2) speeding up at ``accel`` to at most
-    ``max_speed`` (or its own speed), weighted by ``dest_prob[k, destination]`` (1 where there are no modes), and
-    its agent k (``accel`` and ``max_speed`` 0: each at its own constant speed).
+    it is on (within 1.5 m of its nearest point), its trajectory (steps, 2) speeding up at ``accels[k]`` from
+    ``delays[k]`` (s) on to at most ``max_speed`` (or its own speed), weighted by ``dest_prob[k, destination]`` (1 where there are no modes),
+    and its agent k (``accels`` and ``max_speed`` 0: each at its own constant speed).
     The calls and operations of :meth:`Movement.project` and :meth:`Movement.position`, so the same bits."""
     n_paths = origin_of.shape[0]
     out = np.empty((pos.shape[0] * n_paths, steps, 2))
@@ -57,7 +74,7 @@ def _non_yielding_paths(pos, speeds, origins, dest_prob, has_modes, accel, max_s
     h = 0
     for k in range(pos.shape[0]):
         speed = speeds[k]
-        v = np.minimum(speed + accel * t_s, max(speed, max_speed))
+        v = np.minimum(speed + accels[k] * np.maximum(t_s - delays[k], 0.0), max(speed, max_speed))
         ahead_m = np.cumsum(v) * step_s
         for p in range(n_paths):
             if origin_of[p] != origins[k]:
@@ -77,15 +94,18 @@ def _non_yielding_paths(pos, speeds, origins, dest_prob, has_modes, accel, max_s
     return out[:h], weights[:h], owner[:h]
 
 
-def _along_paths(obs: Observation, pos, speeds, origins, dest_prob, has_modes: bool, accel: float, max_speed: float,
-                 steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _along_paths(obs: Observation, pos, speeds, origins, dest_prob, has_modes: bool, accels, max_speed: float,
+                 steps: int, delays=0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_non_yielding_paths` on the observation's junction: per agent (``pos (K, 2)``, ``speeds (K,)``,
-    ``origins (K,)``; an origin of -1 is on no path) and path of its arm it is on, its trajectory (H, steps, 2),
-    weight (H,) and agent index (H,)."""
+    ``origins (K,)``; an origin of -1 is on no path; ``accels`` and ``delays``: one value for all or ``(K,)``) and
+    path of its arm it is on, its trajectory (H, steps, 2), weight (H,) and agent index (H,)."""
     paths = obs.intersection.packed_paths
     return _non_yielding_paths(
         np.ascontiguousarray(pos, dtype=float), np.ascontiguousarray(speeds, dtype=float),
-        np.asarray(origins, dtype=np.int64), dest_prob, has_modes, float(accel), float(max_speed), float(obs.step_s),
+        np.asarray(origins, dtype=np.int64), dest_prob, has_modes,
+        np.ascontiguousarray(np.broadcast_to(np.asarray(accels, dtype=float), (len(pos),))),
+        np.ascontiguousarray(np.broadcast_to(np.asarray(delays, dtype=float), (len(pos),))), float(max_speed),
+        float(obs.step_s),
         int(steps), paths.origins, paths.destinations, paths.seg, paths.starts, paths.vectors, paths.len2,
         paths.lengths, paths.knot, paths.s, paths.x, paths.y)
 
@@ -170,7 +190,12 @@ class MTPnav(Planner):
     * ``constant_velocity_weight``: J_col also counts each other agent not yielding along each path
       it may take (drivers who ignore the ego: from its current speed, speeding up at
       ``non_yielding_accel_mps2`` toward the fastest target speed of the scenario's agent profiles; each path weighted by the modes' probability of that
-      destination), with this weight (the modes get 1 minus it).
+      destination), with this weight (the modes get 1 minus it). With ``yield_cues``, the hypothesis
+      reads two cues of a driver who is giving way: one that is braking (its speed falling faster than
+      :data:`BRAKING_MPS2`) is not assumed to speed up, since a driver who ignores the ego does not brake
+      as it nears the junction (so it at most stops braking and keeps its speed); one that stands (slower
+      than :data:`STANDING_MPS`) sets off only after :data:`STANDING_START_S`, a driver's reaction from a
+      standstill (SUMO's own start-up delay models the same lag).
 
     A fifth lives in the predictor: the scenario's ``ego.mtpnav.latent_temperature`` (default 2.5; 1 is
     the paper's) widens the latent samples so that the modes a confident model under-samples are found.
@@ -191,7 +216,7 @@ class MTPnav(Planner):
                  speed_smoothing_steps: int = 5, collision_against: str = "all",
                  brake_decels: Sequence[float] = (1.0, 1.5), accelerate: bool = True,
                  constant_velocity_weight: float = 0.3, non_yielding_accel_mps2: float = 2.0,
-                 non_yielding_max_speed_mps: float = 12.5,
+                 non_yielding_max_speed_mps: float = 12.5, yield_cues: bool = False,
                  predictor_for: Callable[[int], PredictorProtocol] | None = None, max_others: int = 3,
                  horizon_steps: int = 25):
         super().__init__()
@@ -209,6 +234,8 @@ class MTPnav(Planner):
         self.non_yielding_accel = non_yielding_accel_mps2
         #: m/s, the fastest target speed of the scenario's drivers (:func:`fastest_target_speed_mps`)
         self.non_yielding_max_speed = float(non_yielding_max_speed_mps)
+        #: in the non-yielding hypothesis, an agent that is braking (:func:`braking`) keeps its speed
+        self.yield_cues = bool(yield_cues)
         self.predictor = predictor
         self.collision_against = collision_against
         self.brake_decels = tuple(brake_decels)  #: multiples of the ego's deceleration
@@ -419,8 +446,10 @@ class MTPnav(Planner):
     def _non_yielding(self, obs: Observation, history: np.ndarray, origins: Sequence[int], pred
                       ) -> tuple[np.ndarray, np.ndarray]:
         """Each other agent not yielding along each path it may be on (every movement from its origin arm
-        whose path it is on now): from its current speed, speeding up at ``non_yielding_accel_mps2``, weighted
-        by the modes' probability of that destination: trajectories (H, T, 2) and weights (H,)."""
+        whose path it is on now): from its current speed, speeding up at ``non_yielding_accel_mps2`` (with
+        ``yield_cues``, an agent that is braking keeps its speed instead, and one that stands sets off only
+        :data:`STANDING_START_S` from now), weighted by the modes'
+        probability of that destination: trajectories (H, T, 2) and weights (H,)."""
         steps = pred.trajectories.shape[2]
         others = len(origins) - 1
         # each destination's probability per agent, summed over the modes in their order
@@ -430,9 +459,13 @@ class MTPnav(Planner):
             for k in range(others):
                 d = mode.destinations[k + 1]
                 dest_prob[k, d] = dest_prob[k, d] + p
-        xy, weights, _owner = _along_paths(obs, history[1:, -1, :2], np.maximum(history[1:, -1, 3], 0.0), origins[1:],
-                                           dest_prob, bool(pred.modes), self.non_yielding_accel,
-                                           self.non_yielding_max_speed, steps)
+        speeds = np.maximum(history[1:, -1, 3], 0.0)
+        accels, delays = np.full(others, float(self.non_yielding_accel)), np.zeros(others)
+        if self.yield_cues:
+            accels[braking(history[1:], obs.step_s)] = 0.0
+            delays[speeds < STANDING_MPS] = STANDING_START_S
+        xy, weights, _owner = _along_paths(obs, history[1:, -1, :2], speeds, origins[1:], dest_prob, bool(pred.modes),
+                                           accels, self.non_yielding_max_speed, steps, delays)
         return xy, weights
 
     @staticmethod
