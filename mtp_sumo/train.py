@@ -34,7 +34,7 @@ import torch
 from mtp_sumo.data.windows import (DATASET_ID_STRIDE, Batch, DataError, WindowConfig, data_dirs, load_splits,
                                    normalisation_stats, read_manifest)
 from mtp_sumo.model import build_modules
-from mtp_sumo.model.checkpoint import CheckpointError, read_payload, save_checkpoint
+from mtp_sumo.model.checkpoint import CheckpointError, load_checkpoint, read_payload, save_checkpoint
 from mtp_sumo.model.mtp import MODEL_KINDS, ModelConfig
 
 
@@ -51,6 +51,11 @@ class TrainConfig:
         set, train on a fixed random subset of that many training windows. data_repeats: with several
         dataset folders, how many times each one's training windows enter an epoch (one per folder, in
         order; None: once each), to weight a folder (the bundled cross, say) against the others.
+        agents: the agent count of the training set (a flow dataset's scenes have it; every grid dataset
+        must have it); None: the grid datasets' own, else 3 (:func:`~mtp_sumo.data.windows.load_splits`).
+        init: a checkpoint to start from (fine-tuning): its weights, sizes and normalisation replace the
+        freshly drawn ones (``hidden`` ... ``beta`` are then unused); it must be of ``model``'s kind and the
+        data's agent count. A resumed run continues from its own state instead.
     """
 
     model: str = "mtp"
@@ -70,8 +75,12 @@ class TrainConfig:
     beta: float = 8.0
     max_train_windows: int | None = None
     data_repeats: tuple[int, ...] | None = None
+    agents: int | None = None
+    init: str | None = None
 
     def __post_init__(self) -> None:
+        if self.agents is not None and self.agents < 1:
+            raise ValueError(f"--agents: must be at least 1, got {self.agents}")
         if self.data_repeats is not None:
             object.__setattr__(self, "data_repeats", tuple(int(r) for r in self.data_repeats))
             if any(r < 1 for r in self.data_repeats):
@@ -203,7 +212,10 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
     torch.manual_seed(cfg.seed)
     write = log or (lambda s: tqdm.write(s))
     window_cfg = WindowConfig()
-    episodes, splits = load_splits(dirs, window_cfg)
+    init = None
+    if cfg.init is not None:  # before minutes of loading: a missing or foreign file is one line now
+        init = load_checkpoint(cfg.init, n_agents=cfg.agents, kind=cfg.model)
+    episodes, splits = load_splits(dirs, window_cfg, n_agents=cfg.agents)
     train_w, val_w = splits["train"], splits["val"]
     if len(train_w) == 0 or len(val_w) == 0:
         raise DataError(f"{', '.join(map(str, dirs))}: {len(train_w)} training and {len(val_w)} validation windows; need both "
@@ -212,7 +224,17 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
     mcfg = ModelConfig(kind=cfg.model, n_agents=episodes.n_agents, past=window_cfg.past, future=window_cfg.future,
                        pos_scale=norm["pos_scale"], disp_scale=norm["disp_scale"], hidden=cfg.hidden,
                        recurrent=cfg.recurrent, latent=cfg.latent, beta=cfg.beta)
-    modules = {k: m.to(device) for k, m in build_modules(mcfg).items()}
+    modules = build_modules(mcfg)
+    if init is not None:
+        init.check_fits(episodes.n_agents, cfg.model, what="the training set")
+        if init.config.past != window_cfg.past or init.config.future != window_cfg.future:
+            raise CheckpointError(f"{cfg.init}: trained on windows of {init.config.past} + {init.config.future} "
+                                  f"steps, training cuts {window_cfg.past} + {window_cfg.future}")
+        mcfg = init.config  # its normalisation: the weights mean nothing with another
+        modules = build_modules(mcfg)
+        for k, m in modules.items():
+            m.load_state_dict(init.modules[k].state_dict())
+    modules = {k: m.to(device) for k, m in modules.items()}
     optims = {k: torch.optim.Adam(m.parameters(), lr=cfg.lr) for k, m in modules.items()}
     train_rows = np.arange(len(train_w))
     if cfg.max_train_windows is not None and cfg.max_train_windows < len(train_w):

@@ -29,7 +29,8 @@ import numpy as np
 
 from mtp_sumo.atomic import atomic_path
 from mtp_sumo.errors import UserError
-from mtp_sumo.topology import mode_from_key, ordered_pairs, pairwise_winding_numbers, unordered_pairs, winding_sign
+from mtp_sumo.topology import (Mode, mode_from_key, mode_to_key, ordered_pairs, pairwise_winding_numbers,
+                               unordered_pairs, winding_sign)
 
 PAST_STEPS = 15  #: h_p
 FUTURE_STEPS = 25  #: h_f
@@ -97,6 +98,11 @@ class Episodes:
         origins, destinations: ``(E, n)`` int64 arm indices.
         edge_classes: ``(E, n(n-1))`` int64 winding class per ordered edge of the whole-episode mode.
         mode_keys: ``(E,)`` str.
+        run_starts: ``(E,)`` int64, the episode step of each run's first sample, or None (every run starts
+            at step 0 of its own count: a grid store's). Flow scenes (:func:`flow_episodes`) are one run each.
+        split_ids: the episode ids the 9:1 split is drawn over (:func:`split_episodes`), or None: those of
+            ``episode_ids``. A flow store's are all its episodes, so that its split is the same whatever
+            agent count its scenes have and whichever episodes hold one.
     """
 
     n_agents: int
@@ -107,6 +113,8 @@ class Episodes:
     destinations: np.ndarray
     edge_classes: np.ndarray
     mode_keys: np.ndarray
+    run_starts: np.ndarray | None = None
+    split_ids: np.ndarray | None = None
 
     @property
     def lengths(self) -> np.ndarray:
@@ -198,10 +206,6 @@ def _read_store(data_dir: Path) -> Episodes:
     import pyarrow.parquet as pq
 
     _verify_store(data_dir)
-    if _is_flow_store(data_dir):
-        raise DataError(f"{data_dir}: a flow dataset (a variable number of cars per episode); its windows are "
-                        "scenes around a focal car (mtp_sumo.data.windows.flow_scenes), which training does not "
-                        "read yet")
     parts: list[Episodes] = []
     for path in _shard_files(data_dir):
         table = pq.read_table(path, columns=COLUMNS)
@@ -215,16 +219,21 @@ def _read_store(data_dir: Path) -> Episodes:
 
 
 def concat_episodes(parts: list[Episodes]) -> Episodes:
+    """One :class:`Episodes` of several (their ``split_ids`` are not kept: a split is drawn per part)."""
     n = {p.n_agents for p in parts}
     if len(n) != 1:
         raise DataError(f"shards disagree on the agent count: {sorted(n)}")
     sizes = np.cumsum([0] + [len(p.xyh) for p in parts[:-1]])
     offsets = np.concatenate([p.offsets[:-1] + s for p, s in zip(parts, sizes)] + [[sum(len(p.xyh) for p in parts)]])
+    run_starts = None
+    if any(p.run_starts is not None for p in parts):
+        run_starts = np.concatenate([np.zeros(len(p), np.int64) if p.run_starts is None else p.run_starts
+                                     for p in parts])
     return Episodes(
         n.pop(), np.concatenate([p.episode_ids for p in parts]), offsets.astype(np.int64),
         np.concatenate([p.xyh for p in parts]), np.concatenate([p.origins for p in parts]),
         np.concatenate([p.destinations for p in parts]), np.concatenate([p.edge_classes for p in parts]),
-        np.concatenate([p.mode_keys for p in parts]))
+        np.concatenate([p.mode_keys for p in parts]), run_starts)
 
 
 def read_manifest(data_dir: Path | str) -> dict:
@@ -249,21 +258,38 @@ def _fingerprint(data_dir: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def load_episodes(data_dir: Path | str, cache: bool = True) -> Episodes:
+def load_episodes(data_dir: Path | str, cache: bool = True, n_agents: int | None = None,
+                  cfg: WindowConfig = WindowConfig()) -> Episodes:
     """All episodes of the store at ``data_dir``; cached as .npz in the ``episodes`` folder of the
     user's cache (:func:`mtp_sumo.resources.cache_dir`; ``$MTP_SUMO_CACHE`` overrides it), keyed by
-    the manifest and the shards' sizes and times."""
+    the manifest and the shards' sizes and times.
+
+    A flow store (a variable number of cars per episode) gives its scenes of ``n_agents`` cars
+    (:func:`flow_episodes`, windows cut as ``cfg`` says), computed once per agent count and window
+    config and cached the same way; ``n_agents`` is required there. A grid store's episodes have their
+    own agent count: ``n_agents``, if given, must be it."""
     data_dir = Path(data_dir)
     read_manifest(data_dir)
-    path = _cache_dir() / f"{_fingerprint(data_dir)}.npz" if cache else None
+    flows = is_flow_store(data_dir)
+    if flows and n_agents is None:
+        raise DataError(f"{data_dir}: a flow dataset (a variable number of cars per episode); its windows are "
+                        "scenes around a focal car, of an agent count to be given (n_agents, --agents)")
+    key = _fingerprint(data_dir) + (f"-scenes-{n_agents}-{cfg.past}-{cfg.future}-{cfg.stride}" if flows else "")
+    path = _cache_dir() / f"{key}.npz" if cache else None
     if path is not None and path.is_file():
         z = np.load(path, allow_pickle=False)
-        return Episodes(int(z["n_agents"]), z["episode_ids"], z["offsets"], z["xyh"], z["origins"],
-                        z["destinations"], z["edge_classes"], z["mode_keys"])
-    episodes = _read_store(data_dir)
-    if path is not None:
-        with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, n_agents=episodes.n_agents, **{k: v for k, v in asdict(episodes).items() if k != "n_agents"})
+        episodes = Episodes(int(z["n_agents"]), z["episode_ids"], z["offsets"], z["xyh"], z["origins"],
+                            z["destinations"], z["edge_classes"], z["mode_keys"],
+                            *(z[k] if k in z.files else None for k in ("run_starts", "split_ids")))
+    else:
+        episodes = flow_episodes(data_dir, n_agents, cfg) if flows else _read_store(data_dir)
+        if path is not None:
+            with atomic_path(path) as tmp, open(tmp, "wb") as f:
+                np.savez(f, n_agents=episodes.n_agents,
+                         **{k: v for k, v in asdict(episodes).items() if k != "n_agents" and v is not None})
+    if n_agents is not None and episodes.n_agents != n_agents:
+        raise DataError(f"{data_dir}: {episodes.n_agents}-agent episodes, but {n_agents} agents were asked for "
+                        "(--agents)")
     return episodes
 
 
@@ -293,7 +319,8 @@ class Batch:
         heading: ``(B, n, T)`` float32 (rad, counterclockwise from east).
         origins, destinations: ``(B, n)`` int64 arms.
         edge_classes: ``(B, n(n-1))`` int64 winding class per ordered edge (1 = +1).
-        episode_ids: ``(B,)``; starts: ``(B,)`` step index of the window's first step within its run.
+        episode_ids: ``(B,)``; starts: ``(B,)`` step index of the window's first step within its run (a
+            flow scene's: within its episode).
     """
 
     xy: np.ndarray
@@ -335,8 +362,9 @@ class Windows:
         seq = np.transpose(seq, (0, 2, 1, 3))
         r = self.rows[idx]
         e = self.episodes
+        starts = self.local_starts[idx] + (0 if e.run_starts is None else e.run_starts[r])
         return Batch(np.ascontiguousarray(seq[..., :2]), np.ascontiguousarray(seq[..., 2]), e.origins[r],
-                     e.destinations[r], e.edge_classes[r], e.episode_ids[r], self.local_starts[idx])
+                     e.destinations[r], e.edge_classes[r], e.episode_ids[r], starts)
 
 
 #: in a training set made of several datasets (a family of junctions), the k-th dataset's episode ids
@@ -354,23 +382,42 @@ def data_dirs(data_dir: Path | str | Sequence[Path | str]) -> list[Path]:
     return dirs
 
 
-def load_splits(data_dir: Path | str | Sequence[Path | str], cfg: WindowConfig = WindowConfig(), cache: bool = True
-                ) -> tuple[Episodes, dict[str, Windows]]:
+#: the agent count of a flow dataset's scenes when neither the caller nor a grid dataset beside it says one
+DEFAULT_FLOW_AGENTS = 3
+
+
+def load_splits(data_dir: Path | str | Sequence[Path | str], cfg: WindowConfig = WindowConfig(), cache: bool = True,
+                n_agents: int | None = None) -> tuple[Episodes, dict[str, Windows]]:
     """Episodes of ``data_dir`` and their train/val/test :class:`Windows`.
 
     Several folders (a family of junctions, each its own dataset) are split each on its own, exactly as
     alone, then joined (ids shifted by :data:`DATASET_ID_STRIDE` per folder after the first): the first
-    folder's test windows are the same whether it is trained on alone or in a family."""
+    folder's test windows are the same whether it is trained on alone or in a family.
+
+    Grid and flow datasets mix: a flow folder contributes its scenes of the set's agent count
+    (:func:`load_episodes`), one window each, split by episode as a grid folder is. The agent count is
+    ``n_agents`` if given (every grid folder must have it), else the first grid folder's, else
+    :data:`DEFAULT_FLOW_AGENTS`."""
     parts: list[Episodes] = []
     split_ids: dict[str, list[np.ndarray]] = {"train": [], "val": [], "test": []}
     dirs = data_dirs(data_dir)
+    flows = [is_flow_store(d) for d in dirs]
+    loaded: dict[int, Episodes] = {}
+    source = f"{n_agents} agents were asked for (--agents)"
+    if n_agents is None:
+        grid = next((k for k, f in enumerate(flows) if not f), None)
+        if grid is None:
+            n_agents = DEFAULT_FLOW_AGENTS
+        else:
+            loaded[grid] = load_episodes(dirs[grid], cache=cache)
+            n_agents = loaded[grid].n_agents
+            source = f"{dirs[grid]} has {n_agents}: a training set has one agent count"
     for k, d in enumerate(dirs):
-        episodes = load_episodes(d, cache=cache)
-        split = split_episodes(episodes.episode_ids, cfg)
+        episodes = loaded.get(k) or load_episodes(d, cache=cache, n_agents=n_agents if flows[k] else None, cfg=cfg)
+        if episodes.n_agents != n_agents:
+            raise DataError(f"{d}: {episodes.n_agents}-agent episodes, but {source}")
+        split = split_episodes(episodes.episode_ids if episodes.split_ids is None else episodes.split_ids, cfg)
         if k:
-            if episodes.n_agents != parts[0].n_agents:
-                raise DataError(f"{d}: {episodes.n_agents}-agent episodes; {dirs[0]} has "
-                                f"{parts[0].n_agents}: a training set has one agent count")
             episodes = replace(episodes, episode_ids=episodes.episode_ids + k * DATASET_ID_STRIDE)
             split = {name: ids + k * DATASET_ID_STRIDE for name, ids in split.items()}
         parts.append(episodes)
@@ -404,7 +451,8 @@ LANE_HALF_WIDTH_M = 1.75
 SAME_DIRECTION_RAD = np.pi / 4
 
 
-def _is_flow_store(data_dir: Path) -> bool:
+def is_flow_store(data_dir: Path | str) -> bool:
+    """Whether ``data_dir`` holds a flow dataset (store schema version 2: a variable number of cars per episode)."""
     from mtp_sumo.data.store import FLOW_SCHEMA_VERSION
 
     return read_manifest(data_dir).get("schema_version") == FLOW_SCHEMA_VERSION
@@ -454,7 +502,7 @@ def iter_flow_tracks(data_dir: Path | str) -> Iterator[FlowTracks]:
 
     data_dir = Path(data_dir)
     _verify_store(data_dir)
-    if not _is_flow_store(data_dir):
+    if not is_flow_store(data_dir):
         raise DataError(f"{data_dir}: not a flow dataset (its episodes have a fixed agent count: load_episodes)")
     cols = ["episode_id", "agent", "step", "x_m", "y_m", "heading_rad", "origin", "destination"]
     for path in _shard_files(data_dir):
@@ -532,7 +580,7 @@ def flow_scene(tracks: FlowTracks, focal: int, start: int, n_agents: int, cfg: W
     if focal not in covering or len(covering) < n_agents:
         return None
     others = covering[covering != focal]
-    now = np.stack([tracks.window(c, present, 1)[0] for c in others]) if len(others) else np.zeros((0, 3))
+    now = tracks.xyh[tracks.offsets[others] + present - tracks.first_step[others]]  # (len(others), 3)
     me = tracks.window(focal, present, 1)[0]
     lon, lane = _in_lane(now, me)
     dist = np.hypot(now[:, 0] - me[0], now[:, 1] - me[1])
@@ -548,7 +596,7 @@ def flow_scene(tracks: FlowTracks, focal: int, start: int, n_agents: int, cfg: W
     if len(chosen) < n_agents:
         return None
     cars = np.array(chosen, np.int64)
-    seq = np.stack([tracks.window(c, start, length) for c in cars])  # (n, T, 3)
+    seq = tracks.xyh[(tracks.offsets[cars] + start - tracks.first_step[cars])[:, None] + np.arange(length)]  # (n, T, 3)
     lam = pairwise_winding_numbers(seq[..., :2])
     iu, ju = np.array(unordered_pairs(n_agents), np.int64).reshape(-1, 2).T
     signs = np.asarray(winding_sign(lam[iu, ju]), np.int64)
@@ -574,3 +622,36 @@ def scenes_batch(scenes: Sequence[Scene]) -> Batch:
                  np.stack([s.origins for s in scenes]), np.stack([s.destinations for s in scenes]),
                  np.stack([s.edge_classes for s in scenes]), np.array([s.episode_id for s in scenes], np.int64),
                  np.array([s.start for s in scenes], np.int64))
+
+
+def flow_episodes(data_dir: Path | str, n_agents: int, cfg: WindowConfig = WindowConfig()) -> Episodes:
+    """A flow dataset's scenes of ``n_agents`` cars (:func:`flow_scenes` of every episode) as
+    :class:`Episodes`: one run of ``cfg.length`` steps per scene, so that :class:`Windows` cuts exactly one
+    window from each and a flow store joins grid stores in :func:`load_splits`.
+
+    Each run keeps its flow episode's id (the split is by episode; ``split_ids`` holds every episode of the
+    store, those without a scene too), its first step (``run_starts``) and its window's own mode (the
+    scene's labels; a grid episode's label is its whole-episode mode). A store without a scene of that
+    many cars is an error."""
+    data_dir = Path(data_dir)
+    if n_agents < 1:
+        raise DataError(f"the agent count of a flow dataset's scenes must be at least 1, got {n_agents}")
+    pair_edge = np.array([ordered_pairs(n_agents).index(p) for p in unordered_pairs(n_agents)], np.int64)
+    xyh, ids, starts, origins, dests, classes, all_ids = [], [], [], [], [], [], []
+    for tracks in iter_flow_tracks(data_dir):
+        all_ids.append(tracks.episode_id)
+        for scene in flow_scenes(tracks, n_agents, cfg):
+            xyh.append(np.concatenate([scene.xy, scene.heading[..., None]], -1).transpose(1, 0, 2))  # (T, n, 3)
+            ids.append(scene.episode_id)
+            starts.append(scene.start)
+            origins.append(scene.origins)
+            dests.append(scene.destinations)
+            classes.append(scene.edge_classes)
+    if not ids:
+        raise DataError(f"{data_dir}: no scene of {n_agents} cars recorded over {cfg.length} steps in any episode")
+    origins, dests, classes = np.stack(origins), np.stack(dests), np.stack(classes)
+    keys = np.array([mode_to_key(Mode(tuple(map(int, o)), tuple(map(int, d)), tuple(int(2 * c - 1) for c in e)))
+                     for o, d, e in zip(origins, dests, classes[:, pair_edge])], dtype=str)
+    return Episodes(n_agents, np.array(ids, np.int64), np.arange(len(ids) + 1, dtype=np.int64) * cfg.length,
+                    np.concatenate(xyh).astype(np.float32, copy=False), origins, dests, classes, keys,
+                    np.array(starts, np.int64), np.array(sorted(set(all_ids)), np.int64))

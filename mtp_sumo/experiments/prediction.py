@@ -135,8 +135,10 @@ def _names(ckpts: list[Checkpoint]) -> list[str]:
     return out
 
 
-def select_windows(data_dir: Path, window_cfg: WindowConfig, count: int, seed: int) -> Batch:
-    _, splits = load_splits(data_dir, window_cfg)
+def select_windows(data_dir: Path, window_cfg: WindowConfig, count: int, seed: int,
+                   n_agents: int | None = None) -> Batch:
+    """``count`` of the test windows (a flow dataset's: its test scenes of ``n_agents`` cars), drawn with ``seed``."""
+    _, splits = load_splits(data_dir, window_cfg, n_agents=n_agents)
     test = splits["test"]
     if len(test) == 0:
         raise DataError(f"{data_dir}: no test windows")
@@ -147,8 +149,13 @@ def select_windows(data_dir: Path, window_cfg: WindowConfig, count: int, seed: i
 def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, samples: int = 100, seed: int = 0,
              known_ego_destination: bool = True, include_cv: bool = True, chunk: int = 250,
              progress: bool = True, latent_temperature: float = 1.0, backend: str = "fast",
-             device: str = "cpu") -> dict:
+             device: str = "cpu", agents: int | None = None) -> dict:
     """Run the protocol; returns ``{"results": [ModelResult], "n_agents", "batch", ...}``.
+
+    ``agents``: the agent count of the windows. A grid dataset's episodes have their own (``agents``, if
+    given, must be it); a flow dataset's windows are its test scenes of that many cars
+    (:func:`~mtp_sumo.data.windows.flow_episodes`), by default the checkpoint files' agent count, or
+    :data:`~mtp_sumo.data.windows.DEFAULT_FLOW_AGENTS` for ``bundled``.
 
     ``latent_temperature``: the mode-conditioned models' latent samples are drawn with their standard
     deviation times this (1, the paper's protocol: the model's own distribution). ``backend``: ``"fast"``
@@ -160,14 +167,14 @@ def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, 
         raise ValueError(f"--backend: must be fast or torch, got {backend!r}")
     data_dir = Path(data_dir)
     manifest = read_manifest(data_dir)
-    n_agents = _n_agents(data_dir, manifest)
+    n_agents = _n_agents(data_dir, manifest, agents, checkpoints)
     ckpts = resolve_checkpoints(checkpoints, n_agents)
     window_cfgs = {json.dumps(c.meta.get("windows", WindowConfig().to_dict()), sort_keys=True) for c in ckpts}
     if len(window_cfgs) > 1:
         raise CheckpointError("the checkpoints were trained with different window / split settings: "
                               + " vs ".join(sorted(window_cfgs)))
     window_cfg = WindowConfig(**json.loads(window_cfgs.pop()))
-    batch = select_windows(data_dir, window_cfg, windows, seed)
+    batch = select_windows(data_dir, window_cfg, windows, seed, n_agents)
     if batch.xy.shape[1] != n_agents:
         raise DataError(f"{data_dir}: windows have {batch.xy.shape[1]} agents, the manifest says {n_agents}")
     p = window_cfg.past
@@ -203,16 +210,34 @@ def evaluate(data_dir: Path | str, checkpoints: list[str], windows: int = 1000, 
             "history_accel_mps2": history_acceleration(past, step_s)}
 
 
-def _n_agents(data_dir: Path, manifest: dict) -> int:
-    for key in ("n_agents",):
-        if key in manifest:
-            return int(manifest[key])
-    cfg = manifest.get("config") or manifest.get("dataset") or {}
-    if isinstance(cfg, dict) and "n_agents" in cfg:
-        return int(cfg["n_agents"])
-    from mtp_sumo.data.windows import load_episodes
+def _n_agents(data_dir: Path, manifest: dict, agents: int | None = None, checkpoints: list[str] = ()) -> int:
+    """The agent count of the evaluation: a grid dataset's own (``agents`` must agree), or for a flow dataset
+    ``agents``, else the checkpoint files' common count, else the default of flow scenes."""
+    from mtp_sumo.data.windows import DEFAULT_FLOW_AGENTS, is_flow_store, load_episodes
 
-    return load_episodes(data_dir).n_agents
+    if agents is not None and agents < 1:
+        raise DataError(f"--agents: must be at least 1, got {agents}")
+    if is_flow_store(data_dir):
+        if agents is not None:
+            return agents
+        if checkpoints and "bundled" not in checkpoints:
+            counts = {load_checkpoint(p).n_agents for p in checkpoints}
+            if len(counts) > 1:
+                raise CheckpointError(f"the checkpoints are for {' and '.join(map(str, sorted(counts)))} agents; "
+                                      "a flow dataset's scenes have one count: give --agents")
+            return counts.pop()
+        return DEFAULT_FLOW_AGENTS
+    n = None
+    if "n_agents" in manifest:
+        n = int(manifest["n_agents"])
+    cfg = manifest.get("config") or manifest.get("dataset") or {}
+    if n is None and isinstance(cfg, dict) and "n_agents" in cfg:
+        n = int(cfg["n_agents"])
+    if n is None:
+        n = load_episodes(data_dir).n_agents
+    if agents is not None and agents != n:
+        raise DataError(f"{data_dir}: {n}-agent episodes, but --agents {agents} (a grid dataset has its own count)")
+    return n
 
 
 def wilcoxon_vs_reference(results: list[ModelResult], reference: str = "mtp") -> dict[str, dict[str, float]]:

@@ -37,7 +37,8 @@ def train_config(args: argparse.Namespace):
                        eval_every=args.eval_every, val_windows=args.val_windows, seed=args.seed,
                        threads=args.threads, hidden=args.hidden, recurrent=args.recurrent, latent=args.latent,
                        beta=args.beta, max_train_windows=args.max_train_windows,
-                       data_repeats=tuple(args.data_repeat) if args.data_repeat else None)
+                       data_repeats=tuple(args.data_repeat) if args.data_repeat else None, agents=args.agents,
+                       init=args.init)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -76,7 +77,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         report = evaluate(args.data, args.checkpoints, windows=args.windows, samples=args.samples, seed=args.seed,
                           known_ego_destination=not args.unknown_ego_destination, include_cv=not args.no_cv,
                           progress=not args.quiet, latent_temperature=args.latent_temperature,
-                          backend=args.backend, device=device)
+                          backend=args.backend, device=device, agents=args.agents)
         out = Path(args.out) if args.out else Path("runs") / f"prediction-{Path(args.data).name}"
         written = write_outputs(report, out, args.json, figure=not args.no_figure)
     except (DataError, CheckpointError, ValueError) as exc:
@@ -93,7 +94,14 @@ def add_parsers(subparsers) -> None:
                                description="Train a model on DIR's training episodes (9:1 split by episode).")
     tr.add_argument("--data", required=True, nargs="+", metavar="DIR",
                     help="dataset folder (manifest.json + shards/); several: train on all of them (a family of "
-                         "junctions), each split 9:1 on its own")
+                         "junctions), each split 9:1 by episode on its own; a flow dataset contributes its "
+                         "scenes of the set's agent count (a focal car, its leader, the nearest others)")
+    tr.add_argument("--agents", type=int, metavar="N",
+                    help="agent count of the training set: that of the flow datasets' scenes; every grid dataset "
+                         "must have it (default: the grid datasets' own, else 3)")
+    tr.add_argument("--init", metavar="CHECKPOINT",
+                    help="start from this checkpoint's weights (fine-tuning; its sizes and normalisation are kept, "
+                         "--hidden ... --beta are unused); it must be of --model's kind and the data's agent count")
     tr.add_argument("--model", choices=MODEL_KINDS, default="mtp", help="model to train (default mtp)")
     tr.add_argument("--out", required=True, help="checkpoint to write (best weights); OUT.last.pt holds the resume state")
     tr.add_argument("--steps", type=int, default=3000, help="optimiser steps (default 3000)")
@@ -124,7 +132,11 @@ def add_parsers(subparsers) -> None:
 
     ev = subparsers.add_parser("evaluate-prediction", help="minADE / minFDE of checkpoints (the paper's Table 1)",
                                description="Evaluate checkpoints on DIR's test windows as in the paper's Table 1.")
-    ev.add_argument("--data", required=True, help="dataset folder")
+    ev.add_argument("--data", required=True, help="dataset folder: a grid dataset's test windows, or a flow "
+                                                  "dataset's test scenes")
+    ev.add_argument("--agents", type=int, metavar="N",
+                    help="agent count of a flow dataset's scenes (default: the checkpoint files' count, 3 for "
+                         "'bundled'); a grid dataset has its own, which this must match")
     ev.add_argument("--checkpoints", nargs="+", required=True,
                     help="checkpoint files, or 'bundled' for the bundled models of the data's agent count")
     ev.add_argument("--windows", type=int, default=1000, help="test windows (default 1000)")
