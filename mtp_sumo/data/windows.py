@@ -637,21 +637,21 @@ def flow_episodes(data_dir: Path | str, n_agents: int, cfg: WindowConfig = Windo
     if n_agents < 1:
         raise DataError(f"the agent count of a flow dataset's scenes must be at least 1, got {n_agents}")
     pair_edge = np.array([ordered_pairs(n_agents).index(p) for p in unordered_pairs(n_agents)], np.int64)
-    xyh, ids, starts, origins, dests, classes, all_ids = [], [], [], [], [], [], []
+    parts: list[tuple[np.ndarray, ...]] = []  # per episode, its scenes stacked: a few arrays, not one per scene
+    all_ids = []
     for tracks in iter_flow_tracks(data_dir):
         all_ids.append(tracks.episode_id)
-        for scene in flow_scenes(tracks, n_agents, cfg):
-            xyh.append(np.concatenate([scene.xy, scene.heading[..., None]], -1).transpose(1, 0, 2))  # (T, n, 3)
-            ids.append(scene.episode_id)
-            starts.append(scene.start)
-            origins.append(scene.origins)
-            dests.append(scene.destinations)
-            classes.append(scene.edge_classes)
-    if not ids:
+        scenes = list(flow_scenes(tracks, n_agents, cfg))
+        if scenes:
+            b = scenes_batch(scenes)
+            xyh = np.concatenate([b.xy, b.heading[..., None]], -1).transpose(0, 2, 1, 3)  # (S, T, n, 3)
+            parts.append((xyh.reshape(-1, n_agents, 3), b.episode_ids, b.starts, b.origins, b.destinations,
+                          b.edge_classes))
+    if not parts:
         raise DataError(f"{data_dir}: no scene of {n_agents} cars recorded over {cfg.length} steps in any episode")
-    origins, dests, classes = np.stack(origins), np.stack(dests), np.stack(classes)
+    xyh, ids, starts, origins, dests, classes = (np.concatenate(c) for c in zip(*parts))
     keys = np.array([mode_to_key(Mode(tuple(map(int, o)), tuple(map(int, d)), tuple(int(2 * c - 1) for c in e)))
                      for o, d, e in zip(origins, dests, classes[:, pair_edge])], dtype=str)
-    return Episodes(n_agents, np.array(ids, np.int64), np.arange(len(ids) + 1, dtype=np.int64) * cfg.length,
-                    np.concatenate(xyh).astype(np.float32, copy=False), origins, dests, classes, keys,
-                    np.array(starts, np.int64), np.array(sorted(set(all_ids)), np.int64))
+    return Episodes(n_agents, ids, np.arange(len(ids) + 1, dtype=np.int64) * cfg.length,
+                    np.ascontiguousarray(xyh, dtype=np.float32), origins, dests, classes, keys, starts,
+                    np.array(sorted(set(all_ids)), np.int64))
