@@ -37,18 +37,16 @@ MTP3, FC3 = str(BUNDLED_DIR / "mtp-3agents.pt"), str(BUNDLED_DIR / "mtp-fc-3agen
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("flowpred")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("MTP_SUMO_CACHE", str(root / "cache"))
-        flows = root / "flows"
-        generate(parse_dataset(FLOWS), flows, workers=1, progress=False)
-        grid = root / "grid"
-        generate(load_dataset_config(ROOT / "scenarios" / "datasets" / "three_agent.yaml"), grid, workers=1,
-                 limit=60, progress=False)
-        yield type("Data", (), {"root": root, "flows": flows, "grid": grid})
+    flows, grid = root / "flows", root / "grid"
+    generate(parse_dataset(FLOWS), flows, workers=1, progress=False)
+    generate(load_dataset_config(ROOT / "scenarios" / "datasets" / "three_agent.yaml"), grid, workers=1, limit=60,
+             progress=False)
+    return type("Data", (), {"root": root, "flows": flows, "grid": grid})
 
 
 @pytest.fixture
 def cache(data, monkeypatch):
+    """A cache of the module's own for the windows and scenes (the networks come from the usual one)."""
     monkeypatch.setenv("MTP_SUMO_CACHE", str(data.root / "cache"))
     return data.root / "cache" / "episodes"
 
