@@ -1,6 +1,7 @@
 """Training of MTP, MTP-fc, GRU and MFP on a dataset store: one flat loop.
 
-    windows (train / val / test by episode) -> normalisation from the training windows
+    windows (train / val / test by episode; a flow dataset's scenes of the set's agent count, one window
+    each) -> normalisation from the training windows (or a checkpoint's, with ``init``)
     -> every step: a batch of 200 windows -> losses -> backward -> clip 1.0 -> Adam (lr 1e-3)
     -> every ``eval_every`` steps: validation losses; the best weights of each module are kept
     -> ``out`` (best weights + config, small) and ``out.last.pt`` (optimiser state, to resume)

@@ -413,7 +413,8 @@ def load_splits(data_dir: Path | str | Sequence[Path | str], cfg: WindowConfig =
             n_agents = loaded[grid].n_agents
             source = f"{dirs[grid]} has {n_agents}: a training set has one agent count"
     for k, d in enumerate(dirs):
-        episodes = loaded.get(k) or load_episodes(d, cache=cache, n_agents=n_agents if flows[k] else None, cfg=cfg)
+        episodes = loaded[k] if k in loaded else load_episodes(d, cache=cache, n_agents=n_agents if flows[k] else None,
+                                                               cfg=cfg)
         if episodes.n_agents != n_agents:
             raise DataError(f"{d}: {episodes.n_agents}-agent episodes, but {source}")
         split = split_episodes(episodes.episode_ids if episodes.split_ids is None else episodes.split_ids, cfg)
