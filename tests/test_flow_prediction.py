@@ -100,8 +100,8 @@ def test_evaluate_prediction_on_flow_test_scenes(data, cache, tmp_path, capsys):
     assert main(argv + ["--out", str(tmp_path / "b"), "--quiet"]) == 0
     assert _per_window(tmp_path / "b") == rows
     assert main(argv + ["--out", str(tmp_path / "c"), "--quiet", "--seed", "1"]) == 0
-    picked = lambda rs: {(r["episode_id"], r["start_step"]) for r in rs}  # noqa: E731
-    assert picked(_per_window(tmp_path / "c")) != picked(rows)
+    assert {(r["episode_id"], r["start_step"]) for r in _per_window(tmp_path / "c")} != \
+        {(r["episode_id"], r["start_step"]) for r in rows}
     # without --agents the scenes take the checkpoint files' agent count
     two = str(BUNDLED_DIR / "mtp-2agents.pt")
     assert main(["evaluate-prediction", "--data", str(data.flows), "--checkpoints", two, "--windows", "20",
