@@ -290,7 +290,7 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
                 "windows_per_s": round(step * cfg.batch_size / elapsed, 1) if elapsed > 0 else None,
                 "train_windows": int(len(train_rows)), "val_windows": int(len(val_idx)),
                 "test_windows": int(len(splits["test"])),
-                "test_episodes": int(len(np.unique(splits["test"].rows))),
+                "test_episodes": int(len(np.unique(episodes.episode_ids[splits["test"].rows]))),
                 "best_val": best, "history": history}
 
     def meta() -> dict:

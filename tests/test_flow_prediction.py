@@ -115,9 +115,11 @@ def test_train_on_a_grid_and_a_flow_set_then_evaluate_its_checkpoint(data, cache
             "--batch-size", "16", "--eval-every", "2", "--val-windows", "30", "--quiet"]
     assert main(base + ["--out", str(out), "--data-repeat", "2", "1"]) == 0
     ck = load_checkpoint(out, n_agents=3, kind="mtp")
-    grid_windows = len(load_splits(data.grid)[1]["train"])
-    flow_scenes_ = len(load_splits(data.flows, n_agents=3)[1]["train"])
-    assert ck.meta["train"]["train_windows"] == 2 * grid_windows + flow_scenes_
+    (grid, grid_splits), (flows, flow_splits) = load_splits(data.grid), load_splits(data.flows, n_agents=3)
+    assert ck.meta["train"]["train_windows"] == 2 * len(grid_splits["train"]) + len(flow_splits["train"])
+    test_episodes = [len(np.unique(e.episode_ids[sp["test"].rows]))
+                     for e, sp in ((grid, grid_splits), (flows, flow_splits))]
+    assert ck.meta["train"]["test_episodes"] == sum(test_episodes)  # episodes, not scenes
     card = json.loads(out.with_suffix(".json").read_text())
     assert [d["path"] for d in card["datasets"]] == [str(data.grid), str(data.flows)]
     assert main(["evaluate-prediction", "--data", str(data.flows), "--checkpoints", str(out), "--windows", "20",
