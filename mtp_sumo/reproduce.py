@@ -142,7 +142,7 @@ def read_recipes(cards_dir: Path | str) -> dict[str, tuple[tuple[str, ...], ...]
                 raise UsageError(f"{where}: recipe command `mtp-sumo {shlex.join(argv)}`: a recipe runs only "
                                  + ", ".join(" ".join(v) for v in RECIPE_VERBS))
             args = parse_command(argv, where)
-            paths = [getattr(args, key) for key in ("out", "dataset") if isinstance(getattr(args, key, None), str)]
+            paths = [getattr(args, key) for key in ("out", "dataset", "init") if isinstance(getattr(args, key, None), str)]
             paths += list(getattr(args, "data", None) or [])
             absolute = [p for p in paths if Path(p).is_absolute() or ".." in Path(p).parts]
             if absolute:

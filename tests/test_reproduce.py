@@ -134,6 +134,8 @@ def test_a_card_without_a_usable_recipe_is_one_line(tmp_path, capsys):
                           ({"commands": [["run", "three_agent_hard"]]}, "a recipe runs only network family, "),
                           ({"commands": [["train", "--data", "/abs/data", "--out", "models/tiny-2agents.pt"]]},
                            "/abs/data is not inside the output folder"),
+                          ({"commands": [["train", "--data", "d", "--init", "/abs/m.pt", "--out", "models/tiny-2agents.pt"]]},
+                           "/abs/m.pt is not inside the output folder"),
                           ({"commands": [["train", "--data", "d", "--out", "m.pt", "--stepz", "3"]]},
                            "unrecognized arguments: --stepz 3"),
                           ({"commands": [["generate", "datasets/two_agent", "--out", "d"]]},
