@@ -174,8 +174,10 @@ def card_path(out: Path) -> Path:
     return out.with_suffix(".json")
 
 
-def write_card(out: Path, mcfg: ModelConfig, meta: dict) -> Path:
-    """``OUT.json`` beside the checkpoint: the exact command, the dataset config, sizes, training record."""
+def training_record(meta: dict) -> dict:
+    """A checkpoint's meta as a card's training record: the exact command, the dataset configs, the training
+    summary and its validation history; a fine-tuned model's record holds its starting checkpoint's under
+    ``init`` (recursively), so the card says everything that made the weights."""
     def block(dataset: dict) -> dict:
         manifest = dataset["manifest"]
         return {"path": dataset["path"],
@@ -184,12 +186,22 @@ def write_card(out: Path, mcfg: ModelConfig, meta: dict) -> Path:
 
     # one dataset: its block under "dataset"; a family of several: the first under "dataset", all under "datasets"
     family = meta.get("datasets", [])
-    card = {"checkpoint": out.name, "model": mcfg.kind, "n_agents": mcfg.n_agents,
-            "command": meta["train"]["command"], "dataset": block(meta["dataset"]),
+    return {"command": meta["train"]["command"], "dataset": block(meta["dataset"]),
             **({"datasets": [block(d) for d in family]} if len(family) > 1 else {}),
-            "model_config": mcfg.to_dict(), "windows": meta["windows"],
+            "windows": meta["windows"],
             "train": {k: v for k, v in meta["train"].items() if k != "history"},
-            "validation_history": meta["train"]["history"]}
+            "validation_history": meta["train"]["history"],
+            **({"init": {"checkpoint": meta["init"]["checkpoint"], **training_record(meta["init"]["meta"])}}
+               if "init" in meta else {})}
+
+
+def write_card(out: Path, mcfg: ModelConfig, meta: dict) -> Path:
+    """``OUT.json`` beside the checkpoint: the exact command, the dataset config, sizes, training record."""
+    record = training_record(meta)
+    card = {"checkpoint": out.name, "model": mcfg.kind, "n_agents": mcfg.n_agents,
+            "command": record.pop("command"), "dataset": record.pop("dataset"),
+            **({"datasets": record.pop("datasets")} if "datasets" in record else {}),
+            "model_config": mcfg.to_dict(), **record}
     path = card_path(out)
     path.write_text(json.dumps(card, indent=2) + "\n")
     return path
@@ -296,7 +308,8 @@ def train(data_dir: Path | str | Sequence[Path | str], out: Path | str, cfg: Tra
     def meta() -> dict:
         datasets = [_dataset_meta(d) for d in dirs]
         return {"windows": window_cfg.to_dict(), "dataset": datasets[0],
-                **({"datasets": datasets} if len(datasets) > 1 else {}), "train": summary()}
+                **({"datasets": datasets} if len(datasets) > 1 else {}), "train": summary(),
+                **({"init": {"checkpoint": Path(cfg.init).name, "meta": init.meta}} if init is not None else {})}
 
     def save(final: bool) -> None:
         best_modules = build_modules(mcfg)

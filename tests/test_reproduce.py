@@ -30,36 +30,69 @@ def _option(argv, name):
     return argv[argv.index(name) + 1]
 
 
+def _stages(commands) -> list[tuple[str, list[list[str]]]]:
+    """The recipe's train commands grouped by the checkpoint they write, in the recipe's order."""
+    stages: dict[str, list[list[str]]] = {}
+    for argv in commands:
+        if argv[0] == "train":
+            stages.setdefault(_option(argv, "--out"), []).append(list(argv))
+    return list(stages.items())
+
+
+def _check_stage(name: str, record: dict, out: str, trains: list[list[str]]) -> list[dict]:
+    """One checkpoint's train commands against the training record that made it (a card, or its ``init``);
+    returns the record's dataset blocks."""
+    # the recorded command, but into the recipe's --out and without --quiet; every run but the first resumes
+    recorded = shlex.split(record["command"])[1:]
+    recorded[recorded.index("--out") + 1] = out
+    recorded = [a for a in recorded if a not in ("--quiet", "--resume")]
+    for k, argv in enumerate(trains):
+        assert ("--resume" in argv) == (k > 0), (name, out, k)
+        bare = [a for a in argv if a != "--resume"]
+        bare[bare.index("--steps") + 1] = _option(recorded, "--steps")
+        assert bare == recorded, (name, out)
+    steps = [int(_option(argv, "--steps")) for argv in trains]
+    assert steps == sorted(set(steps)) and steps[-1] == record["train"]["steps_done"]
+    last = train_config(parse_command(trains[-1], name))
+    assert {k: v for k, v in json.loads(json.dumps(asdict(last))).items() if v is not None} == \
+           {k: v for k, v in record["train"]["config"].items() if v is not None}, (name, out)
+    # the learning rate of every validation step is the one the runs give it (a warm restart per run)
+    for entry in record["validation_history"]:
+        run = next(s for s in steps if s >= entry["step"])
+        cfg = train_config(parse_command(trains[steps.index(run)], name))
+        assert cfg.lr_at(entry["step"] - 1) == pytest.approx(entry["lr"], rel=1e-9), (name, entry["step"])
+    datasets = record.get("datasets", [record["dataset"]])
+    assert _option(trains[-1], "--data") == datasets[0]["path"]
+    return datasets
+
+
 def test_every_bundled_checkpoint_has_a_recipe_that_matches_its_card():
     recipes = read_recipes(BUNDLED_DIR)
     assert sorted(recipes) == BUNDLED and len(BUNDLED) == 12
     for name, commands in recipes.items():
         card = json.loads((BUNDLED_DIR / f"{name}.json").read_text())
-        trains = [list(c) for c in commands if c[0] == "train"]
-        # the recorded command, but into models/ and without --quiet; every run but the first resumes
-        recorded = shlex.split(card["command"])[1:]
-        recorded[recorded.index("--out") + 1] = f"models/{card['checkpoint']}"
-        recorded = [a for a in recorded if a not in ("--quiet", "--resume")]
-        for k, argv in enumerate(trains):
-            assert ("--resume" in argv) == (k > 0), (name, k)
-            bare = [a for a in argv if a != "--resume"]
-            bare[bare.index("--steps") + 1] = _option(recorded, "--steps")
-            assert bare == recorded, name
-        steps = [int(_option(argv, "--steps")) for argv in trains]
-        assert steps == sorted(set(steps)) and steps[-1] == card["train"]["steps_done"]
-        last = train_config(parse_command(trains[-1], name))
-        assert {k: v for k, v in asdict(last).items() if v is not None} == \
-               {k: v for k, v in card["train"]["config"].items() if v is not None}, name
-        # the learning rate of every validation step is the one the runs give it (a warm restart per run)
-        for entry in card["validation_history"]:
-            run = next(s for s in steps if s >= entry["step"])
-            cfg = train_config(parse_command(trains[steps.index(run)], name))
-            assert cfg.lr_at(entry["step"] - 1) == pytest.approx(entry["lr"], rel=1e-9), (name, entry["step"])
+        # the last checkpoint written is the card's; each earlier one is the --init of the next (a fine-tune),
+        # whose training record the card holds under "init"
+        stages = _stages(commands)
+        assert stages[-1][0] == f"models/{card['checkpoint']}"
+        records, record = [], card
+        for out, trains in reversed(stages):
+            assert record is not None, (name, f"the card has no init record for {out}")
+            records.append((out, trains, record))
+            init = record.get("init")
+            if init is not None:
+                assert all(_option(argv, "--init") == f"{Path(out).parent}/{init['checkpoint']}"
+                           for argv in trains), name
+            record = init
+        assert record is None, (name, "the card's init record has no train commands in the recipe")
+        datasets: dict[str, dict] = {}
+        for out, trains, record in records:
+            for d in _check_stage(name, record, out, trains):
+                datasets.setdefault(d["path"], d)
         # every dataset trained on is generated with its recorded --limit, from the config recorded
         generated = {_option(c, "--out"): c for c in commands if c[0] == "generate"}
-        assert sorted(generated) == sorted(d["path"] for d in card["datasets"])
-        assert _option(trains[-1], "--data") == card["datasets"][0]["path"]
-        for d in card["datasets"]:
+        assert sorted(generated) == sorted(datasets)
+        for d in datasets.values():
             argv = generated[d["path"]]
             assert int(_option(argv, "--limit")) == d["limit"]
             source = argv[1]
@@ -98,14 +131,15 @@ def test_dry_run_lists_every_bundled_checkpoints_commands_once(tmp_path, capsys)
     out = tmp_path / "repro"
     assert cli.main(["reproduce", "--dry-run", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith(f"60 commands for 12 checkpoints (mtp-2agents, mtp-fc-2agents, gru-2agents, "
+    assert lines[0].startswith(f"63 commands for 12 checkpoints (mtp-2agents, mtp-fc-2agents, gru-2agents, "
                                f"mfp-2agents, mtp-3agents,") and lines[0].endswith(f"each run in {out}:")
     listed = [line.split("] ", 1)[1] for line in lines[1:]]
-    assert len(listed) == len(set(listed)) == 60
+    assert len(listed) == len(set(listed)) == 63
     for name, commands in read_recipes(BUNDLED_DIR).items():
         positions = [listed.index("mtp-sumo " + shlex.join(argv)) for argv in commands]
         assert positions == sorted(positions), name  # in the recipe's order
     assert sum(line.startswith("mtp-sumo generate datasets/three_agent ") for line in listed) == 1  # shared
+    assert sum(line.startswith("mtp-sumo generate datasets/flows_cross ") for line in listed) == 1
     assert not out.exists()  # a dry run writes nothing
     assert cli.main(["reproduce", "--dry-run", "--only", "mtp-3agents,gru-3agents", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -224,5 +258,7 @@ def test_make_plan_orders_cards_and_shares_commands():
     plan = make_plan(BUNDLED_DIR, Path("out"), ["mfp-2agents", "mtp-2agents"])
     assert plan.models == ("mtp-2agents", "mfp-2agents")  # MTP first, whatever the order asked
     shared = [s for s in plan.steps if s.verb != "train"]
-    assert shared and all(s.models == ("mtp-2agents", "mfp-2agents") for s in shared)
+    mtp_only = [s for s in shared if s.models == ("mtp-2agents",)]
+    assert [s.argv[1] for s in mtp_only] == ["datasets/flows_cross"]  # the traffic set MTP is fine-tuned on
+    assert all(s.models == ("mtp-2agents", "mfp-2agents") for s in shared if s not in mtp_only)
     assert plan.checkpoint("mfp-2agents") == Path("out/models/mfp-2agents.pt")
