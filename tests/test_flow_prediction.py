@@ -134,6 +134,11 @@ def test_train_on_a_grid_and_a_flow_set_then_evaluate_its_checkpoint(data, cache
     for name, module in start.modules.items():
         for (k, v), w in zip(module.state_dict().items(), got.modules[name].state_dict().values()):
             assert np.allclose(v.numpy(), w.numpy(), atol=1e-6), (name, k)
+    # its card holds what made the starting checkpoint, so the card says everything that made the weights
+    record = json.loads(tuned.with_suffix(".json").read_text())["init"]
+    assert record["checkpoint"] == Path(MTP3).name
+    assert record["command"] == start.meta["train"]["command"]
+    assert record["validation_history"] == start.meta["train"]["history"]
 
 
 @pytest.mark.parametrize("argv, message", [
