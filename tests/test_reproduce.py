@@ -131,10 +131,10 @@ def test_dry_run_lists_every_bundled_checkpoints_commands_once(tmp_path, capsys)
     out = tmp_path / "repro"
     assert cli.main(["reproduce", "--dry-run", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith(f"63 commands for 12 checkpoints (mtp-2agents, mtp-fc-2agents, gru-2agents, "
+    assert lines[0].startswith(f"64 commands for 12 checkpoints (mtp-2agents, mtp-fc-2agents, gru-2agents, "
                                f"mfp-2agents, mtp-3agents,") and lines[0].endswith(f"each run in {out}:")
     listed = [line.split("] ", 1)[1] for line in lines[1:]]
-    assert len(listed) == len(set(listed)) == 63
+    assert len(listed) == len(set(listed)) == 64
     for name, commands in read_recipes(BUNDLED_DIR).items():
         positions = [listed.index("mtp-sumo " + shlex.join(argv)) for argv in commands]
         assert positions == sorted(positions), name  # in the recipe's order
@@ -143,9 +143,9 @@ def test_dry_run_lists_every_bundled_checkpoints_commands_once(tmp_path, capsys)
     assert not out.exists()  # a dry run writes nothing
     assert cli.main(["reproduce", "--dry-run", "--only", "mtp-3agents,gru-3agents", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].startswith("17 commands for 2 checkpoints (mtp-3agents, gru-3agents)")
+    assert lines[0].startswith("19 commands for 2 checkpoints (mtp-3agents, gru-3agents)")
     assert not any("two_agent" in line or "four_agent" in line for line in lines)
-    assert sum("train " in line for line in lines) == 2
+    assert sum("train " in line for line in lines) == 3  # the family model, its fine-tune, the GRU
 
 
 @pytest.mark.parametrize("argv, words", [
