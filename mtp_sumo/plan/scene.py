@@ -1,7 +1,8 @@
 """Which of the cars around the ego MTPnav predicts with MTP, in a scene of any size.
 
 The bundled MTP models predict a fixed number of agents (two, three or four, the ego included), and
-they were trained on staged encounters: one car per arm, the ego on its own arm. In traffic there can
+they were trained on staged encounters (one car per arm, the ego on its own arm) and fine-tuned on scenes
+cut from traffic (a focal car, its leader, the nearest others). In traffic there can
 be dozens of cars; :func:`choose_agents` picks the ones that matter to the ego, at most one per arm:
 
 1. a car counts only if some path it may be on (every movement from its origin arm whose centreline is
