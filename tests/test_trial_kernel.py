@@ -29,11 +29,12 @@ from mtp_sumo.trial import sample_trial
 ROOT = Path(__file__).resolve().parents[1]
 
 #: SHA-256 prefixes of the trials' results (every field but the planners' wall times), trials 0, 1, ...
+#: MTPnav's re-pinned when the bundled three-agent MTP was fine-tuned on traffic (before: cd48dd4927785dcc)
 GOLDEN_TRIALS = {
     ("four_agent_hard", "decentralized", "autopilot", 12): "839f0226f5795412",
     ("four_agent_hard", "decentralized", "mpc", 5): "34a2cabe11076ed1",
     ("three_agent_easy", "decentralized", "mpc", 4): "f259faa230a5950f",
-    ("three_agent_hard", "decentralized", "mtpnav", 2): "cd48dd4927785dcc",
+    ("three_agent_hard", "decentralized", "mtpnav", 2): "9015d7e75ef87069",
     ("four_agent_hard", "coordinated", "autopilot", 8): "327a8011534fa0e2",
     ("three_agent_hard", "coordinated", "mpc", 4): "4e47b251167b2592",
 }

@@ -117,7 +117,7 @@ def test_installed_wheel_network_info_and_generate(installed):
     # the bundled cards' recipes, read from the installed package; the plan never writes into it
     proc = _run(installed, "-m", "mtp_sumo", "reproduce", "--dry-run")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("60 commands for 12 checkpoints") and "each run in out/reproduce:" in proc.stdout
+    assert proc.stdout.startswith("64 commands for 12 checkpoints") and "each run in out/reproduce:" in proc.stdout
     proc = _run(installed, "-m", "mtp_sumo", "reproduce", "--out", str(package / "models"), "--only", "gru-2agents")
     assert proc.returncode == 2 and "is inside the package" in proc.stderr and not (package / "models" / "data").exists()
 
