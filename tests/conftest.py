@@ -88,6 +88,8 @@ def pytest_collection_modifyitems(config, items):
     for item, keys in keys_of.items():
         if keys:
             item.add_marker(pytest.mark.xdist_group(find(keys[0])))
+    # the long tests first: a worker free near the end would otherwise wait for one of them on the other
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 TRAJECTORY_COLUMNS = ["time_s", "vehicle_id", "x_m", "y_m", "heading_rad", "speed_mps", "controlled_by"]

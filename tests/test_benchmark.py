@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 from mtp_sumo.cli import main
 
@@ -57,6 +58,7 @@ def test_benchmark_writes_paired_summary(tmp_path, capsys):
     assert sorted(Path(n).name for n in names) == sorted(p.name for p in out.iterdir() if p.is_file())
 
 
+@pytest.mark.slow
 def test_benchmark_on_a_local_ray_instance_matches_local(tmp_path):
     """--executor ray (a local Ray instance) gives byte-identical results to the local process pool."""
     args = [str(ROOT / "scenarios/two_agent_easy.yaml"), "--trials", "3", "--controllers", "autopilot,mpc",
@@ -128,6 +130,7 @@ def test_ctrl_c_says_how_to_resume(tmp_path, capsys, monkeypatch):
         "mtp-sumo: interrupted; rerun it with --resume to keep the runs it finished"]
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_a_benchmark_at_once_and_resume_keeps_what_finished(tmp_path):
     """Ctrl-C to the whole process group of a two-worker benchmark: it exits at once with 130 and one
     line (no waiting for the runs in flight, no warnings from the stopped workers), and --resume then

@@ -43,6 +43,7 @@ def test_planning_latency_script_splits_prediction_from_the_rest(capsys):
     assert mtpnav.MTPnav.compute_trajectory is before  # the timing wrappers are gone again
 
 
+@pytest.mark.slow
 def test_generation_script_measures_the_time_inside_sumo_and_restores_libsumo(capsys):
     import libsumo
 
@@ -144,6 +145,7 @@ def test_layer_kernels_script_checks_each_way_and_prints_the_speedups(capsys):
     assert figures["speedup_vs_openblas"] > 0 and figures["speedup_vs_loop"] > 0
 
 
+@pytest.mark.slow
 def test_fast_ab_script_alternates_processes_and_checks_the_bits(capsys, tmp_path):
     import pytest
 

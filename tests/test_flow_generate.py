@@ -156,6 +156,7 @@ def test_a_failed_episode_is_retried_then_recorded_and_the_rest_are_kept(clean, 
     assert got.equals(ref[ref["episode_id"] < 2].reset_index(drop=True))
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_to_the_clean_runs_bytes(tmp_path):
     data = {**TINY, "episodes": 12, "shard_size": 1}
     ref = tmp_path / "ref"

@@ -328,6 +328,7 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 
 @pytest.mark.parametrize("how", ["sigkill", "ctrl-c"])
+@pytest.mark.slow
 def test_killed_run_resumes_to_exactly_the_clean_runs_content(long_clean_run, tmp_path, how):
     ref_out = long_clean_run
     cfg = _write_config(tmp_path / "small.yaml")
@@ -646,6 +647,7 @@ def test_coordinated_regime_episode_runs_and_nobody_collides(runner):
     assert statuses.count(STATUS_OK) == len(statuses), statuses
 
 
+@pytest.mark.slow
 def test_episodes_side_by_side_give_identical_content(clean_run, tmp_path):
     """The default runs 12 episodes side by side per SUMO instance; 1 (the network itself) and 3 copies
     with 2 workers (chunks of 42 episodes instead of 48 and 40) give the same bytes."""

@@ -774,6 +774,7 @@ def test_stock_scenario_runs_on_roads_split_into_short_edges(tmp_path, run_cli):
     assert np.linalg.norm(xy[0]) > 40.0  # it started beyond the 15 m edge
 
 
+@pytest.mark.slow
 def test_fit_to_my_junction_generate_train_and_run_with_the_checkpoint(tmp_path, run_cli):
     """The README's path from a user's net to a checkpoint trained on it, on a small net unlike the bundled
     cross (off-centre, turned 20 degrees, roads split into short edges, 30 km/h): generate a dataset on the

@@ -189,6 +189,7 @@ def _val(card_path: Path) -> list[dict]:
     return [{k: v for k, v in h.items() if k == "step" or k.startswith("val_")} for h in history]
 
 
+@pytest.mark.slow
 def test_a_tiny_recipe_generates_trains_and_resumes_to_the_same_weights(tmp_path, run_cli):
     cards = ["reproduce", "--cards", str(TINY_CARDS), "--workers", "1"]
     ckpt = Path("models/tiny-2agents.pt")
