@@ -51,19 +51,8 @@ def project(path, xy: np.ndarray) -> np.ndarray:
 def distinct_classes(edge_classes: np.ndarray, destinations: np.ndarray, origins: np.ndarray,
                      ego_destination: np.ndarray, reverse: np.ndarray, ego_index: int = 0
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Distinct, filtered modes of S sampled modes per scene, batched over scenes (numpy;
-    ``mtp_sumo.predict.distinct_classes`` as array operations).
-
-    Args:
-        edge_classes ``(B, S, E)`` winding classes, destinations ``(B, S, N)`` arms (the argmax of each
-        sample's logits); origins ``(B, N)``; ego_destination ``(B,)`` arm or -1 (unknown: no ego
-        filter); reverse ``(E,)`` the edge (j, i) of each edge (i, j).
-    Returns:
-        window ``(M,)``, edge classes ``(M, E)``, destinations ``(M, N)``, probabilities ``(M,)`` (per
-        scene they sum to 1 over the surviving samples), kept samples per scene ``(B,)``. Scenes
-        with no surviving sample have no rows. Rows are grouped by scene, most probable first (ties:
-        in the order of their codes).
-    """
+    """``mtp_sumo.predict.distinct_classes`` (its arguments, returns and order) written as numpy array
+    operations, to check the compiled loop against."""
     ec, dn = np.asarray(edge_classes, np.int64), np.asarray(destinations, np.int64)
     b, _, e = ec.shape
     n = dn.shape[2]

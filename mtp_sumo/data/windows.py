@@ -491,10 +491,14 @@ class FlowTracks:
         """The cars recorded at every step of ``[start, start + length)``."""
         return np.flatnonzero((self.first_step <= start) & (self.last_step >= start + length - 1))
 
+    def windows(self, cars: np.ndarray, start: int, length: int) -> np.ndarray:
+        """``(len(cars), length, 3)``: each car's samples over ``[start, start + length)`` (they must cover them)."""
+        cars = np.asarray(cars, np.int64)
+        return self.xyh[(self.offsets[cars] + start - self.first_step[cars])[:, None] + np.arange(length)]
+
     def window(self, car: int, start: int, length: int) -> np.ndarray:
         """``(length, 3)``: car ``car``'s samples over ``[start, start + length)`` (it must cover them)."""
-        a = self.offsets[car] + start - self.first_step[car]
-        return self.xyh[a:a + length]
+        return self.windows(np.array([car]), start, length)[0]
 
 
 def iter_flow_tracks(data_dir: Path | str) -> Iterator[FlowTracks]:
@@ -581,7 +585,7 @@ def flow_scene(tracks: FlowTracks, focal: int, start: int, n_agents: int, cfg: W
     if focal not in covering or len(covering) < n_agents:
         return None
     others = covering[covering != focal]
-    now = tracks.xyh[tracks.offsets[others] + present - tracks.first_step[others]]  # (len(others), 3)
+    now = tracks.windows(others, present, 1)[:, 0]  # (len(others), 3)
     me = tracks.window(focal, present, 1)[0]
     lon, lane = _in_lane(now, me)
     dist = np.hypot(now[:, 0] - me[0], now[:, 1] - me[1])
@@ -597,7 +601,7 @@ def flow_scene(tracks: FlowTracks, focal: int, start: int, n_agents: int, cfg: W
     if len(chosen) < n_agents:
         return None
     cars = np.array(chosen, np.int64)
-    seq = tracks.xyh[(tracks.offsets[cars] + start - tracks.first_step[cars])[:, None] + np.arange(length)]  # (n, T, 3)
+    seq = tracks.windows(cars, start, length)  # (n, T, 3)
     lam = pairwise_winding_numbers(seq[..., :2])
     iu, ju = np.array(unordered_pairs(n_agents), np.int64).reshape(-1, 2).T
     signs = np.asarray(winding_sign(lam[iu, ju]), np.int64)

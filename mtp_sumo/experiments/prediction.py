@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from mtp_sumo.data.windows import Batch, DataError, WindowConfig, load_splits, read_manifest
-from mtp_sumo.model.checkpoint import Checkpoint, CheckpointError, bundled_checkpoints, load_checkpoint
+from mtp_sumo.model.checkpoint import (Checkpoint, CheckpointError, bundled_checkpoints, load_checkpoint,
+                                      payload_config, read_payload)
 from mtp_sumo.predict import BatchPrediction, Predictor
 
 TABLE_ORDER = ["MTP", "MTP-fc", "GRU", "MFP", "CV"]
@@ -221,7 +222,7 @@ def _n_agents(data_dir: Path, manifest: dict, agents: int | None = None, checkpo
         if agents is not None:
             return agents
         if checkpoints and "bundled" not in checkpoints:
-            counts = {load_checkpoint(p).n_agents for p in checkpoints}
+            counts = {payload_config(p, read_payload(p)).n_agents for p in checkpoints}  # built once, below
             if len(counts) > 1:
                 raise CheckpointError(f"the checkpoints are for {' and '.join(map(str, sorted(counts)))} agents; "
                                       "a flow dataset's scenes have one count: give --agents")

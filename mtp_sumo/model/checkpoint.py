@@ -105,15 +105,20 @@ def read_payload(path: Path | str) -> dict:
     return payload
 
 
+def payload_config(path: Path | str, payload: dict) -> ModelConfig:
+    """The model config of a checkpoint's payload (:func:`read_payload`); a bad one is a one-line error."""
+    try:
+        return ModelConfig.from_dict(payload["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad model config ({exc})") from None
+
+
 def load_checkpoint(path: Path | str, n_agents: int | None = None, kind: str | tuple[str, ...] | None = None
                     ) -> Checkpoint:
     """Rebuild the model of a checkpoint; check it fits ``n_agents`` / ``kind`` when given."""
     path = Path(path)
     payload = read_payload(path)
-    try:
-        config = ModelConfig.from_dict(payload["config"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: bad model config ({exc})") from None
+    config = payload_config(path, payload)
     ckpt = Checkpoint(config, {}, payload.get("meta", {}), path)
     ckpt.check_fits(n_agents, kind)
     modules = build_modules(config)
